@@ -1,0 +1,24 @@
+"""Schemas and validators for every on-disk artefact of fr3d (manifests now, token stores later).
+
+Nothing here knows how an artefact is produced; producers and readers both validate through it.
+"""
+
+from cache_schema.errors import ValidationError
+from cache_schema.manifest import (
+    MANIFEST_SCHEMA,
+    MANIFEST_SCHEMA_VERSION,
+    FrameRecord,
+    records_to_table,
+    table_to_records,
+    validate_manifest,
+)
+
+__all__ = [
+    "MANIFEST_SCHEMA",
+    "MANIFEST_SCHEMA_VERSION",
+    "FrameRecord",
+    "ValidationError",
+    "records_to_table",
+    "table_to_records",
+    "validate_manifest",
+]

@@ -1,0 +1,3 @@
+"""Imports every adapter module so that each registers itself. Add new adapters here."""
+
+from pipeline.adapters import synthetic  # noqa: F401

@@ -1,0 +1,42 @@
+"""The ``fr3d`` command: one subcommand per stage, each calling the stage function the Prefect flow calls.
+
+Each module in ``COMMAND_MODULES`` exposes ``register(subparsers)``; add a stage by adding a module.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from cache_schema.errors import ValidationError
+
+COMMAND_MODULES = [
+    "pipeline.cli.data",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fr3d",
+        description="FR3D: forecast future depth, camera poses and 3D scenes from a few monocular frames.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValidationError as e:
+        # Bad input: the message names the file and the rule; no traceback needed.
+        print(f"fr3d {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

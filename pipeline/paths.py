@@ -1,0 +1,38 @@
+"""Where things live: one data root and one cache root, both overridable by environment."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from cache_schema import constants as C
+
+
+def data_root() -> Path:
+    """Raw datasets: ``$FR3D_DATA`` (default ``./data``)."""
+    return Path(os.environ.get(C.ENV_DATA_ROOT, C.DEFAULT_DATA_ROOT)).absolute()
+
+
+def cache_root() -> Path:
+    """Derived artefacts: ``$FR3D_CACHE`` (default ``./cache``)."""
+    return Path(os.environ.get(C.ENV_CACHE_ROOT, C.DEFAULT_CACHE_ROOT)).absolute()
+
+
+def manifests_dir(cache: Path | None = None) -> Path:
+    return (cache or cache_root()) / C.MANIFESTS_DIR
+
+
+def manifest_dataset_dir(dataset: str, cache: Path | None = None) -> Path:
+    return manifests_dir(cache) / f"{C.COL_DATASET}={dataset}"
+
+
+def manifest_split_dir(dataset: str, split: str, cache: Path | None = None) -> Path:
+    return manifest_dataset_dir(dataset, cache) / f"{C.COL_SPLIT}={split}"
+
+
+def tokens_dir(cache: Path | None = None) -> Path:
+    return (cache or cache_root()) / C.TOKENS_DIR
+
+
+def results_dir(cache: Path | None = None) -> Path:
+    return (cache or cache_root()) / C.RESULTS_DIR
