@@ -219,7 +219,12 @@ def validate_records(
                 resolve_path(r.image_path, dataset_root, derived_root), where=f"{r.where()}: {r.image_path}"
             )
             for rel in (r.depth_path, r.motion_mask_path, r.instance_path):
-                if rel is not None and not resolve_path(rel, dataset_root, derived_root).is_file():
+                if rel is None:
+                    continue
+                path = resolve_path(rel, dataset_root, derived_root)
+                if path.suffix.lower() in (".png", ".jpg", ".jpeg"):
+                    check_image_file(path, where=f"{r.where()}: {rel}")
+                elif not path.is_file():
                     raise ValidationError(f"{r.where()}: {rel}", "file does not exist")
 
 

@@ -1,0 +1,188 @@
+"""The ``render-world`` stage: draw the synthetic driving world to disk as a dataset like any other.
+
+Layout under ``<out>`` (default ``$FR3D_DATA/synthetic``)::
+
+    <split>/_split.json                       written last: split hash, settings, sequence list
+    <split>/seq_0007/meta.json                intrinsics, timestamps, per-frame c2w, agent boxes, ...
+    <split>/seq_0007/rgb/frame_0012.png       uint8 RGB
+    <split>/seq_0007/depth/frame_0012.png     uint16, metres = value / 256, 0 = invalid (sky)
+    <split>/seq_0007/motion/frame_0012.png    uint8, 255 = agent moving faster than 0.2 m/s
+    <split>/seq_0007/instance/frame_0012.png  uint16 instance ids, consistent over time, 0 = background
+
+Each sequence folder is written beside its target and renamed into place, so a crash leaves only
+complete sequences; a rerun renders what is missing or stale (its hash differs) and nothing else.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from fr3d_core.synthetic import WorldConfig, make_scenario, render_frame
+from fr3d_core.synthetic.config import default_world, teacher_world, tiny_world
+from pipeline import images, paths
+from pipeline.atomic import atomic_path, read_json, write_json
+
+SPLIT_RECORD = "_split.json"
+META = "meta.json"
+WORLDS = {"default": default_world, "teacher": teacher_world, "tiny": tiny_world}
+
+
+@dataclass
+class RenderConfig:
+    """What to render. ``world`` names a preset (``default``: train/val/zs-wide/zs-12hz; ``teacher``:
+    many short sequences for training the small teacher); ``scale`` multiplies its sequence counts."""
+
+    world: str = "default"
+    scale: float = 1.0
+    seed: int | None = None  # None: the preset's seed
+    splits: tuple[str, ...] | None = None  # None: all splits of the preset
+    workers: int = 2
+    out: Path | None = None  # None: $FR3D_DATA/synthetic
+
+    def world_config(self) -> WorldConfig:
+        if self.world not in WORLDS:
+            raise ValueError(f"unknown world preset {self.world!r}; known: {sorted(WORLDS)}")
+        kwargs = {"scale": self.scale} if self.seed is None else {"scale": self.scale, "seed": self.seed}
+        return WORLDS[self.world](**kwargs)
+
+    def out_dir(self) -> Path:
+        return Path(self.out) if self.out is not None else paths.data_root() / "synthetic"
+
+
+@dataclass
+class SplitSummary:
+    split: str
+    sequences: int
+    frames: int
+    rendered: int  # frames rendered by this run (0 = up to date)
+    seconds: float
+
+
+@dataclass
+class RenderSummary:
+    out: str
+    splits: list[SplitSummary] = field(default_factory=list)
+
+    @property
+    def frames_rendered(self) -> int:
+        return sum(s.rendered for s in self.splits)
+
+
+def sequence_id(index: int) -> str:
+    return f"seq_{index:04d}"
+
+
+def frame_name(i: int) -> str:
+    return f"frame_{i:04d}.png"
+
+
+def _render_sequence(world: WorldConfig, split: str, index: int, split_dir: str) -> tuple[str, int, float]:
+    """Render one sequence into its folder (atomically). Runs in a worker process."""
+    t0 = time.perf_counter()
+    spec = world.split(split)
+    sc = make_scenario(spec, index, world.seed)
+    cam = spec.camera
+    fx, fy, cx, cy = cam.intrinsics()
+    target = Path(split_dir) / sequence_id(index)
+    agents = []
+    with atomic_path(target) as tmp:
+        for f in range(sc.n_frames):
+            fr = render_frame(sc.boxes(f), sc.c2w[f], cam, sc.grid, spec.town_style)
+            name = frame_name(f)
+            images.write_rgb(tmp / "rgb" / name, fr.rgb)
+            images.write_depth(tmp / "depth" / name, fr.depth)
+            images.write_mask(tmp / "motion" / name, fr.moving)
+            images.write_instances(tmp / "instance" / name, fr.instance)
+            agents.append(sc.agent_states(f))
+        meta = {
+            "split_hash": world.split_hash(split),
+            "seed": world.seed,
+            "split": split,
+            "index": index,
+            "behaviour": sc.behaviour,
+            "style": spec.style,
+            "fps": spec.fps,
+            "width": cam.width,
+            "height": cam.height,
+            "intrinsics": {"fx": fx, "fy": fy, "cx": cx, "cy": cy},
+            "timestamps_ns": sc.timestamps_ns.tolist(),
+            "cam_to_world": [m.reshape(16).tolist() for m in sc.c2w],
+            "ego_speed_mps": np.round(sc.ego_speed, 4).tolist(),
+            "agents": agents,
+            "town": sc.meta,
+        }
+        write_json(tmp / META, meta)
+    return sequence_id(index), sc.n_frames, time.perf_counter() - t0
+
+
+def _is_current(seq_dir: Path, split_hash: str) -> bool:
+    meta = seq_dir / META
+    if not meta.is_file():
+        return False
+    try:
+        return read_json(meta).get("split_hash") == split_hash
+    except ValueError:
+        return False
+
+
+def render_world(cfg: RenderConfig, progress: bool = True, log=print) -> RenderSummary:
+    """Render (or bring up to date) the synthetic world. Returns what was done."""
+    world = cfg.world_config()
+    out = cfg.out_dir()
+    names = cfg.splits or tuple(s.name for s in world.splits)
+    summary = RenderSummary(out=str(out))
+    for split in names:
+        spec = world.split(split)
+        split_dir = out / split
+        h = world.split_hash(split)
+        record = split_dir / SPLIT_RECORD
+        if record.is_file() and read_json(record).get("split_hash") == h:
+            log(f"render {split}: up to date ({spec.n_sequences} sequences)")
+            summary.splits.append(SplitSummary(split, spec.n_sequences, spec.n_sequences * spec.n_frames, 0, 0.0))
+            continue
+        if record.is_file():
+            record.unlink()  # the split is being rebuilt: it is not complete until the record is back
+        todo = [i for i in range(spec.n_sequences) if not _is_current(split_dir / sequence_id(i), h)]
+        # Sequences beyond the configured count belong to another configuration.
+        for stale in split_dir.glob("seq_*"):
+            if stale.is_dir() and int(stale.name[4:]) >= spec.n_sequences:
+                shutil.rmtree(stale)
+        split_dir.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        bar = tqdm(total=len(todo) * spec.n_frames, desc=f"render {split}", unit="frame", disable=not progress)
+        if cfg.workers > 1 and len(todo) > 1:
+            ctx = mp.get_context("spawn")  # no fork after threads (Prefect, zarr) may have started
+            with ProcessPoolExecutor(cfg.workers, mp_context=ctx) as pool:
+                futs = [pool.submit(_render_sequence, world, split, i, str(split_dir)) for i in todo]
+                for fut in as_completed(futs):
+                    _, n, _ = fut.result()
+                    bar.update(n)
+        else:
+            for i in todo:
+                _, n, _ = _render_sequence(world, split, i, str(split_dir))
+                bar.update(n)
+        bar.close()
+        dt = time.perf_counter() - t0
+        write_json(
+            record,
+            {
+                "split_hash": h,
+                "world": cfg.world,
+                "seed": world.seed,
+                "spec": asdict(spec),
+                "sequences": [sequence_id(i) for i in range(spec.n_sequences)],
+            },
+        )
+        frames = len(todo) * spec.n_frames
+        log(f"render {split}: {len(todo)} sequences, {frames} frames in {dt:.1f} s "
+            f"({frames / max(dt, 1e-9):.1f} frames/s)")
+        summary.splits.append(SplitSummary(split, spec.n_sequences, spec.n_sequences * spec.n_frames, frames, dt))
+    return summary

@@ -1,0 +1,42 @@
+"""Run-wide fixtures: isolated data/cache roots and a tiny rendered synthetic world."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+# Prefect must never reach a real server or write outside the test's temporary home.
+os.environ.pop("PREFECT_API_URL", None)
+os.environ.setdefault("DO_NOT_TRACK", "1")
+
+
+@pytest.fixture
+def roots(tmp_path, monkeypatch):
+    """Fresh $FR3D_DATA and $FR3D_CACHE for one test."""
+    data, cache = tmp_path / "data", tmp_path / "cache"
+    data.mkdir()
+    cache.mkdir()
+    monkeypatch.setenv("FR3D_DATA", str(data))
+    monkeypatch.setenv("FR3D_CACHE", str(cache))
+    return data, cache
+
+
+@pytest.fixture(scope="session")
+def tiny_world_dir(tmp_path_factory) -> Path:
+    """The 'tiny' synthetic world rendered once per test run (read-only for tests: copy before changing)."""
+    from pipeline.render import RenderConfig, render_world
+
+    out = tmp_path_factory.mktemp("tiny_world") / "synthetic"
+    render_world(RenderConfig(world="tiny", workers=2, out=out), progress=False, log=lambda *_: None)
+    return out
+
+
+@pytest.fixture
+def tiny_world_copy(tiny_world_dir, roots) -> Path:
+    """A private copy of the tiny world under this test's $FR3D_DATA/synthetic."""
+    dst = roots[0] / "synthetic"
+    shutil.copytree(tiny_world_dir, dst)
+    return dst
