@@ -28,14 +28,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> int:
+    """Parse and dispatch; bad input becomes a one-line error naming the file and rule (exit 2)."""
+    args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except ValidationError as e:
         # Bad input: the message names the file and the rule; no traceback needed.
         print(f"fr3d {args.command}: error: {e}", file=sys.stderr)
         return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,1 @@
+"""Prefect flows over the pipeline stages. Only this package imports Prefect."""

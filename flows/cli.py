@@ -1,0 +1,43 @@
+"""The ``fr3d`` console script: the stage commands of ``pipeline.cli`` plus the flow-level ``demo``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pipeline import cli as stage_cli
+
+
+def _demo(args) -> int:
+    from flows.demo import demo_flow
+    from pipeline.ingest import IngestSummary, SplitIngest
+
+    result = demo_flow(scale=args.scale, workers=args.workers)
+    ing = result["ingest"]
+    summary = IngestSummary(ing["dataset"], ing["root"], [SplitIngest(**s) for s in ing["splits"]])
+    print("\nManifest summary")
+    print("\n".join(summary.lines()))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = stage_cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    p = sub.add_parser(
+        "demo",
+        help="run the main job on the embedded default (render -> ingest -> summary)",
+        description="The whole pipeline on the embedded synthetic world, as Prefect flows.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--scale", type=float, default=1.0, help="multiplies the number of sequences per split")
+    p.add_argument("--workers", type=int, default=2, help="parallel render processes")
+    p.set_defaults(func=_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    return stage_cli.run(build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
