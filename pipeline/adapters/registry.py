@@ -1,3 +1,4 @@
 """Imports every adapter module so that each registers itself. Add new adapters here."""
 
 from pipeline.adapters import synthetic  # noqa: F401
+from pipeline.adapters import kitti  # noqa: F401

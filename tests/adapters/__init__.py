@@ -1,0 +1,1 @@
+"""Tests of the real-dataset adapters (KITTI, nuScenes, Waymo, RE10K, D-RE10K)."""
