@@ -2,3 +2,4 @@
 
 from pipeline.adapters import synthetic  # noqa: F401
 from pipeline.adapters import kitti  # noqa: F401
+from pipeline.adapters import nuscenes  # noqa: F401

@@ -1,0 +1,351 @@
+"""nuScenes v1.0 adapter (JSON tables read directly, no devkit): one camera at ~12 Hz, sweeps included.
+
+Layout read (``root`` = the nuScenes folder)::
+
+    <root>/v1.0-{trainval,mini,test}/{scene,sample,sample_data,sensor,calibrated_sensor,ego_pose}.json
+    <root>/v1.0-*/{sample_annotation,attribute,log}.json              (optional: motion masks, location)
+    <root>/samples/<CHANNEL>/<log>__<CHANNEL>__<us>.jpg|.pcd.bin       (keyframes, 2 Hz)
+    <root>/sweeps/<CHANNEL>/<log>__<CHANNEL>__<us>.jpg|.pcd.bin        (the frames in between)
+
+Splits: the official scene lists (``nuscenes_splits``): ``train``/``val`` for v1.0-trainval,
+``mini_train``/``mini_val`` for v1.0-mini, ``test`` for v1.0-test. Sequence = ``<scene name>_<channel>``.
+
+Per frame: intrinsics from ``calibrated_sensor.camera_intrinsic`` (images are delivered undistorted);
+``c2w = T_global_ego(this frame's ego_pose) @ T_ego_cam`` (quaternions are scalar-first), re-centred on
+the ego pose of the scene's first frame. Depth GT: the LIDAR_TOP sweep nearest in time (samples or
+sweeps; ``extras.lidar_time_offset_s`` = t_lidar - t_camera, frames beyond ``max_lidar_offset_s`` get no
+depth), taken through the global frame with both ego poses, z > 1 m, nearest point per pixel.
+
+Motion masks (policy): boxes exist on the 2 Hz keyframes only. For each camera frame, every instance
+annotated at both keyframes bracketing the frame's time is interpolated to that time (linear
+translation, slerp rotation); an instance annotated at only one of them is used as annotated when
+that keyframe is the nearer one. A box is moving when its attributes say so (``*.moving``) and static
+when they say so (``vehicle.stopped/parked``, ``pedestrian.standing/sitting_lying_down``); boxes without
+a motion attribute (cycles, animals, objects) are moving when the devkit-style centred-difference speed
+exceeds ``speed_threshold``. The mask is the footprint of the moving boxes (rays through pixel centres
+meeting a box, occlusion not modelled). Without annotations (v1.0-test) there are no masks.
+
+Options: ``camera`` (default CAM_FRONT), ``max_lidar_offset_s`` (0.05), ``speed_threshold`` (m/s).
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cache_schema.errors import ValidationError
+from cache_schema.manifest import FrameRecord
+from fr3d_core import lidar, oriented_box, quaternion, rigid
+from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, register_adapter
+from pipeline.adapters.common import (
+    DEFAULT_SPEED_THRESHOLD_MPS,
+    as_matrix,
+    clock_gaps,
+    derived_uri,
+    image_size,
+    require_derived_root,
+    write_depth_png,
+    write_mask_png,
+)
+from pipeline.adapters.nuscenes_splits import VERSION_SPLITS, split_scenes
+from pipeline.adapters.nuscenes_tables import Tables, load_tables
+
+LIDAR_CHANNEL = "LIDAR_TOP"
+CAMERA_PERIOD_S = 1 / 12
+LIDAR_POINT_FLOATS = 5  # x, y, z, intensity, ring index
+MIN_DEPTH_M = 1.0  # the devkit's map_pointcloud_to_image default
+# devkit box_velocity: a neighbour further than this (s) gives no velocity (doubled when centred)
+MAX_VELOCITY_GAP_S = 1.5
+MOVING_ATTRIBUTES_SUFFIX = ".moving"
+STATIC_ATTRIBUTES = {"vehicle.stopped", "vehicle.parked", "pedestrian.standing", "pedestrian.sitting_lying_down"}
+
+
+@dataclass
+class _Box:
+    T_global_box: np.ndarray
+    size: tuple[float, float, float]  # length, width, height
+    moving: bool
+
+
+@register_adapter
+class NuScenesAdapter(DatasetAdapter):
+    name = "nuscenes"
+    version = "1"
+
+    def __init__(self, root: Path, derived_root: Path | None = None, **options):
+        super().__init__(root, derived_root, **options)
+        self.camera = options.get("camera", "CAM_FRONT")
+        self.max_lidar_offset_s = float(options.get("max_lidar_offset_s", 0.05))
+        self.speed_threshold = float(options.get("speed_threshold", DEFAULT_SPEED_THRESHOLD_MPS))
+        self._tables: dict[str, Tables] = {}
+        self._rays: dict[tuple, np.ndarray] = {}
+
+    # --- discovery ------------------------------------------------------------------------------
+
+    def _version_of(self, split: str) -> str:
+        for version, splits in VERSION_SPLITS.items():
+            if split in splits:
+                return version
+        raise KeyError(f"unknown nuScenes split {split!r}; known: {[s for v in VERSION_SPLITS.values() for s in v]}")
+
+    def splits(self) -> list[str]:
+        return [s for v, ss in VERSION_SPLITS.items() if (self.root / v).is_dir() for s in ss]
+
+    def tables(self, version: str) -> Tables:
+        if version not in self._tables:
+            self._tables[version] = load_tables(self.root / version)
+        return self._tables[version]
+
+    def input_files(self, split: str) -> list[Path]:
+        version = self._version_of(split)
+        files = sorted((self.root / version).glob("*.json"))
+        for sd, _ in self._scene_sample_data(self.tables(version), split).values():
+            files.extend(self.root / rec["filename"] for rec in sd)
+        return [f for f in files if f.is_file()]
+
+    # --- table walking --------------------------------------------------------------------------
+
+    def _channel(self, t: Tables, sd: dict) -> str:
+        cs = t.get("calibrated_sensor", sd["calibrated_sensor_token"], f" (sample_data {sd['token']})")
+        return t.get("sensor", cs["sensor_token"], f" (calibrated_sensor {cs['token']})")["channel"]
+
+    def _scene_sample_data(self, t: Tables, split: str) -> dict[str, tuple[list[dict], list[dict]]]:
+        """scene token -> (camera sample_data, lidar sample_data), each sorted by time, for the split."""
+        wanted = split_scenes(split)
+        scenes = {tok: s for tok, s in t.rows["scene"].items() if s["name"] in wanted}
+        out: dict[str, tuple[list[dict], list[dict]]] = {tok: ([], []) for tok in scenes}
+        for sd in t.rows["sample_data"].values():
+            channel = self._channel(t, sd)
+            if channel not in (self.camera, LIDAR_CHANNEL):
+                continue
+            scene = t.get("sample", sd["sample_token"], f" (sample_data {sd['token']})")["scene_token"]
+            if scene in out:
+                out[scene][0 if channel == self.camera else 1].append(sd)
+        for cams, lidars in out.values():
+            cams.sort(key=lambda r: r["timestamp"])
+            lidars.sort(key=lambda r: r["timestamp"])
+        return out
+
+    # --- scanning -------------------------------------------------------------------------------
+
+    def scan(self, split: str) -> AdapterResult:
+        version = self._version_of(split)
+        t = self.tables(version)
+        result = AdapterResult()
+        if split == VERSION_SPLITS[version][0]:  # report once per release folder, not per split
+            known = set().union(*(split_scenes(s) for s in VERSION_SPLITS[version]))
+            for s in sorted(t.rows["scene"].values(), key=lambda s: s["name"]):
+                if s["name"] not in known:
+                    result.skipped.append(
+                        SkipRecord(f"nuscenes/{version}/{s['name']}", f"scene is in none of the official {version} splits")
+                    )
+        per_scene = self._scene_sample_data(t, split)
+        for scene_tok, (cams, lidars) in sorted(per_scene.items(), key=lambda kv: t.rows["scene"][kv[0]]["name"]):
+            self._scan_scene(t, split, t.rows["scene"][scene_tok], cams, lidars, result)
+        return result
+
+    def _scan_scene(self, t: Tables, split, scene, cams, lidars, result: AdapterResult) -> None:
+        seq = f"{scene['name']}_{self.camera}"
+        where = f"nuscenes/{split}/{seq}"
+        if not cams:
+            result.skipped.append(SkipRecord(where, f"no {self.camera} sample_data in this scene"))
+            return
+        kept = []
+        for sd in cams:
+            img = self.root / sd["filename"]
+            if not img.is_file():
+                result.skipped.append(SkipRecord(f"{where}: {sd['filename']}", "image file missing"))
+            elif kept and sd["timestamp"] <= kept[-1]["timestamp"]:
+                result.skipped.append(SkipRecord(f"{where}: {sd['filename']}", "timestamp not after the previous frame's"))
+            else:
+                kept.append(sd)
+        if not kept:
+            result.skipped.append(SkipRecord(where, "no usable camera frame"))
+            return
+        result.skipped.extend(clock_gaps([sd["timestamp"] * 1000 for sd in kept], CAMERA_PERIOD_S, where))
+        w0, h0 = image_size(self.root / kept[0]["filename"])
+        if (w0, h0) != (kept[0]["width"], kept[0]["height"]):
+            raise ValidationError(
+                f"{self.root / kept[0]['filename']}",
+                f"image is {w0}x{h0} but sample_data {kept[0]['token']} says {kept[0]['width']}x{kept[0]['height']}",
+            )
+
+        T_global_world = t.transform("ego_pose", t.get("ego_pose", kept[0]["ego_pose_token"]))
+        lidar_times = [sd["timestamp"] for sd in lidars]
+        boxes_at = self._box_interpolator(t, scene, where, result.skipped)
+        log = t.rows.get("log", {}).get(scene["log_token"], {})
+        for k, sd in enumerate(kept):
+            cs = t.get("calibrated_sensor", sd["calibrated_sensor_token"])
+            K = as_matrix(cs["camera_intrinsic"], (3, 3), f"{t.path('calibrated_sensor')}: token {cs['token']}",
+                          "camera_intrinsic")
+            T_ego_cam = t.transform("calibrated_sensor", cs)
+            T_global_cam = t.transform("ego_pose", t.get("ego_pose", sd["ego_pose_token"])) @ T_ego_cam
+            extras = {
+                "camera": self.camera,
+                "sample_data_token": sd["token"],
+                "is_key_frame": bool(sd["is_key_frame"]),
+                "scene_token": scene["token"],
+                "location": log.get("location"),
+                "distortion": None,
+                "world_frame": "ego pose of the scene's first frame (x forward, y left, z up)",
+            }
+            depth_path = self._depth(t, sd, K, T_global_cam, lidars, lidar_times, seq, extras, where, result.skipped)
+            mask_path = None
+            if boxes_at is not None:
+                boxes = boxes_at(sd["timestamp"])
+                mask_path = self._mask(sd, K, T_global_cam, boxes, seq)
+                extras["motion_mask_source"] = "keyframe boxes interpolated to the camera time"
+                extras["speed_threshold_mps"] = self.speed_threshold
+            else:
+                extras["motion_mask_source"] = "none"
+            result.records.append(
+                FrameRecord(
+                    dataset=self.name,
+                    split=split,
+                    sequence_id=seq,
+                    frame_index=k,
+                    timestamp_ns=int(sd["timestamp"]) * 1000,
+                    image_path=sd["filename"],
+                    width=int(sd["width"]),
+                    height=int(sd["height"]),
+                    fx=float(K[0, 0]),
+                    fy=float(K[1, 1]),
+                    cx=float(K[0, 2]),
+                    cy=float(K[1, 2]),
+                    cam_to_world=rigid.relative_to(T_global_world, T_global_cam),
+                    depth_path=depth_path,
+                    depth_kind="sparse" if depth_path else "none",
+                    motion_mask_path=mask_path,
+                    extras=extras,
+                )
+            )
+
+    # --- depth ----------------------------------------------------------------------------------
+
+    def _depth(self, t, sd, K, T_global_cam, lidars, lidar_times, seq, extras, where, skipped):
+        if not lidars:
+            skipped.append(SkipRecord(f"{where}: {sd['filename']}", "no LIDAR_TOP sample_data in the scene: depth none"))
+            return None
+        i = bisect.bisect_left(lidar_times, sd["timestamp"])
+        near = min((j for j in (i - 1, i) if 0 <= j < len(lidars)), key=lambda j: abs(lidar_times[j] - sd["timestamp"]))
+        lsd = lidars[near]
+        dt = (lsd["timestamp"] - sd["timestamp"]) / 1e6
+        extras["lidar_sample_data_token"] = lsd["token"]
+        extras["lidar_time_offset_s"] = dt
+        if abs(dt) > self.max_lidar_offset_s:
+            skipped.append(SkipRecord(f"{where}: {sd['filename']}", f"nearest LIDAR_TOP sweep is {dt:+.3f} s away: depth none"))
+            return None
+        path = self.root / lsd["filename"]
+        if not path.is_file():
+            skipped.append(SkipRecord(f"{where}: {lsd['filename']}", "LIDAR_TOP file missing: depth none"))
+            return None
+        data = path.read_bytes()
+        if len(data) % (4 * LIDAR_POINT_FLOATS):
+            raise ValidationError(str(path), f"LiDAR file of {len(data)} bytes is not N x {LIDAR_POINT_FLOATS} float32")
+        pts = np.frombuffer(data, dtype=np.float32).reshape(-1, LIDAR_POINT_FLOATS)[:, :3]
+        cs = t.get("calibrated_sensor", lsd["calibrated_sensor_token"])
+        T_global_lidar = t.transform("ego_pose", t.get("ego_pose", lsd["ego_pose_token"])) @ t.transform(
+            "calibrated_sensor", cs
+        )
+        # Through the global frame: the ego moves between the LiDAR sweep and the exposure.
+        p_cam = rigid.apply(rigid.invert(T_global_cam) @ T_global_lidar, pts)
+        depth = lidar.depth_image(p_cam, K[0, 0], K[1, 1], K[0, 2], K[1, 2], int(sd["width"]), int(sd["height"]),
+                                  min_depth=MIN_DEPTH_M)
+        rel = f"{seq}/depth/{sd['timestamp']}.png"
+        write_depth_png(require_derived_root(self) / rel, depth)
+        return derived_uri(rel)
+
+    # --- motion masks ---------------------------------------------------------------------------
+
+    def _box_interpolator(self, t: Tables, scene, where, skipped):
+        """A function camera time (us) -> boxes at that time, or None when there are no annotations."""
+        if not t.has("sample_annotation") or not t.has("attribute"):
+            skipped.append(SkipRecord(where, "no sample_annotation/attribute tables: no motion masks"))
+            return None
+        samples = sorted((s for s in t.rows["sample"].values() if s["scene_token"] == scene["token"]),
+                         key=lambda s: s["timestamp"])
+        anns: dict[str, dict[str, dict]] = {s["token"]: {} for s in samples}
+        for a in t.rows["sample_annotation"].values():
+            if a["sample_token"] in anns:
+                anns[a["sample_token"]][a["instance_token"]] = a
+        if not any(anns.values()):
+            skipped.append(SkipRecord(where, "scene has no box annotations: no motion masks"))
+            return None
+        times = [s["timestamp"] for s in samples]
+        moving = {a["token"]: self._is_moving(t, a) for per in anns.values() for a in per.values()}
+
+        def box(a: dict, T=None) -> _Box:
+            w, l, h = as_matrix(a["size"], (3,), f"{t.path('sample_annotation')}: token {a['token']}", "size")
+            return _Box(T if T is not None else t.transform("sample_annotation", a), (l, w, h), moving[a["token"]])
+
+        def boxes_at(ts: int) -> list[_Box]:
+            i = bisect.bisect_right(times, ts)  # samples[i - 1] <= ts < samples[i]
+            before = samples[i - 1] if i > 0 else None
+            after = samples[i] if i < len(samples) else None
+            if before is None or after is None or before["timestamp"] == ts:
+                only = before or after
+                return [box(a) for a in anns[only["token"]].values()]
+            alpha = (ts - before["timestamp"]) / (after["timestamp"] - before["timestamp"])
+            a_anns, b_anns = anns[before["token"]], anns[after["token"]]
+            out = []
+            for inst in set(a_anns) | set(b_anns):
+                a, b = a_anns.get(inst), b_anns.get(inst)
+                if a is not None and b is not None:
+                    Ta, Tb = t.transform("sample_annotation", a), t.transform("sample_annotation", b)
+                    q = quaternion.slerp_wxyz(quaternion.matrix_to_wxyz(Ta[:3, :3]),
+                                              quaternion.matrix_to_wxyz(Tb[:3, :3]), alpha)
+                    T = rigid.make(quaternion.wxyz_to_matrix(q), (1 - alpha) * Ta[:3, 3] + alpha * Tb[:3, 3])
+                    bx = box(a, T)
+                    bx.moving = moving[a["token"]] or moving[b["token"]]
+                    out.append(bx)
+                elif a is not None and alpha <= 0.5:
+                    out.append(box(a))
+                elif b is not None and alpha > 0.5:
+                    out.append(box(b))
+            return out
+
+        return boxes_at
+
+    def _is_moving(self, t: Tables, a: dict) -> bool:
+        names = {t.get("attribute", tok, f" (sample_annotation {a['token']})")["name"] for tok in a["attribute_tokens"]}
+        if any(n.endswith(MOVING_ATTRIBUTES_SUFFIX) for n in names):
+            return True
+        if names & STATIC_ATTRIBUTES:
+            return False
+        speed = self._speed(t, a)
+        return bool(np.isfinite(speed) and speed > self.speed_threshold)
+
+    def _speed(self, t: Tables, a: dict) -> float:
+        """Horizontal speed from the neighbouring annotations, as the devkit's ``box_velocity``."""
+        anns = t.rows["sample_annotation"]
+        prev = anns.get(a["prev"]) if a["prev"] else None
+        nxt = anns.get(a["next"]) if a["next"] else None
+        first, last = prev or a, nxt or a
+        if first is last:
+            return float("nan")
+        t0 = t.get("sample", first["sample_token"])["timestamp"] / 1e6
+        t1 = t.get("sample", last["sample_token"])["timestamp"] / 1e6
+        gap = t1 - t0
+        limit = MAX_VELOCITY_GAP_S * (2 if prev is not None and nxt is not None else 1)
+        if gap <= 0 or gap > limit:
+            return float("nan")
+        d = np.asarray(last["translation"], float)[:2] - np.asarray(first["translation"], float)[:2]
+        return float(np.linalg.norm(d) / gap)
+
+    def _mask(self, sd, K, T_global_cam, boxes: list[_Box], seq: str) -> str:
+        w, h = int(sd["width"]), int(sd["height"])
+        key = (w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        if key not in self._rays:  # the same few cameras for every frame: build the ray grid once
+            self._rays = {key: oriented_box.pixel_rays(*key)}
+        rays = self._rays[key]
+        T_cam_global = rigid.invert(T_global_cam)
+        mask = np.zeros((h, w), dtype=bool)
+        for b in boxes:
+            if b.moving:
+                mask |= oriented_box.footprint(rays, T_cam_global @ b.T_global_box, b.size)
+        rel = f"{seq}/motion/{sd['timestamp']}.png"
+        write_mask_png(require_derived_root(self) / rel, mask)
+        return derived_uri(rel)
