@@ -13,6 +13,7 @@ from cache_schema.errors import ValidationError
 
 COMMAND_MODULES = [
     "pipeline.cli.data",
+    "pipeline.cli.teacher",
 ]
 
 

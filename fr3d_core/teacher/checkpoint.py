@@ -1,0 +1,266 @@
+"""Loading and saving teacher weights: the official CUT3R ``.pth`` (read only) and our safetensors files.
+
+The official file is a torch zip pickle holding ``model`` (the state dict), ``args`` (an OmegaConf object)
+and ``epoch``. It is read with ``torch.load(weights_only=True)``: torch's restricted unpickler only
+rebuilds tensors and plain containers, and every other global the pickle names (found beforehand by
+static disassembly, nothing executed) is bound to an inert :class:`OpaqueObject` subclass, so
+``args`` comes back as a placeholder and no class of the file's choosing ever runs. Globals from
+``os``/``sys`` are refused outright by torch.
+
+Mapping is strict: a ``module.`` prefix (on every key) is stripped and the DPT ``scratch.layer_rn.{0..3}``
+aliases are folded onto ``scratch.layer{1..4}_rn``; any missing, unexpected or mis-shaped key is a
+:class:`CheckpointError` that names the file and lists the keys.
+
+Our own files are safetensors with the :class:`TeacherConfig` as JSON in the header metadata.
+This is the only module of the package that touches files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import re
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+from fr3d_core.teacher.config import CUT3R_512_DPT, TeacherConfig
+from fr3d_core.teacher.model import Teacher
+
+FORMAT_NAME = "fr3d-teacher"
+FORMAT_VERSION = "1"
+_ALIAS = re.compile(r"^(downstream_head\.dpt_(?:self|cross|rgb)\.scratch)\.layer_rn\.([0-3])\.weight$")
+_LIST_LIMIT = 12  # keys listed per kind of problem in an error message
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded; the message reads ``<file>: <what is wrong>``."""
+
+    def __init__(self, where: str | os.PathLike, rule: str):
+        self.where = str(where)
+        self.rule = rule
+        super().__init__(f"{self.where}: {rule}")
+
+
+class OpaqueObject:
+    """Inert stand-in for a pickled object whose class is never imported (e.g. the OmegaConf ``args``).
+
+    It only records what the pickle handed it: constructor arguments and ``__setstate__`` state.
+    """
+
+    pickled_name = "?"
+
+    def __new__(cls, *args, **kwargs):
+        obj = super().__new__(cls)
+        obj.args, obj.state = args, None
+        return obj
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __setstate__(self, state) -> None:
+        self.state = state
+
+    def __repr__(self) -> str:
+        return f"<opaque {self.pickled_name}>"
+
+
+def _stand_in(full_name: str) -> type:
+    return type(full_name.rpartition(".")[2] or "Opaque", (OpaqueObject,), {"pickled_name": full_name})
+
+
+def safe_torch_load(path: str | os.PathLike) -> object:
+    """Load a torch zip checkpoint with ``weights_only=True``; unknown globals become :class:`OpaqueObject`.
+
+    Tensors are memory-mapped on the CPU.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(path, "no such file")
+    try:
+        unknown = torch.serialization.get_unsafe_globals_in_checkpoint(str(path))
+        with torch.serialization.safe_globals([(_stand_in(name), name) for name in unknown]):
+            return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except (RuntimeError, ValueError, EOFError, OSError, pickle.UnpicklingError) as e:
+        raise CheckpointError(path, f"not a readable torch checkpoint (truncated or corrupt?): {e}") from e
+
+
+def expected_shapes(config: TeacherConfig) -> dict[str, tuple[int, ...]]:
+    """Every state-dict key of a Teacher with this config and its shape (built on the meta device)."""
+    with torch.device("meta"):
+        model = Teacher(config)
+    return {k: tuple(v.shape) for k, v in model.state_dict().items()}
+
+
+def _listing(keys: Iterable[str]) -> str:
+    keys = sorted(keys)
+    more = f", ... and {len(keys) - _LIST_LIMIT} more" if len(keys) > _LIST_LIMIT else ""
+    return ", ".join(keys[:_LIST_LIMIT]) + more
+
+
+def check_shapes(
+    found: Mapping[str, tuple[int, ...]], expected: Mapping[str, tuple[int, ...]], where: str, preset: str
+) -> None:
+    """Raise a CheckpointError listing missing, unexpected and mis-shaped keys, if there are any."""
+    missing = expected.keys() - found.keys()
+    unexpected = found.keys() - expected.keys()
+    misshaped = sorted(k for k in found.keys() & expected.keys() if tuple(found[k]) != tuple(expected[k]))
+    problems = []
+    if missing:
+        problems.append(f"{len(missing)} missing key(s): {_listing(missing)}")
+    if unexpected:
+        problems.append(f"{len(unexpected)} unexpected key(s): {_listing(unexpected)}")
+    if misshaped:
+        shown = [f"{k} (file {tuple(found[k])}, model {tuple(expected[k])})" for k in misshaped[:_LIST_LIMIT]]
+        more = f", ... and {len(misshaped) - _LIST_LIMIT} more" if len(misshaped) > _LIST_LIMIT else ""
+        problems.append(f"{len(misshaped)} mis-shaped tensor(s): {', '.join(shown)}{more}")
+    if problems:
+        raise CheckpointError(where, f"does not match preset {preset!r}: " + "; ".join(problems))
+
+
+def _same_values(a: Tensor, b: Tensor) -> bool:
+    if a.shape != b.shape:
+        return False
+    if a.is_meta or b.is_meta or (a.data_ptr() == b.data_ptr() and a.stride() == b.stride()):
+        return True  # the same storage (a true alias), or nothing to compare
+    return torch.equal(a, b)
+
+
+def map_official_state_dict(
+    raw: Mapping[str, object], config: TeacherConfig = CUT3R_512_DPT, where: str = "<state dict>"
+) -> dict[str, Tensor]:
+    """Official (upstream-named) state dict -> this package's names, checked strictly against ``config``.
+
+    Args:
+        raw: key -> tensor, possibly with a ``module.`` prefix on every key and with the DPT
+            ``layer_rn.N`` aliases, the canonical ``layerN+1_rn`` keys, or both.
+        config: the preset to map onto.
+        where: file name for error messages.
+
+    Returns:
+        key -> tensor, exactly the keys of ``Teacher(config).state_dict()``.
+    """
+    not_tensors = [k for k, v in raw.items() if not isinstance(v, Tensor)]
+    if not_tensors:
+        raise CheckpointError(where, f"state dict holds non-tensor values under {_listing(not_tensors)}")
+    sd: dict[str, Tensor] = dict(raw)  # type: ignore[arg-type]
+    if sd and all(k.startswith("module.") for k in sd):
+        sd = {k[len("module.") :]: v for k, v in sd.items()}
+    for key in [k for k in sd if _ALIAS.match(k)]:
+        m = _ALIAS.match(key)
+        canonical = f"{m.group(1)}.layer{int(m.group(2)) + 1}_rn.weight"
+        alias = sd.pop(key)
+        if canonical not in sd:
+            sd[canonical] = alias
+        elif not _same_values(sd[canonical], alias):
+            raise CheckpointError(where, f"{key} and its alias {canonical} hold different tensors")
+    check_shapes({k: tuple(v.shape) for k, v in sd.items()}, expected_shapes(config), where, config.name)
+    return sd
+
+
+def read_official_state_dict(
+    path: str | os.PathLike, config: TeacherConfig = CUT3R_512_DPT
+) -> dict[str, Tensor]:
+    """Safely read an official-format ``.pth`` and map it strictly onto ``config`` (tensors memory-mapped)."""
+    obj = safe_torch_load(path)
+    if isinstance(obj, Mapping) and "model" in obj:
+        raw = obj["model"]
+    elif isinstance(obj, Mapping) and obj and all(isinstance(v, Tensor) for v in obj.values()):
+        raw = obj  # a bare state dict
+    else:
+        top = sorted(map(str, obj.keys())) if isinstance(obj, Mapping) else type(obj).__name__
+        raise CheckpointError(path, f"expected a dict with a 'model' state dict, found {top}")
+    if not isinstance(raw, Mapping):
+        raise CheckpointError(path, f"'model' is a {type(raw).__name__}, not a state dict")
+    return map_official_state_dict(raw, config, str(path))
+
+
+def _build(config: TeacherConfig, sd: Mapping[str, Tensor], frozen: bool) -> Teacher:
+    """A Teacher holding exactly these tensors (cast to the model's dtype), without a random init first."""
+    with torch.device("meta"):
+        model = Teacher(config)
+    dtypes = {k: v.dtype for k, v in model.state_dict().items()}
+    model.load_state_dict({k: v.to(dtypes[k]) for k, v in sd.items()}, strict=True, assign=True)
+    return model.freeze() if frozen else model
+
+
+def load_official(
+    path: str | os.PathLike, config: TeacherConfig = CUT3R_512_DPT, frozen: bool = True
+) -> Teacher:
+    """The official checkpoint as a Teacher (frozen: eval mode, no gradients, unless ``frozen=False``)."""
+    return _build(config, read_official_state_dict(path, config), frozen)
+
+
+def save_teacher(model: Teacher, path: str | os.PathLike) -> str:
+    """Write weights + config to a safetensors file atomically; returns :func:`weights_sha256`."""
+    path = Path(path)
+    sd = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
+    metadata = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "config": json.dumps(model.config.to_dict(), sort_keys=True),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file(sd, str(tmp), metadata=metadata)
+    os.replace(tmp, path)
+    return weights_sha256(sd)
+
+
+def read_teacher_header(path: str | os.PathLike) -> tuple[TeacherConfig, dict[str, tuple[int, ...]]]:
+    """Config and tensor shapes of one of our safetensors files, without reading the tensors."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(path, "no such file")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f}
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from e
+    if meta.get("format") != FORMAT_NAME or "config" not in meta:
+        raise CheckpointError(path, f"no {FORMAT_NAME} config in the safetensors metadata")
+    try:
+        config = TeacherConfig.from_dict(json.loads(meta["config"]))
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(path, f"bad teacher config in the metadata: {e}") from e
+    return config, shapes
+
+
+def load_teacher(path: str | os.PathLike, frozen: bool = True) -> Teacher:
+    """A Teacher from one of our safetensors files (frozen unless ``frozen=False``)."""
+    config, shapes = read_teacher_header(path)
+    check_shapes(shapes, expected_shapes(config), str(path), config.name)
+    try:
+        sd = load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from e
+    return _build(config, sd, frozen)
+
+
+def load_checkpoint(
+    path: str | os.PathLike, config: TeacherConfig | None = None, frozen: bool = True
+) -> Teacher:
+    """``.safetensors`` -> :func:`load_teacher` (its own config); anything else -> :func:`load_official`
+    onto ``config`` (default ``cut3r-512-dpt``)."""
+    if Path(path).suffix == ".safetensors":
+        return load_teacher(path, frozen)
+    return load_official(path, config or CUT3R_512_DPT, frozen)
+
+
+def weights_sha256(weights: nn.Module | Mapping[str, Tensor]) -> str:
+    """SHA-256 over sorted (name, dtype, shape, bytes) of every tensor: equal weights hash equal whatever
+    the file format, so it keys caches of teacher outputs."""
+    sd = weights.state_dict() if isinstance(weights, nn.Module) else weights
+    h = hashlib.sha256()
+    for name in sorted(sd):
+        t = sd[name].detach().to("cpu").contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}\n".encode())
+        h.update(memoryview(t.reshape(-1).view(torch.uint8).numpy()))
+    return h.hexdigest()

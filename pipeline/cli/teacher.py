@@ -1,0 +1,123 @@
+"""``fr3d teacher inspect``: what a teacher checkpoint holds and the token shapes it produces.
+
+    fr3d teacher inspect cut3r_512_dpt_4_64.pth --size 336x512
+    fr3d teacher inspect teacher.safetensors
+
+Shapes come from running the modules on the meta device, so even the full-size preset costs no
+weights and no compute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+from pathlib import Path
+
+from cache_schema.errors import ValidationError
+from fr3d_core.teacher.config import PRESETS
+
+OFFICIAL_PRESET = "cut3r-512-dpt"
+
+
+def _size(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"(\d+)[xX](\d+)", text.strip())
+    if not m:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH in pixels, e.g. 336x512, got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _inspect(args) -> int:
+    from fr3d_core.teacher import checkpoint as ck
+    from fr3d_core.teacher.model import token_shapes
+    from fr3d_core.teacher.preprocess import plan_crop
+
+    path = Path(args.checkpoint)
+    try:
+        if path.suffix == ".safetensors":
+            config, shapes = ck.read_teacher_header(path)
+            if args.preset and args.preset != config.name:
+                raise ValidationError(path, f"holds preset {config.name!r}, not --preset {args.preset!r}")
+            ck.check_shapes(shapes, ck.expected_shapes(config), str(path), config.name)
+            kind = "fr3d safetensors"
+            weights = ck.load_teacher(path) if args.sha256 else None
+        else:
+            config = PRESETS[args.preset or OFFICIAL_PRESET]
+            weights = ck.read_official_state_dict(path, config)
+            shapes = {k: tuple(v.shape) for k, v in weights.items()}
+            kind = "official torch checkpoint"
+        digest = ck.weights_sha256(weights) if args.sha256 else None
+    except ck.CheckpointError as e:
+        raise ValidationError(e.where, e.rule) from e
+
+    # Default: a 3:2 landscape frame through the preset's preprocessing (336x512, 144x224).
+    H, W = args.size or plan_crop((2000, 3000), config.long_side, config.patch_size).out_size
+    p = config.patch_size
+    if H % p or W % p or H <= 0 or W <= 0:
+        raise ValidationError("--size", f"{H}x{W} (HxW) must be positive multiples of the patch size {p}")
+    tok = token_shapes(config, H, W)
+    _, h1, h2, h3 = config.hooks
+    d = config.dec_dim
+    parts = f"encoder {config.enc_dim} | dec[{h1}] {d} | dec[{h2}] {d} | dec[{h3}] {d}"
+    lines = [
+        ("checkpoint", f"{path} ({kind})"),
+        ("preset", config.name),
+        ("tensors", f"{len(shapes):,}"),
+        ("parameters", f"{sum(math.prod(s) for s in shapes.values()):,}"),
+        ("input", f"{H}x{W} (HxW) -> {H // p}x{W // p} patches"),
+        ("pose token", f"{tok['pose']}"),
+        ("spatial tokens", f"{tok['spatial']}  [{parts}]"),
+        ("state", f"{tok['state']}, pose memory {tok['memory']}"),
+    ]
+    if digest:
+        lines.append(("weights sha256", digest))
+    width = max(len(k) for k, _ in lines)
+    print("\n".join(f"{k:<{width}}  {v}" for k, v in lines))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    p = sub.add_parser(
+        "teacher",
+        help="inspect CUT3R teacher checkpoints",
+        description="The frozen CUT3R-style teacher: checkpoint inspection.",
+        formatter_class=fmt,
+    )
+    tsub = p.add_subparsers(dest="teacher_command", required=True, metavar="TEACHER_COMMAND")
+    q = tsub.add_parser(
+        "inspect",
+        help="load a checkpoint strictly and print its preset, parameter count and token shapes",
+        description=(
+            "Load an official CUT3R .pth (read safely: tensors only, no code from the file runs) or an "
+            "fr3d teacher .safetensors, map it strictly onto its preset, and print the preset, the "
+            "number of tensors and parameters loaded, and the pose / spatial token shapes for one input size."
+        ),
+        formatter_class=fmt,
+    )
+    q.add_argument(
+        "checkpoint",
+        metavar="CHECKPOINT",
+        help="an official-format .pth (e.g. cut3r_512_dpt_4_64.pth) or an fr3d teacher .safetensors file",
+    )
+    q.add_argument(
+        "--size",
+        type=_size,
+        default=None,
+        metavar="HxW",
+        help="input height x width in pixels, multiples of 16 (e.g. 336x512 for a 512-wide 3:2 frame); "
+        "default: a 3:2 landscape frame at the preset's long side (336x512 official, 144x224 tiny)",
+    )
+    q.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default=None,
+        help=f"preset a .pth is mapped onto (default {OFFICIAL_PRESET}); a .safetensors file names its own "
+        "preset, and a different --preset is an error",
+    )
+    q.add_argument(
+        "--sha256",
+        action="store_true",
+        help="also print the weights hash used in cache keys (reads every tensor: seconds at full size)",
+    )
+    q.set_defaults(func=_inspect)
