@@ -3,3 +3,4 @@
 from pipeline.adapters import synthetic  # noqa: F401
 from pipeline.adapters import kitti  # noqa: F401
 from pipeline.adapters import nuscenes  # noqa: F401
+from pipeline.adapters import waymo  # noqa: F401
