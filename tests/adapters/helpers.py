@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cache_schema.manifest import resolve_path
+from cache_schema.manifest import records_to_table, resolve_path, table_to_records, validate_manifest, validate_records
 
 # CI keeps the shared reference folder beside the clone (../shared).
 SHARED = Path(__file__).resolve().parents[2] / ".." / "shared"
@@ -50,3 +50,13 @@ def by_sequence(records) -> dict[str, list]:
     for rows in out.values():
         rows.sort(key=lambda r: r.frame_index)
     return out
+
+
+def validate_all(records, root: Path, derived: Path | None = None) -> None:
+    """Records validate with their files, and survive the Parquet manifest round trip (extras as JSON)."""
+    assert records, "no records"
+    validate_records(records, root, check_files=True, derived_root=derived)
+    table = records_to_table(records)
+    validate_manifest(table, root, check_files=True, derived_root=derived)
+    back = table_to_records(table)
+    assert [r.extras for r in back] == [r.extras for r in records]

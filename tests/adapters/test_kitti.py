@@ -13,7 +13,7 @@ from fixtures.kitti import EIGEN_DRIVE, TRAIN_DRIVE, write_kitti
 from fixtures.scene import PARKED, WALL, check_motion_mask, check_sparse_depth
 from pipeline.adapters.kitti import KittiAdapter
 
-from .helpers import by_sequence, read_depth, read_mask
+from .helpers import validate_all, by_sequence, read_depth, read_mask
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def test_splits_and_validation(kitti):
     truth, adapter, results = kitti
     assert set(results) == {"eigen_test", "train"}
     for res in results.values():
-        validate_records(res.records, truth.root, check_files=True, derived_root=adapter.derived_root)
+        validate_all(res.records, truth.root, adapter.derived_root)
     seqs = by_sequence(results["eigen_test"].records)
     assert list(seqs) == ["2011_09_26_drive_0002"]
     assert [r.frame_index for r in seqs["2011_09_26_drive_0002"]] == [0, 1, 2]

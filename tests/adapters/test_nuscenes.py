@@ -15,7 +15,7 @@ from fixtures.scene import PARKED, WALL, check_motion_mask, check_sparse_depth
 from pipeline.adapters.nuscenes import NuScenesAdapter
 from pipeline.adapters.nuscenes_splits import split_scenes
 
-from .helpers import by_sequence, read_depth, read_mask, reference_file
+from .helpers import validate_all, by_sequence, read_depth, read_mask, reference_file
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def test_splits_sequences_and_validation(nusc):
     assert list(by_sequence(results["mini_train"].records)) == ["scene-0061_CAM_FRONT"]
     assert list(by_sequence(results["mini_val"].records)) == ["scene-0103_CAM_FRONT"]
     for res in results.values():
-        validate_records(res.records, truth.root, check_files=True, derived_root=adapter.derived_root)
+        validate_all(res.records, truth.root, adapter.derived_root)
         # CAM_FRONT sweeps included (12 Hz), CAM_FRONT_LEFT left out.
         assert len(res.records) == len(CAM_T_US)
         assert all("CAM_FRONT__" in r.image_path for r in res.records)

@@ -18,7 +18,7 @@ from fixtures.re10k import (
 from pipeline.adapters.dre10k import DynamicRE10KAdapter
 from pipeline.adapters.re10k import RealEstate10KAdapter, read_camera_file
 
-from .helpers import by_sequence, read_mask, real_sample
+from .helpers import validate_all, by_sequence, read_mask, real_sample
 
 # --- real camera files -----------------------------------------------------------------------------
 
@@ -75,7 +75,7 @@ def test_re10k_fixture_scan(re10k):
     adapter = RealEstate10KAdapter(re10k)
     assert adapter.splits() == ["test"]
     res = adapter.scan("test")
-    validate_records(res.records, re10k, check_files=True)
+    validate_all(res.records, re10k)
     rows = by_sequence(res.records)[RE10K_CLIP]
     assert len(rows) == 3
     w, h = RE10K_SIZE
@@ -132,7 +132,7 @@ def test_dre10k_scan_poses_and_masks(dre):
     root, adapter = dre
     assert adapter.splits() == ["test", "train"]
     res = adapter.scan("test")
-    validate_records(res.records, root, check_files=True, derived_root=adapter.derived_root)
+    validate_all(res.records, root, adapter.derived_root)
     rows = by_sequence(res.records)[DRE_CLIP]
     assert len(rows) == DRE_FRAMES
     for k, r in enumerate(rows):

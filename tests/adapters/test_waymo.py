@@ -19,7 +19,7 @@ from fr3d_core import rigid
 from pipeline.adapters import waymo_parquet as wp
 from pipeline.adapters.waymo import WaymoAdapter
 
-from .helpers import by_sequence, read_depth, read_mask, real_sample
+from .helpers import validate_all, by_sequence, read_depth, read_mask, real_sample
 
 FRONT_SEQ = f"{SEGMENT}_FRONT"
 
@@ -35,7 +35,7 @@ def waymo(request, tmp_path_factory):
 def test_records_validate(waymo):
     truth, adapter, res = waymo
     assert adapter.splits() == [SPLIT]
-    validate_records(res.records, truth.root, check_files=True, derived_root=adapter.derived_root)
+    validate_all(res.records, truth.root, adapter.derived_root)
     assert list(by_sequence(res.records)) == [FRONT_SEQ]  # FRONT only by default
     assert res.skipped == []
 
@@ -87,11 +87,18 @@ def test_second_camera_selectable(waymo, tmp_path):
     assert WaymoAdapter(truth.root, derived_root=tmp_path, cameras=[2]).cameras == [2]
 
 
-@pytest.fixture()
-def copy(tmp_path):
-    root = tmp_path / "wy"
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory):
+    root = tmp_path_factory.mktemp("waymo_pristine")
     write_waymo(root)
     return root
+
+
+@pytest.fixture()
+def copy(tmp_path, pristine):
+    """A private copy of a fixture segment, to break one component at a time."""
+    shutil.copytree(pristine, tmp_path / "wy")
+    return tmp_path / "wy"
 
 
 def _comp(root, comp):
