@@ -31,8 +31,14 @@ class RadialTangential:
         return not any((self.k1, self.k2, self.p1, self.p2, self.k3))
 
     def as_dict(self) -> dict:
-        return {"model": "opencv_radtan5", "k1": self.k1, "k2": self.k2, "p1": self.p1, "p2": self.p2,
-                "k3": self.k3}
+        return {
+            "model": "opencv_radtan5",
+            "k1": self.k1,
+            "k2": self.k2,
+            "p1": self.p1,
+            "p2": self.p2,
+            "k3": self.k3,
+        }
 
 
 def distort(x: np.ndarray, y: np.ndarray, d: RadialTangential) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

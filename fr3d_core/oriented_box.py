@@ -57,9 +57,7 @@ def rays_hit(origin: np.ndarray, dirs: np.ndarray, half: np.ndarray, t_min: floa
     return hi_t >= lo_t
 
 
-def footprint(
-    rays_cam: np.ndarray, T_cam_box: np.ndarray, size, near: float = 0.1
-) -> np.ndarray:
+def footprint(rays_cam: np.ndarray, T_cam_box: np.ndarray, size, near: float = 0.1) -> np.ndarray:
     """Boolean image (H, W) of the pixels whose ray meets the box at camera depth > ``near``.
 
     Args:
@@ -80,7 +78,10 @@ def footprint(
         # corners (in undistorted normalised coordinates the projection of a convex box is their hull).
         xn, yn = c[:, 0] / c[:, 2], c[:, 1] / c[:, 2]
         cand = np.flatnonzero(
-            (flat[:, 0] >= xn.min()) & (flat[:, 0] <= xn.max()) & (flat[:, 1] >= yn.min()) & (flat[:, 1] <= yn.max())
+            (flat[:, 0] >= xn.min())
+            & (flat[:, 0] <= xn.max())
+            & (flat[:, 1] >= yn.min())
+            & (flat[:, 1] <= yn.max())
         )
     else:
         cand = np.arange(flat.shape[0])
@@ -94,7 +95,9 @@ def footprint(
     return out
 
 
-def pixel_rays(width: int, height: int, fx: float, fy: float, cx: float, cy: float, undistort_fn=None) -> np.ndarray:
+def pixel_rays(
+    width: int, height: int, fx: float, fy: float, cx: float, cy: float, undistort_fn=None
+) -> np.ndarray:
     """(H, W, 3) ray directions (z = 1) through the pixel centres of a camera.
 
     Args:

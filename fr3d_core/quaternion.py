@@ -20,6 +20,7 @@ def wxyz_to_matrix(q) -> np.ndarray:
     if np.any(n < 1e-9):
         raise ValueError("quaternion of zero norm")
     w, x, y, z = np.moveaxis(q / n, -1, 0)
+    # fmt: off
     R = np.stack(
         [
             1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
@@ -28,6 +29,7 @@ def wxyz_to_matrix(q) -> np.ndarray:
         ],
         axis=-1,
     )
+    # fmt: on
     return R.reshape(q.shape[:-1] + (3, 3))
 
 

@@ -212,7 +212,7 @@ def clock_gaps(timestamps_ns, nominal_period_s: float, where: str, factor: float
         return out
     dt = np.diff(ts) / 1e9
     for i in np.flatnonzero(dt > factor * nominal_period_s):
-        missing = int(round(dt[i] / nominal_period_s)) - 1
+        missing = int(np.round(dt[i] / nominal_period_s)) - 1
         out.append(
             SkipRecord(
                 where=f"{where}: after frame {i}",

@@ -55,8 +55,9 @@ class DynamicRE10KAdapter(DatasetAdapter):
     def splits(self) -> list[str]:
         if not self.root.is_dir():
             return []
-        return sorted(p.name for p in self.root.iterdir()
-                      if (p / FULL_LIST).is_file() or (p / METADATA_DIR).is_dir())
+        return sorted(
+            p.name for p in self.root.iterdir() if (p / FULL_LIST).is_file() or (p / METADATA_DIR).is_dir()
+        )
 
     def metadata_files(self, split: str) -> list[Path]:
         """The clips' JSON files: from full_list.txt if present, else every metadata/*.json."""
@@ -71,7 +72,9 @@ class DynamicRE10KAdapter(DatasetAdapter):
             p = Path(line)
             # Lines are written relative to the folder above dynamic_re10k/ ("dynamic_re10k/test/..."),
             # to the root, or to the split folder; accept each, but the file must live under root.
-            candidates = [p] if p.is_absolute() else [self.root.parent / p, self.root / p, self.root / split / p]
+            candidates = (
+                [p] if p.is_absolute() else [self.root.parent / p, self.root / p, self.root / split / p]
+            )
             if not p.is_absolute() and len(p.parts) > 1:
                 candidates.append(self.root / Path(*p.parts[1:]))  # root folder renamed
             hit = next((c for c in candidates if c.is_file()), None)
@@ -80,7 +83,9 @@ class DynamicRE10KAdapter(DatasetAdapter):
             try:
                 hit.resolve().relative_to(self.root.resolve())
             except ValueError:
-                raise ValidationError(f"{lst}:{n}", f"metadata file {line!r} is outside the dataset root") from None
+                raise ValidationError(
+                    f"{lst}:{n}", f"metadata file {line!r} is outside the dataset root"
+                ) from None
             out.append(hit)
         return out
 
@@ -109,7 +114,9 @@ class DynamicRE10KAdapter(DatasetAdapter):
                     roles = {int(i): "context" for i in v["context"]}
                     roles.update({int(i): "target" for i in v["target"]})
                 except (KeyError, TypeError, ValueError):
-                    raise ValidationError(str(path), f"{clip}: needs integer lists 'context' and 'target'") from None
+                    raise ValidationError(
+                        str(path), f"{clip}: needs integer lists 'context' and 'target'"
+                    ) from None
                 out.setdefault(clip, {})[key] = roles
         return out
 
@@ -139,8 +146,9 @@ class DynamicRE10KAdapter(DatasetAdapter):
         mask_dir, offset = self._mask_dir(split, base)
         if split == "test" and mask_dir is None:
             result.skipped.append(SkipRecord(where, "no binary_masks folder for this clip: no motion masks"))
-        use_ts = bool(frames) and all(isinstance(f, dict) and isinstance(f.get("timestamp"), (int, float))
-                                      for f in frames)
+        use_ts = bool(frames) and all(
+            isinstance(f, dict) and isinstance(f.get("timestamp"), (int, float)) for f in frames
+        )
         clip_views = views.get(clip) or views.get(base) or {}
         k = 0
         for i, f in enumerate(frames):
@@ -153,15 +161,20 @@ class DynamicRE10KAdapter(DatasetAdapter):
             if "w2c" in f:
                 c2w = rigid.invert(check_rigid(as_matrix(f["w2c"], (4, 4), fwhere, "w2c"), fwhere, "w2c"))
             elif "transform_matrix" in f:
-                c2w = check_rigid(as_matrix(f["transform_matrix"], (4, 4), fwhere, "transform_matrix"), fwhere,
-                                  "transform_matrix")
+                c2w = check_rigid(
+                    as_matrix(f["transform_matrix"], (4, 4), fwhere, "transform_matrix"),
+                    fwhere,
+                    "transform_matrix",
+                )
             else:
                 raise ValidationError(fwhere, "missing field 'w2c' (or 'transform_matrix')")
             img = _normalise(meta.parent / f["image_path"])  # lexical: the manifest path must stay under root
             try:
                 rel_img = relpath(img, self.root)
             except ValueError:
-                raise ValidationError(fwhere, f"image_path {f['image_path']!r} leaves the dataset root") from None
+                raise ValidationError(
+                    fwhere, f"image_path {f['image_path']!r} leaves the dataset root"
+                ) from None
             if not img.is_file():
                 result.skipped.append(SkipRecord(f"{where} frame {i}", f"image {f['image_path']} missing"))
                 continue
@@ -172,8 +185,10 @@ class DynamicRE10KAdapter(DatasetAdapter):
                 if npy.is_file():
                     mask_path = self._convert_mask(split, clip, i, npy, w, h)
                 else:
-                    result.skipped.append(SkipRecord(f"{where} frame {i}", f"mask {npy.name} missing: no motion mask"))
-            ts_ns = int(round(f["timestamp"] * 1000)) if use_ts else i
+                    result.skipped.append(
+                        SkipRecord(f"{where} frame {i}", f"mask {npy.name} missing: no motion mask")
+                    )
+            ts_ns = int(np.round(f["timestamp"] * 1000)) if use_ts else i
             result.records.append(
                 FrameRecord(
                     dataset=self.name,
@@ -194,7 +209,9 @@ class DynamicRE10KAdapter(DatasetAdapter):
                     extras={
                         "scale": "arbitrary",
                         "source_frame": i,
-                        "timestamp_source": "frame timestamp (us)" if use_ts else "frame index (no time in the metadata)",
+                        "timestamp_source": "frame timestamp (us)"
+                        if use_ts
+                        else "frame index (no time in the metadata)",
                         "motion_mask_source": "binary_masks" if mask_path else "none",
                         "views": {name: roles.get(i) for name, roles in clip_views.items()},
                         "clean_image_path": f.get("gt_image_path"),

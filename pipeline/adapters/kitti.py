@@ -166,7 +166,11 @@ class KittiAdapter(DatasetAdapter):
         stamps = kf.read_timestamps(ts_path)
         images = {int(p.stem): p for p in (d / "image_02" / "data").glob("*.png") if p.stem.isdigit()}
         for extra in sorted(set(images) - set(range(len(stamps)))):
-            skipped.append(SkipRecord(f"{where}/image_02/data/{extra:010d}.png", "image without a line in timestamps.txt"))
+            skipped.append(
+                SkipRecord(
+                    f"{where}/image_02/data/{extra:010d}.png", "image without a line in timestamps.txt"
+                )
+            )
         kept: list[tuple[int, int, Path, np.ndarray]] = []
         for i, ts in enumerate(stamps):
             if i not in images:
@@ -177,7 +181,9 @@ class KittiAdapter(DatasetAdapter):
                 skipped.append(SkipRecord(f"{where} frame {i}", "OXTS packet missing (no pose)"))
                 continue
             if kept and ts <= kept[-1][1]:
-                skipped.append(SkipRecord(f"{where} frame {i}", f"timestamp {ts} not after the previous frame's"))
+                skipped.append(
+                    SkipRecord(f"{where} frame {i}", f"timestamp {ts} not after the previous frame's")
+                )
                 continue
             kept.append((i, int(ts), images[i], kf.read_oxts_packet(oxts_path)))
         if not kept:
@@ -279,18 +285,24 @@ class KittiAdapter(DatasetAdapter):
         velo_path = None
         if velo.is_file():
             rel = f"{drive.split('/')[1].removesuffix('_sync')}/depth_velodyne/{f.index:010d}.png"
-            write_depth_png(require_derived_root(self) / rel, self.velodyne_depth(calib, kf.read_velodyne(velo)))
+            write_depth_png(
+                require_derived_root(self) / rel, self.velodyne_depth(calib, kf.read_velodyne(velo))
+            )
             velo_path = derived_uri(rel)
         ann_path = None
         if ann_dir is not None and (ann_dir / f"{f.index:010d}.png").is_file():
             ann = ann_dir / f"{f.index:010d}.png"
             if image_size(ann) != calib.size:
-                raise ValidationError(str(ann), f"annotated depth is {image_size(ann)}, image_02 is {calib.size}")
+                raise ValidationError(
+                    str(ann), f"annotated depth is {image_size(ann)}, image_02 is {calib.size}"
+                )
             ann_path = relpath(ann, self.root)
         extras["depth_velodyne_path"] = velo_path
         extras["depth_annotated_path"] = ann_path
         if velo_path is None and ann_path is None:
-            skipped.append(SkipRecord(f"{where} frame {f.index}", "no Velodyne sweep and no annotated depth: depth none"))
+            skipped.append(
+                SkipRecord(f"{where} frame {f.index}", "no Velodyne sweep and no annotated depth: depth none")
+            )
             return None, "none"
         if ann_path is not None and (self.depth_priority == "annotated" or velo_path is None):
             return ann_path, "kitti_depth_annotated"
@@ -322,7 +334,12 @@ class KittiAdapter(DatasetAdapter):
                 ks.append(k)
                 centres.append(rigid.apply(T_world_velo, t.T_velo_box(j)[:3, 3]))
             if len(ks) < 2:
-                skipped.append(SkipRecord(f"{where} tracklet {n} ({t.object_type})", "fewer than 2 frames: speed unknown, not masked"))
+                skipped.append(
+                    SkipRecord(
+                        f"{where} tracklet {n} ({t.object_type})",
+                        "fewer than 2 frames: speed unknown, not masked",
+                    )
+                )
                 continue
             centres = np.asarray(centres)
             for a, k in enumerate(ks):

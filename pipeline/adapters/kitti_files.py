@@ -37,14 +37,18 @@ def read_calib_file(path: Path) -> dict[str, np.ndarray | str]:
         key, sep, rest = line.partition(":")
         key = key.strip()
         if not sep or not key or " " in key:
-            raise ValidationError(f"{path}:{n}", f"bad calibration line (expected 'key: values'): {line[:60]!r}")
+            raise ValidationError(
+                f"{path}:{n}", f"bad calibration line (expected 'key: values'): {line[:60]!r}"
+            )
         if key in _TEXT_KEYS:
             out[key] = rest.strip()
             continue
         try:
             out[key] = np.array([float(x) for x in rest.split()], dtype=np.float64)
         except ValueError:
-            raise ValidationError(f"{path}:{n}", f"{key}: non-numeric value in {rest.strip()[:60]!r}") from None
+            raise ValidationError(
+                f"{path}:{n}", f"{key}: non-numeric value in {rest.strip()[:60]!r}"
+            ) from None
     return out
 
 
@@ -110,7 +114,9 @@ def load_calib(date_dir: Path) -> KittiCalib:
     check_rigid(T_cam0_velo, str(v2c_path), "R")
     T_velo_imu = rigid.make(_field(i2v, "R", (3, 3), i2v_path), _field(i2v, "T", (3,), i2v_path))
     check_rigid(T_velo_imu, str(i2v_path), "R")
-    return KittiCalib(P, (int(S[0]), int(S[1])), R_rect, T_cam0_velo, T_velo_imu, [c2c_path, v2c_path, i2v_path])
+    return KittiCalib(
+        P, (int(S[0]), int(S[1])), R_rect, T_cam0_velo, T_velo_imu, [c2c_path, v2c_path, i2v_path]
+    )
 
 
 _TS_RE = re.compile(r"^(\d{4})-(\d{2})-(\d{2}) (\d{2}):(\d{2}):(\d{2})(?:\.(\d{1,9}))?$")
@@ -144,7 +150,9 @@ def read_timestamps(path: Path) -> np.ndarray:
         try:
             out.append(parse_timestamp(line))
         except ValueError:
-            raise ValidationError(f"{path}:{n}", f"not a timestamp 'YYYY-MM-DD HH:MM:SS.fffffffff': {line[:40]!r}") from None
+            raise ValidationError(
+                f"{path}:{n}", f"not a timestamp 'YYYY-MM-DD HH:MM:SS.fffffffff': {line[:40]!r}"
+            ) from None
     return np.asarray(out, dtype=np.int64)
 
 
@@ -166,7 +174,9 @@ def read_velodyne(path: Path) -> np.ndarray:
     """One Velodyne sweep (N, 4) float32: x, y, z (m, Velodyne frame: x forward, y left, z up), reflectance."""
     data = Path(path).read_bytes()
     if len(data) % 16:
-        raise ValidationError(str(path), f"Velodyne sweep: {len(data)} bytes is not a multiple of 16 (4 float32 per point)")
+        raise ValidationError(
+            str(path), f"Velodyne sweep: {len(data)} bytes is not a multiple of 16 (4 float32 per point)"
+        )
     return np.frombuffer(data, dtype=np.float32).reshape(-1, 4)
 
 

@@ -60,7 +60,12 @@ MIN_DEPTH_M = 1.0  # the devkit's map_pointcloud_to_image default
 # devkit box_velocity: a neighbour further than this (s) gives no velocity (doubled when centred)
 MAX_VELOCITY_GAP_S = 1.5
 MOVING_ATTRIBUTES_SUFFIX = ".moving"
-STATIC_ATTRIBUTES = {"vehicle.stopped", "vehicle.parked", "pedestrian.standing", "pedestrian.sitting_lying_down"}
+STATIC_ATTRIBUTES = {
+    "vehicle.stopped",
+    "vehicle.parked",
+    "pedestrian.standing",
+    "pedestrian.sitting_lying_down",
+}
 
 
 @dataclass
@@ -89,7 +94,9 @@ class NuScenesAdapter(DatasetAdapter):
         for version, splits in VERSION_SPLITS.items():
             if split in splits:
                 return version
-        raise KeyError(f"unknown nuScenes split {split!r}; known: {[s for v in VERSION_SPLITS.values() for s in v]}")
+        raise KeyError(
+            f"unknown nuScenes split {split!r}; known: {[s for v in VERSION_SPLITS.values() for s in v]}"
+        )
 
     def splits(self) -> list[str]:
         return [s for v, ss in VERSION_SPLITS.items() if (self.root / v).is_dir() for s in ss]
@@ -140,10 +147,15 @@ class NuScenesAdapter(DatasetAdapter):
             for s in sorted(t.rows["scene"].values(), key=lambda s: s["name"]):
                 if s["name"] not in known:
                     result.skipped.append(
-                        SkipRecord(f"nuscenes/{version}/{s['name']}", f"scene is in none of the official {version} splits")
+                        SkipRecord(
+                            f"nuscenes/{version}/{s['name']}",
+                            f"scene is in none of the official {version} splits",
+                        )
                     )
         per_scene = self._scene_sample_data(t, split)
-        for scene_tok, (cams, lidars) in sorted(per_scene.items(), key=lambda kv: t.rows["scene"][kv[0]]["name"]):
+        for scene_tok, (cams, lidars) in sorted(
+            per_scene.items(), key=lambda kv: t.rows["scene"][kv[0]]["name"]
+        ):
             self._scan_scene(t, split, t.rows["scene"][scene_tok], cams, lidars, result)
         return result
 
@@ -159,7 +171,9 @@ class NuScenesAdapter(DatasetAdapter):
             if not img.is_file():
                 result.skipped.append(SkipRecord(f"{where}: {sd['filename']}", "image file missing"))
             elif kept and sd["timestamp"] <= kept[-1]["timestamp"]:
-                result.skipped.append(SkipRecord(f"{where}: {sd['filename']}", "timestamp not after the previous frame's"))
+                result.skipped.append(
+                    SkipRecord(f"{where}: {sd['filename']}", "timestamp not after the previous frame's")
+                )
             else:
                 kept.append(sd)
         if not kept:
@@ -179,8 +193,12 @@ class NuScenesAdapter(DatasetAdapter):
         log = t.rows.get("log", {}).get(scene["log_token"], {})
         for k, sd in enumerate(kept):
             cs = t.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            K = as_matrix(cs["camera_intrinsic"], (3, 3), f"{t.path('calibrated_sensor')}: token {cs['token']}",
-                          "camera_intrinsic")
+            K = as_matrix(
+                cs["camera_intrinsic"],
+                (3, 3),
+                f"{t.path('calibrated_sensor')}: token {cs['token']}",
+                "camera_intrinsic",
+            )
             T_ego_cam = t.transform("calibrated_sensor", cs)
             T_global_cam = t.transform("ego_pose", t.get("ego_pose", sd["ego_pose_token"])) @ T_ego_cam
             extras = {
@@ -192,7 +210,9 @@ class NuScenesAdapter(DatasetAdapter):
                 "distortion": None,
                 "world_frame": "ego pose of the scene's first frame (x forward, y left, z up)",
             }
-            depth_path = self._depth(t, sd, K, T_global_cam, lidars, lidar_times, seq, extras, where, result.skipped)
+            depth_path = self._depth(
+                t, sd, K, T_global_cam, lidars, lidar_times, seq, extras, where, result.skipped
+            )
             mask_path = None
             if boxes_at is not None:
                 boxes = boxes_at(sd["timestamp"])
@@ -227,16 +247,25 @@ class NuScenesAdapter(DatasetAdapter):
 
     def _depth(self, t, sd, K, T_global_cam, lidars, lidar_times, seq, extras, where, skipped):
         if not lidars:
-            skipped.append(SkipRecord(f"{where}: {sd['filename']}", "no LIDAR_TOP sample_data in the scene: depth none"))
+            skipped.append(
+                SkipRecord(f"{where}: {sd['filename']}", "no LIDAR_TOP sample_data in the scene: depth none")
+            )
             return None
         i = bisect.bisect_left(lidar_times, sd["timestamp"])
-        near = min((j for j in (i - 1, i) if 0 <= j < len(lidars)), key=lambda j: abs(lidar_times[j] - sd["timestamp"]))
+        near = min(
+            (j for j in (i - 1, i) if 0 <= j < len(lidars)),
+            key=lambda j: abs(lidar_times[j] - sd["timestamp"]),
+        )
         lsd = lidars[near]
         dt = (lsd["timestamp"] - sd["timestamp"]) / 1e6
         extras["lidar_sample_data_token"] = lsd["token"]
         extras["lidar_time_offset_s"] = dt
         if abs(dt) > self.max_lidar_offset_s:
-            skipped.append(SkipRecord(f"{where}: {sd['filename']}", f"nearest LIDAR_TOP sweep is {dt:+.3f} s away: depth none"))
+            skipped.append(
+                SkipRecord(
+                    f"{where}: {sd['filename']}", f"nearest LIDAR_TOP sweep is {dt:+.3f} s away: depth none"
+                )
+            )
             return None
         path = self.root / lsd["filename"]
         if not path.is_file():
@@ -244,7 +273,9 @@ class NuScenesAdapter(DatasetAdapter):
             return None
         data = path.read_bytes()
         if len(data) % (4 * LIDAR_POINT_FLOATS):
-            raise ValidationError(str(path), f"LiDAR file of {len(data)} bytes is not N x {LIDAR_POINT_FLOATS} float32")
+            raise ValidationError(
+                str(path), f"LiDAR file of {len(data)} bytes is not N x {LIDAR_POINT_FLOATS} float32"
+            )
         pts = np.frombuffer(data, dtype=np.float32).reshape(-1, LIDAR_POINT_FLOATS)[:, :3]
         cs = t.get("calibrated_sensor", lsd["calibrated_sensor_token"])
         T_global_lidar = t.transform("ego_pose", t.get("ego_pose", lsd["ego_pose_token"])) @ t.transform(
@@ -252,8 +283,16 @@ class NuScenesAdapter(DatasetAdapter):
         )
         # Through the global frame: the ego moves between the LiDAR sweep and the exposure.
         p_cam = rigid.apply(rigid.invert(T_global_cam) @ T_global_lidar, pts)
-        depth = lidar.depth_image(p_cam, K[0, 0], K[1, 1], K[0, 2], K[1, 2], int(sd["width"]), int(sd["height"]),
-                                  min_depth=MIN_DEPTH_M)
+        depth = lidar.depth_image(
+            p_cam,
+            K[0, 0],
+            K[1, 1],
+            K[0, 2],
+            K[1, 2],
+            int(sd["width"]),
+            int(sd["height"]),
+            min_depth=MIN_DEPTH_M,
+        )
         rel = f"{seq}/depth/{sd['timestamp']}.png"
         write_depth_png(require_derived_root(self) / rel, depth)
         return derived_uri(rel)
@@ -265,8 +304,10 @@ class NuScenesAdapter(DatasetAdapter):
         if not t.has("sample_annotation") or not t.has("attribute"):
             skipped.append(SkipRecord(where, "no sample_annotation/attribute tables: no motion masks"))
             return None
-        samples = sorted((s for s in t.rows["sample"].values() if s["scene_token"] == scene["token"]),
-                         key=lambda s: s["timestamp"])
+        samples = sorted(
+            (s for s in t.rows["sample"].values() if s["scene_token"] == scene["token"]),
+            key=lambda s: s["timestamp"],
+        )
         anns: dict[str, dict[str, dict]] = {s["token"]: {} for s in samples}
         for a in t.rows["sample_annotation"].values():
             if a["sample_token"] in anns:
@@ -279,7 +320,9 @@ class NuScenesAdapter(DatasetAdapter):
 
         def box(a: dict, T=None) -> _Box:
             w, l, h = as_matrix(a["size"], (3,), f"{t.path('sample_annotation')}: token {a['token']}", "size")
-            return _Box(T if T is not None else t.transform("sample_annotation", a), (l, w, h), moving[a["token"]])
+            return _Box(
+                T if T is not None else t.transform("sample_annotation", a), (l, w, h), moving[a["token"]]
+            )
 
         def boxes_at(ts: int) -> list[_Box]:
             i = bisect.bisect_right(times, ts)  # samples[i - 1] <= ts < samples[i]
@@ -295,8 +338,9 @@ class NuScenesAdapter(DatasetAdapter):
                 a, b = a_anns.get(inst), b_anns.get(inst)
                 if a is not None and b is not None:
                     Ta, Tb = t.transform("sample_annotation", a), t.transform("sample_annotation", b)
-                    q = quaternion.slerp_wxyz(quaternion.matrix_to_wxyz(Ta[:3, :3]),
-                                              quaternion.matrix_to_wxyz(Tb[:3, :3]), alpha)
+                    q = quaternion.slerp_wxyz(
+                        quaternion.matrix_to_wxyz(Ta[:3, :3]), quaternion.matrix_to_wxyz(Tb[:3, :3]), alpha
+                    )
                     T = rigid.make(quaternion.wxyz_to_matrix(q), (1 - alpha) * Ta[:3, 3] + alpha * Tb[:3, 3])
                     bx = box(a, T)
                     bx.moving = moving[a["token"]] or moving[b["token"]]
@@ -310,7 +354,10 @@ class NuScenesAdapter(DatasetAdapter):
         return boxes_at
 
     def _is_moving(self, t: Tables, a: dict) -> bool:
-        names = {t.get("attribute", tok, f" (sample_annotation {a['token']})")["name"] for tok in a["attribute_tokens"]}
+        names = {
+            t.get("attribute", tok, f" (sample_annotation {a['token']})")["name"]
+            for tok in a["attribute_tokens"]
+        }
         if any(n.endswith(MOVING_ATTRIBUTES_SUFFIX) for n in names):
             return True
         if names & STATIC_ATTRIBUTES:

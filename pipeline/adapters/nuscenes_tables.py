@@ -20,8 +20,15 @@ REQUIRED = {
     "scene": ("token", "name", "log_token"),
     "sample": ("token", "timestamp", "scene_token"),
     "sample_data": (
-        "token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "filename", "width", "height",
-        "timestamp", "is_key_frame",
+        "token",
+        "sample_token",
+        "ego_pose_token",
+        "calibrated_sensor_token",
+        "filename",
+        "width",
+        "height",
+        "timestamp",
+        "is_key_frame",
     ),
     "sensor": ("token", "channel", "modality"),
     "calibrated_sensor": ("token", "sensor_token", "translation", "rotation", "camera_intrinsic"),
@@ -29,8 +36,17 @@ REQUIRED = {
 }
 # Needed for motion masks only; without them the adapter writes no masks and says so.
 OPTIONAL = {
-    "sample_annotation": ("token", "sample_token", "instance_token", "attribute_tokens", "translation", "size",
-                          "rotation", "prev", "next"),
+    "sample_annotation": (
+        "token",
+        "sample_token",
+        "instance_token",
+        "attribute_tokens",
+        "translation",
+        "size",
+        "rotation",
+        "prev",
+        "next",
+    ),
     "attribute": ("token", "name"),
     "log": ("token", "location"),
 }
@@ -53,7 +69,9 @@ class Tables:
         try:
             return self.rows[table][token]
         except KeyError:
-            raise ValidationError(str(self.path(table)), f"no record with token {token!r}{wanted_by}") from None
+            raise ValidationError(
+                str(self.path(table)), f"no record with token {token!r}{wanted_by}"
+            ) from None
 
     def transform(self, table: str, rec: dict) -> np.ndarray:
         """``[R(q) | t]`` (4, 4) of an ego_pose / calibrated_sensor / sample_annotation record."""
@@ -61,7 +79,9 @@ class Tables:
         t = as_matrix(rec["translation"], (3,), where, "translation")
         q = as_matrix(rec["rotation"], (4,), where, "rotation")
         if abs(np.linalg.norm(q) - 1.0) > 1e-3:
-            raise ValidationError(where, f"rotation: quaternion [w, x, y, z] of norm {np.linalg.norm(q):.4f}, not 1")
+            raise ValidationError(
+                where, f"rotation: quaternion [w, x, y, z] of norm {np.linalg.norm(q):.4f}, not 1"
+            )
         return rigid.make(quaternion.wxyz_to_matrix(q), t)
 
 

@@ -60,8 +60,10 @@ def read_camera_file(path: Path) -> tuple[str, list[CameraLine]]:
         parts = text.split()
         where = f"{path}:{n}"
         if len(parts) != LINE_NUMBERS:
-            raise ValidationError(where, f"expected {LINE_NUMBERS} numbers (timestamp, fx fy cx cy, 0 0, 3x4 w2c), "
-                                         f"got {len(parts)}")
+            raise ValidationError(
+                where,
+                f"expected {LINE_NUMBERS} numbers (timestamp, fx fy cx cy, 0 0, 3x4 w2c), got {len(parts)}",
+            )
         try:
             ts = int(parts[0])
             vals = np.array([float(x) for x in parts[1:]], dtype=np.float64)
@@ -85,8 +87,11 @@ class RealEstate10KAdapter(DatasetAdapter):
     def splits(self) -> list[str]:
         if not self.root.is_dir():
             return []
-        return sorted(p.name for p in self.root.iterdir()
-                      if p.is_dir() and p.name != FRAMES_DIR and any(p.glob("*.txt")))
+        return sorted(
+            p.name
+            for p in self.root.iterdir()
+            if p.is_dir() and p.name != FRAMES_DIR and any(p.glob("*.txt"))
+        )
 
     def clips(self, split: str) -> list[Path]:
         return sorted((self.root / split).glob("*.txt"))
@@ -108,7 +113,9 @@ class RealEstate10KAdapter(DatasetAdapter):
         d = self.root / FRAMES_DIR / split / clip
         if not d.is_dir():
             return {}
-        return {int(p.stem): p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isdigit()}
+        return {
+            int(p.stem): p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isdigit()
+        }
 
     def _scan_clip(self, split: str, clip_file: Path, result: AdapterResult) -> None:
         clip = clip_file.stem
@@ -116,13 +123,19 @@ class RealEstate10KAdapter(DatasetAdapter):
         url, lines = read_camera_file(clip_file)
         files = self._frame_files(split, clip)
         if not files:
-            result.skipped.append(SkipRecord(where, f"no extracted frames under {FRAMES_DIR}/{split}/{clip}/ "
-                                                    f"({len(lines)} camera lines)"))
+            result.skipped.append(
+                SkipRecord(
+                    where,
+                    f"no extracted frames under {FRAMES_DIR}/{split}/{clip}/ ({len(lines)} camera lines)",
+                )
+            )
             return
         stamps = {ln.timestamp_us for ln in lines}
         extra = sorted(set(files) - stamps)
         if extra:
-            result.skipped.append(SkipRecord(where, f"{len(extra)} frame file(s) without a camera line, ignored"))
+            result.skipped.append(
+                SkipRecord(where, f"{len(extra)} frame file(s) without a camera line, ignored")
+            )
         k = 0
         last_ts = None
         for ln in lines:
@@ -131,7 +144,9 @@ class RealEstate10KAdapter(DatasetAdapter):
                 result.skipped.append(SkipRecord(f"{where} t={ln.timestamp_us}", "frame not extracted"))
                 continue
             if last_ts is not None and ln.timestamp_us <= last_ts:
-                result.skipped.append(SkipRecord(f"{clip_file}:{ln.line}", "timestamp not after the previous line's"))
+                result.skipped.append(
+                    SkipRecord(f"{clip_file}:{ln.line}", "timestamp not after the previous line's")
+                )
                 continue
             last_ts = ln.timestamp_us
             w, h = image_size(img)

@@ -61,8 +61,15 @@ from pipeline.adapters.common import (
 
 FRAME_PERIOD_S = 0.1
 MIN_DEPTH_M = 1.0
-COMPONENTS = (wp.CAMERA_IMAGE, wp.CAMERA_CALIBRATION, wp.VEHICLE_POSE, wp.LIDAR, wp.LIDAR_CALIBRATION,
-              wp.LIDAR_POSE, wp.LIDAR_BOX)
+COMPONENTS = (
+    wp.CAMERA_IMAGE,
+    wp.CAMERA_CALIBRATION,
+    wp.VEHICLE_POSE,
+    wp.LIDAR,
+    wp.LIDAR_CALIBRATION,
+    wp.LIDAR_POSE,
+    wp.LIDAR_BOX,
+)
 _NAME_OF = {v: k for k, v in wp.CAMERA_NAMES.items()}
 
 
@@ -88,7 +95,12 @@ class _Camera:
     def pixel_rays(self) -> np.ndarray:
         if self.rays is None:
             self.rays = oriented_box.pixel_rays(
-                self.width, self.height, self.fx, self.fy, self.cx, self.cy,
+                self.width,
+                self.height,
+                self.fx,
+                self.fy,
+                self.cx,
+                self.cy,
                 undistort_fn=None if self.dist.is_zero() else (lambda x, y: undistort(x, y, self.dist)),
             )
         return self.rays
@@ -157,16 +169,28 @@ class WaymoAdapter(DatasetAdapter):
         extr = wp.transforms(t.column(wp.CAL_EXTRINSIC), str(path), wp.CAL_EXTRINSIC)
         widths = t.column(wp.CAL_WIDTH).to_pylist()
         heights = t.column(wp.CAL_HEIGHT).to_pylist()
-        shutter = (t.column(wp.CAL_SHUTTER).to_pylist() if wp.CAL_SHUTTER in t.column_names
-                   else [None] * t.num_rows)
+        shutter = (
+            t.column(wp.CAL_SHUTTER).to_pylist() if wp.CAL_SHUTTER in t.column_names else [None] * t.num_rows
+        )
         out = {}
         for i, n in enumerate(names):
             f_u, f_v, c_u, c_v, k1, k2, p1, p2, k3 = (float(x) for x in intr[i])
             if f_u <= 0 or f_v <= 0:
-                raise ValidationError(str(path), f"{wp.CAL_INTRINSIC[0]}: non-positive focal length for camera {n}")
+                raise ValidationError(
+                    str(path), f"{wp.CAL_INTRINSIC[0]}: non-positive focal length for camera {n}"
+                )
             out[int(n)] = _Camera(
-                int(n), f_u, f_v, c_u - 0.5, c_v - 0.5, RadialTangential(k1, k2, p1, p2, k3), extr[i],
-                int(widths[i]), int(heights[i]), {"f_u": f_u, "f_v": f_v, "c_u": c_u, "c_v": c_v}, shutter[i],
+                int(n),
+                f_u,
+                f_v,
+                c_u - 0.5,
+                c_v - 0.5,
+                RadialTangential(k1, k2, p1, p2, k3),
+                extr[i],
+                int(widths[i]),
+                int(heights[i]),
+                {"f_u": f_u, "f_v": f_v, "c_u": c_u, "c_v": c_v},
+                shutter[i],
             )
         return out
 
@@ -184,8 +208,10 @@ class WaymoAdapter(DatasetAdapter):
         T_world_ref = vposes[min(vposes)]
         for c in self.cameras:
             if c not in cams:
-                raise ValidationError(str(self._path(split, wp.CAMERA_CALIBRATION, seg)),
-                                      f"{wp.KEY_CAMERA}: no calibration for camera {_NAME_OF.get(c, c)}")
+                raise ValidationError(
+                    str(self._path(split, wp.CAMERA_CALIBRATION, seg)),
+                    f"{wp.KEY_CAMERA}: no calibration for camera {_NAME_OF.get(c, c)}",
+                )
 
         images = self._extract_images(split, seg, cams)
         for c, imgs in images.items():
@@ -193,7 +219,11 @@ class WaymoAdapter(DatasetAdapter):
             result.skipped.extend(clock_gaps([ts * 1000 for ts in sorted(imgs)], FRAME_PERIOD_S, seq_where))
             for ts, img in imgs.items():
                 if ts not in vposes:
-                    result.skipped.append(SkipRecord(f"{seq_where} frame {ts}", "no vehicle_pose for this frame: no depth, no mask"))
+                    result.skipped.append(
+                        SkipRecord(
+                            f"{seq_where} frame {ts}", "no vehicle_pose for this frame: no depth, no mask"
+                        )
+                    )
         self._depth(split, seg, cams, images, vposes, where, result.skipped)
         self._masks(split, seg, cams, images, vposes, where, result.skipped)
 
@@ -255,8 +285,9 @@ class WaymoAdapter(DatasetAdapter):
             sub = batch.take(pa.array(keep))
             poses = wp.transforms(sub.column(wp.IMG_POSE), str(path), wp.IMG_POSE)
             pose_ts = wp.floats(sub.column(wp.IMG_POSE_TS), str(path), wp.IMG_POSE_TS)
-            for j, (c, ts, jpeg) in enumerate(zip(names[keep], sub.column(wp.KEY_TS).to_pylist(),
-                                                  sub.column(wp.IMG_JPEG).to_pylist())):
+            for j, (c, ts, jpeg) in enumerate(
+                zip(names[keep], sub.column(wp.KEY_TS).to_pylist(), sub.column(wp.IMG_JPEG).to_pylist())
+            ):
                 c = int(c)
                 cname = _NAME_OF.get(c, str(c))
                 here = f"{path}: camera {cname}, frame {ts}: {wp.IMG_JPEG}"
@@ -265,7 +296,8 @@ class WaymoAdapter(DatasetAdapter):
                 check_jpeg_bytes(jpeg or b"", here)
                 if jpeg_size(jpeg, here) != (cams[c].width, cams[c].height):
                     raise ValidationError(
-                        here, f"JPEG is {jpeg_size(jpeg, here)}, calibration says {(cams[c].width, cams[c].height)}"
+                        here,
+                        f"JPEG is {jpeg_size(jpeg, here)}, calibration says {(cams[c].width, cams[c].height)}",
                     )
                 rel = f"{split}/{seg}/{cname}/{ts}.jpg"
                 target = derived / rel
@@ -285,8 +317,12 @@ class WaymoAdapter(DatasetAdapter):
                     img.extras["depth_source"] = "none"
             return
         lcal = self._lidar_calibrations(self._path(split, wp.LIDAR_CALIBRATION, seg))
-        pose_lookup = wp.RowLookup(self._path(split, wp.LIDAR_POSE, seg), [wp.KEY_TS, wp.KEY_LASER],
-                                   [wp.LPOSE_VALUES, wp.LPOSE_SHAPE], "lidar_pose")
+        pose_lookup = wp.RowLookup(
+            self._path(split, wp.LIDAR_POSE, seg),
+            [wp.KEY_TS, wp.KEY_LASER],
+            [wp.LPOSE_VALUES, wp.LPOSE_SHAPE],
+            "lidar_pose",
+        )
         cols = [wp.KEY_TS, wp.KEY_LASER, wp.LIDAR_RANGE, wp.LIDAR_SHAPE]
         pf = wp.open_component(lidar_path, cols, "lidar")
         keys = pf.read(columns=[wp.KEY_TS, wp.KEY_LASER])
@@ -308,32 +344,43 @@ class WaymoAdapter(DatasetAdapter):
                 laser = int(lasers[j])
                 here = f"{lidar_path}: laser {laser}, frame {ts}"
                 if laser not in lcal:
-                    raise ValidationError(str(self._path(split, wp.LIDAR_CALIBRATION, seg)),
-                                          f"no calibration for laser {laser}")
+                    raise ValidationError(
+                        str(self._path(split, wp.LIDAR_CALIBRATION, seg)), f"no calibration for laser {laser}"
+                    )
                 shape = wp.list_values(batch.column(wp.LIDAR_SHAPE)[j], here, wp.LIDAR_SHAPE).astype(int)
                 values = wp.list_values(batch.column(wp.LIDAR_RANGE)[j], here, wp.LIDAR_RANGE)
                 if shape.size != 3 or values.size != int(np.prod(shape)):
-                    raise ValidationError(here, f"{wp.LIDAR_RANGE}: {values.size} values for shape {shape.tolist()}")
+                    raise ValidationError(
+                        here, f"{wp.LIDAR_RANGE}: {values.size} values for shape {shape.tolist()}"
+                    )
                 ranges = values.reshape(shape)[..., 0]
                 T_vl, inc_min, inc_max, inc_values = lcal[laser]
                 inc = range_image.beam_inclinations(ranges.shape[0], inc_min, inc_max, inc_values)
                 pixel_pose = None
                 if laser == wp.TOP_LASER:
                     if (ts, laser) not in pose_lookup:
-                        raise ValidationError(str(pose_lookup.path), f"no lidar_pose row for TOP at frame {ts}")
+                        raise ValidationError(
+                            str(pose_lookup.path), f"no lidar_pose row for TOP at frame {ts}"
+                        )
                     row = pose_lookup.row((ts, laser))
                     pshape = wp.list_values(row[wp.LPOSE_SHAPE], here, wp.LPOSE_SHAPE).astype(int)
                     pvals = wp.list_values(row[wp.LPOSE_VALUES], here, wp.LPOSE_VALUES)
                     if pshape.tolist() != [*ranges.shape, 6] or pvals.size != int(np.prod(pshape)):
-                        raise ValidationError(str(pose_lookup.path), f"{wp.LPOSE_VALUES}: shape {pshape.tolist()} "
-                                              f"does not match the range image {list(ranges.shape)}")
+                        raise ValidationError(
+                            str(pose_lookup.path),
+                            f"{wp.LPOSE_VALUES}: shape {pshape.tolist()} "
+                            f"does not match the range image {list(ranges.shape)}",
+                        )
                     pixel_pose = pvals.reshape(pshape)
                 pts, _ = range_image.range_image_to_points(ranges, inc, T_vl, pixel_pose, vposes[ts])
-                used_lasers.setdefault(ts, []).append(next((k for k, v in wp.LASER_NAMES.items() if v == laser), str(laser)))
+                used_lasers.setdefault(ts, []).append(
+                    next((k for k, v in wp.LASER_NAMES.items() if v == laser), str(laser))
+                )
                 for c, imgs in images.items():
                     if ts in imgs:
                         pending.setdefault(ts, {}).setdefault(c, []).append(
-                            self._to_camera(pts, cams[c], imgs[ts], vposes[ts]))
+                            self._to_camera(pts, cams[c], imgs[ts], vposes[ts])
+                        )
                 seen[ts] = seen.get(ts, 0) + 1
                 if seen[ts] == lasers_per_ts[ts]:
                     self._finish_depth(split, seg, cams, images, ts, pending.pop(ts, {}), used_lasers.pop(ts))
@@ -342,7 +389,11 @@ class WaymoAdapter(DatasetAdapter):
                 if img.depth is None:
                     img.extras["depth_source"] = "none"
                     if ts in vposes:
-                        skipped.append(SkipRecord(f"{where} frame {ts}", "no LiDAR range image for this frame: depth none"))
+                        skipped.append(
+                            SkipRecord(
+                                f"{where} frame {ts}", "no LiDAR range image for this frame: depth none"
+                            )
+                        )
 
     def _lidar_calibrations(self, path: Path) -> dict:
         cols = [wp.KEY_LASER, wp.LCAL_EXTRINSIC, wp.LCAL_INC_MIN, wp.LCAL_INC_MAX]
@@ -361,16 +412,18 @@ class WaymoAdapter(DatasetAdapter):
         """(u, v, z) of frame-vehicle points in the image: via the world, from the frame pose to the
         image pose (the car moves ~1 m/s x 50 ms between the two), then the lens with its distortion."""
         T_cv_vf = rigid.invert(img.T_world_vehicle @ cam.T_vehicle_cv) @ T_world_vehicle_frame
-        u, v, z = lidar.project_points(rigid.apply(T_cv_vf, pts_vehicle_frame), cam.fx, cam.fy, cam.cx, cam.cy,
-                                       cam.dist, MIN_DEPTH_M)
+        u, v, z = lidar.project_points(
+            rigid.apply(T_cv_vf, pts_vehicle_frame), cam.fx, cam.fy, cam.cx, cam.cy, cam.dist, MIN_DEPTH_M
+        )
         return np.stack([u, v, z], axis=1)
 
     def _finish_depth(self, split, seg, cams, images, ts, per_cam, lasers) -> None:
         for c, parts in per_cam.items():
             cam = cams[c]
             uvz = np.concatenate(parts) if parts else np.zeros((0, 3))
-            depth = lidar.rasterize_nearest(np.floor(uvz[:, 0] + 0.5), np.floor(uvz[:, 1] + 0.5), uvz[:, 2],
-                                            cam.width, cam.height)
+            depth = lidar.rasterize_nearest(
+                np.floor(uvz[:, 0] + 0.5), np.floor(uvz[:, 1] + 0.5), uvz[:, 2], cam.width, cam.height
+            )
             rel = f"{split}/{seg}/{_NAME_OF.get(c, str(c))}/depth/{ts}.png"
             write_depth_png(require_derived_root(self) / rel, depth)
             img = images[c][ts]
@@ -382,7 +435,9 @@ class WaymoAdapter(DatasetAdapter):
     def _masks(self, split, seg, cams, images, vposes, where, skipped) -> None:
         path = self._path(split, wp.LIDAR_BOX, seg)
         if not path.is_file():
-            skipped.append(SkipRecord(where, "no lidar_box component (e.g. the testing split): no motion masks"))
+            skipped.append(
+                SkipRecord(where, "no lidar_box component (e.g. the testing split): no motion masks")
+            )
             for imgs in images.values():
                 for img in imgs.values():
                     img.extras["motion_mask_source"] = "none"
@@ -396,7 +451,9 @@ class WaymoAdapter(DatasetAdapter):
         size = np.stack([wp.floats(t.column(c), str(path), c) for c in wp.BOX_SIZE], axis=1)
         heading = wp.floats(t.column(wp.BOX_HEADING), str(path), wp.BOX_HEADING)
         if has_speed:
-            speed = np.stack([wp.floats(t.column(c), str(path), c, allow_null=True) for c in wp.BOX_SPEED], axis=1)
+            speed = np.stack(
+                [wp.floats(t.column(c), str(path), c, allow_null=True) for c in wp.BOX_SPEED], axis=1
+            )
         else:
             speed = np.full((t.num_rows, 2), np.nan)
         for c, imgs in images.items():
@@ -418,6 +475,12 @@ class WaymoAdapter(DatasetAdapter):
                 rel = f"{split}/{seg}/{_NAME_OF.get(c, str(c))}/motion/{ts}.png"
                 write_mask_png(require_derived_root(self) / rel, mask)
                 img.mask = derived_uri(rel)
-                img.extras.update({"motion_mask_source": "lidar_box speed", "speed_threshold_mps": self.speed_threshold,
-                                   "boxes": int(rows.size), "moving_boxes": int(moving.size),
-                                   "boxes_without_speed": no_speed})
+                img.extras.update(
+                    {
+                        "motion_mask_source": "lidar_box speed",
+                        "speed_threshold_mps": self.speed_threshold,
+                        "boxes": int(rows.size),
+                        "moving_boxes": int(moving.size),
+                        "boxes_without_speed": no_speed,
+                    }
+                )

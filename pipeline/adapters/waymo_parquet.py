@@ -7,8 +7,8 @@ float64 and camera names as int8; the devkit's own test files use float32 and st
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 import pyarrow as pa
@@ -36,7 +36,9 @@ IMG_POSE = f"{_IMG}.pose.transform"
 IMG_POSE_TS = f"{_IMG}.pose_timestamp"
 
 _CAL = "[CameraCalibrationComponent]"
-CAL_INTRINSIC = tuple(f"{_CAL}.intrinsic.{k}" for k in ("f_u", "f_v", "c_u", "c_v", "k1", "k2", "p1", "p2", "k3"))
+CAL_INTRINSIC = tuple(
+    f"{_CAL}.intrinsic.{k}" for k in ("f_u", "f_v", "c_u", "c_v", "k1", "k2", "p1", "p2", "k3")
+)
 CAL_EXTRINSIC = f"{_CAL}.extrinsic.transform"
 CAL_WIDTH = f"{_CAL}.width"
 CAL_HEIGHT = f"{_CAL}.height"
@@ -94,9 +96,7 @@ def enum_values(col: pa.ChunkedArray | pa.Array, names: dict[str, int], where: s
     values = col.to_pylist()
     out = np.empty(len(values), dtype=np.int64)
     for i, v in enumerate(values):
-        if isinstance(v, (int, np.integer)):
-            out[i] = int(v)
-        elif isinstance(v, str) and v.strip().isdigit():
+        if isinstance(v, (int, np.integer)) or isinstance(v, str) and v.strip().isdigit():
             out[i] = int(v)
         elif isinstance(v, str) and v.strip().upper() in names:
             out[i] = names[v.strip().upper()]
@@ -123,12 +123,18 @@ def transforms(col: pa.ChunkedArray | pa.Array, where: str, field: str) -> np.nd
         col = col.combine_chunks()
     if col.null_count:
         raise ValidationError(where, f"{field}: null transform")
-    if not (pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or pa.types.is_large_list(col.type)):
+    if not (
+        pa.types.is_list(col.type)
+        or pa.types.is_fixed_size_list(col.type)
+        or pa.types.is_large_list(col.type)
+    ):
         raise ValidationError(where, f"{field}: expected a list of 16 numbers, got {col.type}")
     if not pa.types.is_fixed_size_list(col.type):
         lengths = col.value_lengths().to_numpy(zero_copy_only=False)
         if np.any(lengths != 16):
-            raise ValidationError(where, f"{field}: a transform has {int(lengths[lengths != 16][0])} numbers, not 16")
+            raise ValidationError(
+                where, f"{field}: a transform has {int(lengths[lengths != 16][0])} numbers, not 16"
+            )
     elif col.type.list_size != 16:
         raise ValidationError(where, f"{field}: transforms of {col.type.list_size} numbers, not 16")
     flat = col.flatten().to_numpy(zero_copy_only=False).astype(np.float64)

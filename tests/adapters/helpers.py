@@ -8,7 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from cache_schema.manifest import records_to_table, resolve_path, table_to_records, validate_manifest, validate_records
+from cache_schema.manifest import (
+    records_to_table,
+    resolve_path,
+    table_to_records,
+    validate_manifest,
+    validate_records,
+)
 
 # CI keeps the shared reference folder beside the clone (../shared).
 SHARED = Path(__file__).resolve().parents[2] / ".." / "shared"

@@ -23,7 +23,9 @@ def test_quaternion_round_trip_and_order():
         assert np.allclose(back, qi) or np.allclose(back, -qi)
     # Scalar first: [cos(a/2), 0, 0, sin(a/2)] is a rotation by a about +z.
     a = 0.7
-    np.testing.assert_allclose(quaternion.wxyz_to_matrix([np.cos(a / 2), 0, 0, np.sin(a / 2)]), rigid.rot_z(a), atol=1e-12)
+    np.testing.assert_allclose(
+        quaternion.wxyz_to_matrix([np.cos(a / 2), 0, 0, np.sin(a / 2)]), rigid.rot_z(a), atol=1e-12
+    )
 
 
 def test_slerp_endpoints_and_midpoint():
@@ -31,10 +33,15 @@ def test_slerp_endpoints_and_midpoint():
     q1 = [np.cos(0.5), 0, 0, np.sin(0.5)]  # 1 rad about z
     np.testing.assert_allclose(quaternion.slerp_wxyz(q0, q1, 0.0), q0, atol=1e-12)
     np.testing.assert_allclose(quaternion.slerp_wxyz(q0, q1, 1.0), q1, atol=1e-12)
-    np.testing.assert_allclose(quaternion.wxyz_to_matrix(quaternion.slerp_wxyz(q0, q1, 0.5)), rigid.rot_z(0.5), atol=1e-12)
+    np.testing.assert_allclose(
+        quaternion.wxyz_to_matrix(quaternion.slerp_wxyz(q0, q1, 0.5)), rigid.rot_z(0.5), atol=1e-12
+    )
     # The short way round: -q1 is the same rotation.
-    np.testing.assert_allclose(quaternion.wxyz_to_matrix(quaternion.slerp_wxyz(q0, -np.asarray(q1), 0.5)),
-                               rigid.rot_z(0.5), atol=1e-12)
+    np.testing.assert_allclose(
+        quaternion.wxyz_to_matrix(quaternion.slerp_wxyz(q0, -np.asarray(q1), 0.5)),
+        rigid.rot_z(0.5),
+        atol=1e-12,
+    )
 
 
 def test_rigid_invert_round_trip():
@@ -43,7 +50,9 @@ def test_rigid_invert_round_trip():
     np.testing.assert_allclose(rigid.invert(T) @ T, np.broadcast_to(np.eye(4), T.shape), atol=1e-9)
     np.testing.assert_allclose(rigid.invert(T), np.linalg.inv(T), atol=1e-9)
     # Euler 3-2-1 against its definition.
-    np.testing.assert_allclose(rigid.euler_zyx(0.1, -0.2, 0.3), rigid.rot_z(0.3) @ rigid.rot_y(-0.2) @ rigid.rot_x(0.1))
+    np.testing.assert_allclose(
+        rigid.euler_zyx(0.1, -0.2, 0.3), rigid.rot_z(0.3) @ rigid.rot_y(-0.2) @ rigid.rot_x(0.1)
+    )
 
 
 def test_distortion_round_trip():
@@ -60,8 +69,9 @@ def test_distortion_round_trip():
 
 
 def test_depth_image_nearest_point_and_rounding():
-    pts = np.array([[0.0, 0.0, 10.0], [0.0, 0.0, 5.0], [0.49 * 5 / 100, 0, 5.0], [0.51 * 5 / 100, 0, 5.0],
-                    [0, 0, 0.5]])
+    pts = np.array(
+        [[0.0, 0.0, 10.0], [0.0, 0.0, 5.0], [0.49 * 5 / 100, 0, 5.0], [0.51 * 5 / 100, 0, 5.0], [0, 0, 0.5]]
+    )
     d = lidar.depth_image(pts, 100.0, 100.0, 4.0, 3.0, 8, 6)
     assert d[3, 4] == 5.0  # nearer of two points in one pixel; 0.49 px rounds to the same pixel
     assert d[3, 5] == 5.0  # 0.51 px rounds to the next pixel
@@ -90,7 +100,9 @@ def test_footprint_equals_projected_hull():
     c = oriented_box.corners(T, size)
     u, v = K[0] * c[:, 0] / c[:, 2] + K[2], K[1] * c[:, 1] / c[:, 2] + K[3]
     hull = cv2.convexHull(np.stack([u, v], 1).astype(np.float32))
-    inside = np.array([[cv2.pointPolygonTest(hull, (float(x), float(y)), True) for x in range(160)] for y in range(120)])
+    inside = np.array(
+        [[cv2.pointPolygonTest(hull, (float(x), float(y)), True) for x in range(160)] for y in range(120)]
+    )
     assert np.all(fp[inside > 0.01]) and not np.any(fp[inside < -0.01])
     assert fp.sum() > 500
     # A box behind the camera has no footprint; one straddling the camera plane still has one.
@@ -120,7 +132,9 @@ def test_range_image_geometry():
     pts, mask = range_image.range_image_to_points(ranges, inc, T_vl)
     assert mask.sum() == 1
     a = np.pi / 8
-    np.testing.assert_allclose(pts[0], [1 + 10 * np.cos(0.1) * np.cos(a), 10 * np.cos(0.1) * np.sin(a), 2 + 10 * np.sin(0.1)])
+    np.testing.assert_allclose(
+        pts[0], [1 + 10 * np.cos(0.1) * np.cos(a), 10 * np.cos(0.1) * np.sin(a), 2 + 10 * np.sin(0.1)]
+    )
 
 
 def test_jpeg_header_size():

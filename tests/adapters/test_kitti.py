@@ -6,14 +6,14 @@ import shutil
 
 import numpy as np
 import pytest
+from fixtures.kitti import EIGEN_DRIVE, TRAIN_DRIVE, write_kitti
+from fixtures.scene import PARKED, WALL, check_motion_mask, check_sparse_depth
 
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import validate_records
-from fixtures.kitti import EIGEN_DRIVE, TRAIN_DRIVE, write_kitti
-from fixtures.scene import PARKED, WALL, check_motion_mask, check_sparse_depth
 from pipeline.adapters.kitti import KittiAdapter
 
-from .helpers import validate_all, by_sequence, read_depth, read_mask
+from .helpers import by_sequence, read_depth, read_mask, validate_all
 
 
 @pytest.fixture(scope="module")
@@ -61,15 +61,24 @@ def test_velodyne_depth_matches_scene(kitti):
         velo = r.extras["depth_velodyne_path"]
         assert velo.startswith("derived://")
         depth = read_depth(velo, truth.root, adapter.derived_root)
-        counts = check_sparse_depth(depth, truth.camera(EIGEN_DRIVE, i), truth.scene, truth.times[EIGEN_DRIVE][i],
-                                    check_ids=(WALL, PARKED, 3))
+        counts = check_sparse_depth(
+            depth,
+            truth.camera(EIGEN_DRIVE, i),
+            truth.scene,
+            truth.times[EIGEN_DRIVE][i],
+            check_ids=(WALL, PARKED, 3),
+        )
         assert counts[WALL] > 500 and counts[PARKED] > 100 and counts[3] > 100, counts
 
 
 def test_annotated_depth_preferred_when_present(kitti):
     truth, adapter, results = kitti
     rows = by_sequence(results["eigen_test"].records)["2011_09_26_drive_0002"]
-    assert [r.extras["depth_source"] for r in rows] == ["velodyne_eigen", "kitti_depth_annotated", "velodyne_eigen"]
+    assert [r.extras["depth_source"] for r in rows] == [
+        "velodyne_eigen",
+        "kitti_depth_annotated",
+        "velodyne_eigen",
+    ]
     assert rows[1].depth_path.startswith("data_depth_annotated/train/")
     # Passed through untouched: the adapter reads its size, never its values.
     dense = read_depth(rows[1].depth_path, truth.root, adapter.derived_root)
@@ -106,8 +115,9 @@ def test_eigen_flags_and_skips(kitti):
 def small_tree(tmp_path, kitti):
     """A copy of the fixture's train drive and calibration, to break one file at a time."""
     truth, _, _ = kitti
-    shutil.copytree(truth.root / "2011_09_26", tmp_path / "2011_09_26",
-                    ignore=shutil.ignore_patterns(EIGEN_DRIVE))
+    shutil.copytree(
+        truth.root / "2011_09_26", tmp_path / "2011_09_26", ignore=shutil.ignore_patterns(EIGEN_DRIVE)
+    )
     return tmp_path
 
 

@@ -62,8 +62,10 @@ def test_timestamps_are_10hz_with_nanoseconds():
 
 
 def test_oxts_packet_to_mercator_pose():
-    packet = kf.read_oxts_packet(real_sample("kitti_raw", "2011_09_26", DRIVE, "oxts", "data", "0000000000.txt"))
-    lat, lon, alt, roll, pitch, yaw = packet[:6]
+    packet = kf.read_oxts_packet(
+        real_sample("kitti_raw", "2011_09_26", DRIVE, "oxts", "data", "0000000000.txt")
+    )
+    lat, lon, alt, _roll, pitch, yaw = packet[:6]
     assert (lat, lon) == (49.015003823272, 8.4342971002335)
     T = oxts.packets_to_poses(packet[None])[0]
     s = math.cos(lat * math.pi / 180)
@@ -78,8 +80,11 @@ def test_oxts_packet_to_mercator_pose():
 
 
 def test_eigen_split_module_matches_reference():
-    rows = [ln.split() for ln in reference_file("kitti_eigen_test_files.txt").read_text().splitlines()
-            if ln.strip() and not ln.startswith("#")]
+    rows = [
+        ln.split()
+        for ln in reference_file("kitti_eigen_test_files.txt").read_text().splitlines()
+        if ln.strip() and not ln.startswith("#")
+    ]
     want = [(p.split("/image_02/")[0], int(p.rsplit("/", 1)[1][:-4]), f == "1") for p, f in rows]
     assert eigen_test_frames() == want
     assert len(want) == 697 and sum(b for *_, b in want) == 652

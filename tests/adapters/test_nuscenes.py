@@ -7,15 +7,15 @@ import shutil
 
 import numpy as np
 import pytest
+from fixtures.nuscenes import CAM_KEY, CAM_T_US, T_EGO_CAM, VERSION, T_W_ego, write_nuscenes
+from fixtures.scene import PARKED, WALL, check_motion_mask, check_sparse_depth
 
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import validate_records
-from fixtures.nuscenes import CAM_KEY, CAM_T_US, T_EGO_CAM, T_W_ego, VERSION, write_nuscenes
-from fixtures.scene import PARKED, WALL, check_motion_mask, check_sparse_depth
 from pipeline.adapters.nuscenes import NuScenesAdapter
 from pipeline.adapters.nuscenes_splits import split_scenes
 
-from .helpers import validate_all, by_sequence, read_depth, read_mask, reference_file
+from .helpers import by_sequence, read_depth, read_mask, reference_file, validate_all
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,9 @@ def test_poses_timestamps_intrinsics(nusc):
         assert r.timestamp_ns == (1531883530000000 + ts) * 1000
         assert (r.fx, r.fy, r.cx, r.cy, r.width, r.height) == (253.2, 253.2, 160.3, 91.1, 320, 180)
         assert r.extras["is_key_frame"] == (ts in CAM_KEY)
-    assert rows[0].image_path.startswith("samples/CAM_FRONT/") and rows[1].image_path.startswith("sweeps/CAM_FRONT/")
+    assert rows[0].image_path.startswith("samples/CAM_FRONT/") and rows[1].image_path.startswith(
+        "sweeps/CAM_FRONT/"
+    )
 
 
 def test_depth_from_nearest_lidar_sweep(nusc):
@@ -156,5 +158,10 @@ def test_split_module_matches_reference():
             split, name = ln.split()
             want.setdefault(split, set()).add(name)
     assert {s: set(split_scenes(s)) for s in want} == want
-    assert {s: len(v) for s, v in want.items()} == {"train": 700, "val": 150, "test": 150, "mini_train": 8,
-                                                     "mini_val": 2}
+    assert {s: len(v) for s, v in want.items()} == {
+        "train": 700,
+        "val": 150,
+        "test": 150,
+        "mini_train": 8,
+        "mini_val": 2,
+    }

@@ -8,17 +8,28 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+from fixtures.re10k import (
+    DRE_CLIP,
+    DRE_FRAMES,
+    DRE_FXFYCXCY,
+    DRE_SIZE,
+    DRE_TRAIN_CLIP,
+    RE10K_CLIP,
+    RE10K_INTR,
+    RE10K_SIZE,
+    RE10K_TS,
+    dre10k_mask,
+    re10k_c2w,
+    write_dre10k,
+    write_re10k,
+)
 
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import validate_records
-from fixtures.re10k import (
-    DRE_CLIP, DRE_FRAMES, DRE_FXFYCXCY, DRE_SIZE, DRE_TRAIN_CLIP, RE10K_CLIP, RE10K_INTR, RE10K_SIZE, RE10K_TS,
-    dre10k_mask, re10k_c2w, write_dre10k, write_re10k,
-)
 from pipeline.adapters.dre10k import DynamicRE10KAdapter
 from pipeline.adapters.re10k import RealEstate10KAdapter, read_camera_file
 
-from .helpers import validate_all, by_sequence, read_mask, real_sample
+from .helpers import by_sequence, read_mask, real_sample, validate_all
 
 # --- real camera files -----------------------------------------------------------------------------
 
@@ -34,8 +45,10 @@ def test_real_camera_files_parse():
         assert np.all(dt > 0) and dt.max() < 1.0
         # Subsampled video frames: every gap is a whole number of frames at one standard frame rate
         # (some files round timestamps to the millisecond, hence the tolerance).
-        assert any(np.all(np.abs(dt * fps - np.round(dt * fps)) < 0.06) for fps in (24000 / 1001, 24, 25, 30000 / 1001, 30,
-                                                                                       50, 60000 / 1001, 60)), dt
+        assert any(
+            np.all(np.abs(dt * fps - np.round(dt * fps)) < 0.06)
+            for fps in (24000 / 1001, 24, 25, 30000 / 1001, 30, 50, 60000 / 1001, 60)
+        ), dt
 
 
 def test_real_pixel_intrinsics_and_c2w(tmp_path):
@@ -53,8 +66,13 @@ def test_real_pixel_intrinsics_and_c2w(tmp_path):
     # First line of the file, by hand: 195562033 0.507650910 0.902490531 0.5 0.5 0 0 | 3x4 w2c.
     assert r.timestamp_ns == 195562033 * 1000
     assert (r.fx, r.fy, r.cx, r.cy) == pytest.approx((0.507650910 * 640, 0.902490531 * 360, 320.0, 180.0))
-    R = np.array([[0.999749303, -0.004518872, 0.021929268], [0.004613766, 0.999980211, -0.004278630],
-                  [-0.021909500, 0.004378735, 0.999750376]])
+    R = np.array(
+        [
+            [0.999749303, -0.004518872, 0.021929268],
+            [0.004613766, 0.999980211, -0.004278630],
+            [-0.021909500, 0.004378735, 0.999750376],
+        ]
+    )
     t = np.array([0.038810557, 0.328177052, -0.278403591])
     np.testing.assert_allclose(r.c2w()[:3, :3], R.T, atol=1e-12)
     np.testing.assert_allclose(r.c2w()[:3, 3], -R.T @ t, atol=1e-12)

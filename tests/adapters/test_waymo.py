@@ -8,18 +8,27 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from fixtures.scene import PARKED, WALL, check_motion_mask, check_sparse_depth
+from fixtures.waymo import (
+    CAM_DELAY_S,
+    FRAME_US,
+    M_WAYMO_CV,
+    SEGMENT,
+    SPLIT,
+    T0_US,
+    T_V_FRONT,
+    T_V_FRONT_LEFT,
+    T_W_vehicle,
+    write_waymo,
+)
 
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import validate_records
-from fixtures.scene import PARKED, WALL, check_motion_mask, check_sparse_depth
-from fixtures.waymo import (
-    CAM_DELAY_S, FRAME_US, M_WAYMO_CV, SEGMENT, SPLIT, T0_US, T_V_FRONT, T_V_FRONT_LEFT, T_W_vehicle, write_waymo,
-)
 from fr3d_core import rigid
 from pipeline.adapters import waymo_parquet as wp
 from pipeline.adapters.waymo import WaymoAdapter
 
-from .helpers import validate_all, by_sequence, read_depth, read_mask, real_sample
+from .helpers import by_sequence, read_depth, read_mask, real_sample, validate_all
 
 FRONT_SEQ = f"{SEGMENT}_FRONT"
 
@@ -59,7 +68,11 @@ def test_poses_intrinsics_timestamps(waymo):
 def test_lidar_depth_matches_scene(waymo):
     truth, adapter, res = waymo
     for k, r in enumerate(by_sequence(res.records)[FRONT_SEQ]):
-        assert r.depth_kind == "sparse" and "TOP" in r.extras["depth_source"] and "FRONT" in r.extras["depth_source"]
+        assert (
+            r.depth_kind == "sparse"
+            and "TOP" in r.extras["depth_source"]
+            and "FRONT" in r.extras["depth_source"]
+        )
         depth = read_depth(r.depth_path, truth.root, adapter.derived_root)
         # At the image pose's time; the moving box moved during the spin, so only static surfaces.
         counts = check_sparse_depth(depth, truth.camera(k), truth.scene, truth.frame_s[k] + CAM_DELAY_S)
@@ -173,15 +186,22 @@ def test_real_vehicle_pose_cadence_and_recentring():
     T = wp.transforms(t.column(wp.VP_TRANSFORM), str(path), wp.VP_TRANSFORM)
     assert T.shape == (199, 4, 4) and T.dtype == np.float64
     dt = np.diff(ts) / 1e6
-    assert np.all(dt > 0) and np.median(dt) == pytest.approx(0.1, abs=0.002) and (ts[-1] - ts[0]) / 1e6 == pytest.approx(19.8, abs=0.05)
+    assert (
+        np.all(dt > 0)
+        and np.median(dt) == pytest.approx(0.1, abs=0.002)
+        and (ts[-1] - ts[0]) / 1e6 == pytest.approx(19.8, abs=0.05)
+    )
     # Hand check on the raw numbers: frame 0 sits ~(860, 15569, -651) m from the world origin.
     raw0 = t.column(wp.VP_TRANSFORM)[0].as_py()
-    assert (raw0[3], raw0[7], raw0[11]) == pytest.approx((860.5947875976562, 15568.6748046875, -651.4409790039062))
+    assert (raw0[3], raw0[7], raw0[11]) == pytest.approx(
+        (860.5947875976562, 15568.6748046875, -651.4409790039062)
+    )
     rel = rigid.relative_to(T[0], T)
     np.testing.assert_allclose(rel[0], np.eye(4), atol=1e-6)
     # Re-centring keeps distances: |t_i - t_0| in the world equals |t_i| after re-centring.
-    np.testing.assert_allclose(np.linalg.norm(rel[:, :3, 3], axis=1), np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.linalg.norm(rel[:, :3, 3], axis=1), np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1), atol=1e-6
+    )
     # ...and matches a general matrix inverse (not the rigid shortcut).
     np.testing.assert_allclose(rel[1], np.linalg.inv(T[0]) @ T[1], atol=1e-6)
     assert rigid.orthonormality_error(rel) < 1e-5
