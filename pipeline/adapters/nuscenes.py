@@ -87,6 +87,7 @@ class NuScenesAdapter(DatasetAdapter):
         self.speed_threshold = float(options.get("speed_threshold", DEFAULT_SPEED_THRESHOLD_MPS))
         self._tables: dict[str, Tables] = {}
         self._rays: dict[tuple, np.ndarray] = {}
+        self._indexes: dict[str, dict] = {}
 
     # --- discovery ------------------------------------------------------------------------------
 
@@ -119,22 +120,38 @@ class NuScenesAdapter(DatasetAdapter):
         cs = t.get("calibrated_sensor", sd["calibrated_sensor_token"], f" (sample_data {sd['token']})")
         return t.get("sensor", cs["sensor_token"], f" (calibrated_sensor {cs['token']})")["channel"]
 
-    def _scene_sample_data(self, t: Tables, split: str) -> dict[str, tuple[list[dict], list[dict]]]:
-        """scene token -> (camera sample_data, lidar sample_data), each sorted by time, for the split."""
-        wanted = split_scenes(split)
-        scenes = {tok: s for tok, s in t.rows["scene"].items() if s["name"] in wanted}
-        out: dict[str, tuple[list[dict], list[dict]]] = {tok: ([], []) for tok in scenes}
+    def _index(self, t: Tables) -> dict:
+        """Per-scene groupings of the big tables, built once per release folder (trainval holds ~2.6 M
+        sample_data and ~1.2 M annotations, too many to walk once per scene)."""
+        key = str(t.folder)
+        if key in self._indexes:
+            return self._indexes[key]
+        sd_by_scene: dict[str, tuple[list[dict], list[dict]]] = {}
         for sd in t.rows["sample_data"].values():
             channel = self._channel(t, sd)
             if channel not in (self.camera, LIDAR_CHANNEL):
                 continue
             scene = t.get("sample", sd["sample_token"], f" (sample_data {sd['token']})")["scene_token"]
-            if scene in out:
-                out[scene][0 if channel == self.camera else 1].append(sd)
-        for cams, lidars in out.values():
+            sd_by_scene.setdefault(scene, ([], []))[0 if channel == self.camera else 1].append(sd)
+        for cams, lidars in sd_by_scene.values():
             cams.sort(key=lambda r: r["timestamp"])
             lidars.sort(key=lambda r: r["timestamp"])
-        return out
+        samples_by_scene: dict[str, list[dict]] = {}
+        for smp in t.rows["sample"].values():
+            samples_by_scene.setdefault(smp["scene_token"], []).append(smp)
+        for rows in samples_by_scene.values():
+            rows.sort(key=lambda r: r["timestamp"])
+        anns_by_sample: dict[str, dict[str, dict]] = {}
+        for a in t.rows.get("sample_annotation", {}).values():
+            anns_by_sample.setdefault(a["sample_token"], {})[a["instance_token"]] = a
+        self._indexes[key] = {"sd": sd_by_scene, "samples": samples_by_scene, "anns": anns_by_sample}
+        return self._indexes[key]
+
+    def _scene_sample_data(self, t: Tables, split: str) -> dict[str, tuple[list[dict], list[dict]]]:
+        """scene token -> (camera sample_data, lidar sample_data), each sorted by time, for the split."""
+        wanted = split_scenes(split)
+        sd = self._index(t)["sd"]
+        return {tok: sd.get(tok, ([], [])) for tok, s in t.rows["scene"].items() if s["name"] in wanted}
 
     # --- scanning -------------------------------------------------------------------------------
 
@@ -304,14 +321,9 @@ class NuScenesAdapter(DatasetAdapter):
         if not t.has("sample_annotation") or not t.has("attribute"):
             skipped.append(SkipRecord(where, "no sample_annotation/attribute tables: no motion masks"))
             return None
-        samples = sorted(
-            (s for s in t.rows["sample"].values() if s["scene_token"] == scene["token"]),
-            key=lambda s: s["timestamp"],
-        )
-        anns: dict[str, dict[str, dict]] = {s["token"]: {} for s in samples}
-        for a in t.rows["sample_annotation"].values():
-            if a["sample_token"] in anns:
-                anns[a["sample_token"]][a["instance_token"]] = a
+        index = self._index(t)
+        samples = index["samples"].get(scene["token"], [])
+        anns = {s["token"]: index["anns"].get(s["token"], {}) for s in samples}
         if not any(anns.values()):
             skipped.append(SkipRecord(where, "scene has no box annotations: no motion masks"))
             return None
