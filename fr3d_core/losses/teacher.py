@@ -1,0 +1,96 @@
+"""Supervised loss of the teacher on ground-truth geometry, in the spirit of CUT3R's training.
+
+Confidence-aware regression of the self-view and world-view pointmaps (DUSt3R/CUT3R: conf * error -
+alpha * log conf), a log-depth L1 term that speeds up metric depth on small models, a pose loss on the
+7-number pose encoding, and a light RGB term for the RGB head. Pointmap errors are divided by the mean
+ground-truth distance of the window, so near and far scenes weigh alike while predictions stay metric
+(the same factor divides prediction and ground truth, as CUT3R does for metric data).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class TeacherLossWeights:
+    conf_alpha: float = 0.2
+    self_points: float = 1.0
+    world_points: float = 1.0
+    log_depth: float = 1.0
+    pose_t: float = 1.0
+    pose_q: float = 1.0
+    rgb: float = 0.05
+
+
+def unproject_depth(depth: Tensor, K: Tensor) -> Tensor:
+    """Camera-frame points (..., H, W, 3) from z-depth (..., H, W) and intrinsics (..., 3, 3)."""
+    H, W = depth.shape[-2:]
+    v, u = torch.meshgrid(torch.arange(H, dtype=depth.dtype), torch.arange(W, dtype=depth.dtype), indexing="ij")
+    fx, fy = K[..., 0, 0, None, None], K[..., 1, 1, None, None]
+    cx, cy = K[..., 0, 2, None, None], K[..., 1, 2, None, None]
+    return torch.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], dim=-1)
+
+
+def matrix_to_quaternion(R: Tensor) -> Tensor:
+    """Unit quaternions (..., 4) as (w, x, y, z) with w >= 0 from rotation matrices (..., 3, 3)."""
+    m = R
+    w = torch.sqrt(torch.clamp(1 + m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2], min=1e-12)) / 2
+    x = torch.sqrt(torch.clamp(1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], min=1e-12)) / 2
+    y = torch.sqrt(torch.clamp(1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], min=1e-12)) / 2
+    z = torch.sqrt(torch.clamp(1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2], min=1e-12)) / 2
+    x = torch.copysign(x, m[..., 2, 1] - m[..., 1, 2])
+    y = torch.copysign(y, m[..., 0, 2] - m[..., 2, 0])
+    z = torch.copysign(z, m[..., 1, 0] - m[..., 0, 1])
+    q = torch.stack([w, x, y, z], dim=-1)
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def teacher_loss(out: dict[str, Tensor], gt: dict[str, Tensor], w: TeacherLossWeights = TeacherLossWeights()):
+    """Loss of one batch of windows.
+
+    Args:
+        out: the teacher's forward dict with a time axis: pts3d_self, pts3d_world (B, T, H, W, 3),
+            conf_self, conf_world, depth (B, T, H, W), pose_enc (B, T, 7), rgb (B, T, H, W, 3).
+        gt: depth (B, T, H, W) metres (0 = invalid), K (B, T, 3, 3), rel_c2w (B, T, 4, 4) camera-to-first
+            camera, rgb (B, T, H, W, 3) in [-1, 1].
+
+    Returns:
+        (total loss, dict of float parts for logging).
+    """
+    depth = gt["depth"]
+    valid = depth > 0
+    n_valid = valid.sum().clamp(min=1)
+    pts_self = unproject_depth(depth, gt["K"])
+    R, t = gt["rel_c2w"][..., :3, :3], gt["rel_c2w"][..., :3, 3]
+    pts_world = torch.einsum("btij,bthwj->bthwi", R, pts_self) + t[:, :, None, None, :]
+    # per-window scale: mean distance of valid world points
+    dist = pts_world.norm(dim=-1)
+    norm = (dist * valid).flatten(1).sum(1) / valid.flatten(1).sum(1).clamp(min=1)  # (B,)
+    norm = norm.clamp(min=1e-3)[:, None, None, None]
+
+    def conf_reg(pred, target, conf):
+        err = (pred - target).norm(dim=-1) / norm
+        term = conf * err - w.conf_alpha * torch.log(conf)
+        return (term * valid).sum() / n_valid, (err * valid).sum() / n_valid
+
+    l_self, e_self = conf_reg(out["pts3d_self"], pts_self, out["conf_self"])
+    l_world, e_world = conf_reg(out["pts3d_world"], pts_world, out["conf_world"])
+    pz = out["pts3d_self"][..., 2].clamp(min=1e-3)
+    l_logd = ((torch.log(pz) - torch.log(depth.clamp(min=1e-3))).abs() * valid).sum() / n_valid
+
+    pose = out["pose_enc"]
+    l_t = ((pose[..., :3] - t).abs().sum(-1) / norm[:, :, 0, 0]).mean()
+    q_gt = matrix_to_quaternion(R)
+    q = pose[..., 3:]
+    l_q = torch.minimum((q - q_gt).abs().sum(-1), (q + q_gt).abs().sum(-1)).mean()
+    l_rgb = (out["rgb"] - gt["rgb"]).abs().mean()
+
+    total = (w.self_points * l_self + w.world_points * l_world + w.log_depth * l_logd + w.pose_t * l_t
+             + w.pose_q * l_q + w.rgb * l_rgb)
+    parts = {"loss": total, "conf_self": l_self, "conf_world": l_world, "err_self": e_self, "err_world": e_world,
+             "log_depth": l_logd, "pose_t": l_t, "pose_q": l_q, "rgb": l_rgb}
+    return total, {k: float(v.detach()) for k, v in parts.items()}

@@ -1,0 +1,100 @@
+"""Load a manifest's frames (images, depth, masks, cameras) into memory, one sequence at a time."""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from cache_schema import constants as C
+from cache_schema.manifest import resolve_path
+from pipeline import images
+
+
+@dataclass
+class SequenceFrames:
+    """One sequence in memory. T frames of one size (H, W)."""
+
+    dataset: str
+    split: str
+    sequence_id: str
+    rgb: np.ndarray  # (T, H, W, 3) uint8
+    K: np.ndarray  # (T, 3, 3) float64
+    c2w: np.ndarray  # (T, 4, 4) float64
+    timestamps_ns: np.ndarray  # (T,) int64
+    depth: np.ndarray | None = None  # (T, H, W) float32, 0 = invalid
+    motion: np.ndarray | None = None  # (T, H, W) bool
+    instance: np.ndarray | None = None  # (T, H, W) uint16
+    extras: list[dict] | None = None
+
+    def __len__(self) -> int:
+        return len(self.rgb)
+
+
+def sequence_ids(table: pa.Table) -> list[str]:
+    """Sequence ids in manifest order."""
+    seen = {}
+    for s in table.column(C.COL_SEQUENCE).to_pylist():
+        seen.setdefault(s, None)
+    return list(seen)
+
+
+def load_sequences(
+    table: pa.Table,
+    dataset_root: Path,
+    sequences: list[str] | None = None,
+    depth: bool = True,
+    motion: bool = False,
+    instance: bool = False,
+    derived_root: Path | None = None,
+    threads: int = 2,
+) -> list[SequenceFrames]:
+    """Decode the frames of ``sequences`` (default all) of a manifest table.
+
+    PNG/JPEG decoding releases the GIL, so a small thread pool keeps both cores busy.
+    """
+    import json
+
+    wanted = sequences or sequence_ids(table)
+    rows = table.to_pylist()
+    by_seq: dict[str, list[dict]] = {s: [] for s in wanted}
+    for r in rows:
+        if r[C.COL_SEQUENCE] in by_seq:
+            by_seq[r[C.COL_SEQUENCE]].append(r)
+
+    def path(p):
+        return resolve_path(p, dataset_root, derived_root)
+
+    out = []
+    with ThreadPoolExecutor(threads) as pool:
+        for seq in wanted:
+            rs = sorted(by_seq[seq], key=lambda r: r[C.COL_FRAME])
+            if not rs:
+                raise KeyError(f"sequence {seq!r} is not in the manifest")
+            rgb = np.stack(list(pool.map(lambda r: images.read_rgb(path(r[C.COL_IMAGE])), rs)))
+            d = m = ins = None
+            if depth and rs[0][C.COL_DEPTH] is not None:
+                d = np.stack(list(pool.map(lambda r: images.read_depth(path(r[C.COL_DEPTH])), rs)))
+            if motion and rs[0][C.COL_MOTION] is not None:
+                m = np.stack(list(pool.map(lambda r: images.read_mask(path(r[C.COL_MOTION])), rs)))
+            if instance and rs[0][C.COL_INSTANCE] is not None:
+                ins = np.stack(list(pool.map(lambda r: images.read_instances(path(r[C.COL_INSTANCE])), rs)))
+            out.append(
+                SequenceFrames(
+                    dataset=rs[0][C.COL_DATASET],
+                    split=rs[0][C.COL_SPLIT],
+                    sequence_id=seq,
+                    rgb=rgb,
+                    K=np.stack([[[r["fx"], 0, r["cx"]], [0, r["fy"], r["cy"]], [0, 0, 1]] for r in rs]).astype(float),
+                    c2w=np.stack([np.asarray(r[C.COL_C2W]).reshape(4, 4) for r in rs]),
+                    timestamps_ns=np.asarray([r[C.COL_TIMESTAMP] for r in rs], dtype=np.int64),
+                    depth=d,
+                    motion=m,
+                    instance=ins,
+                    extras=[json.loads(r[C.COL_EXTRAS]) for r in rs],
+                )
+            )
+    return out

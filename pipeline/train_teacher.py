@@ -1,0 +1,273 @@
+"""The ``train-teacher`` stage: train the small CUT3R-architecture teacher on the synthetic world.
+
+Run layout under ``<out>`` (default ``$FR3D_CACHE/teacher/<preset>``)::
+
+    config.json                    the resolved TeacherTrainConfig
+    loss.csv                       step, lr, loss parts (one row per logged step)
+    loss.png                       the loss curve
+    checkpoints/000500/            model.safetensors (+ config), training_state.pt (optimizer, schedule)
+    checkpoints/last -> 000500     relative symlink to the newest complete checkpoint
+    teacher.safetensors            the final weights with the model config in the metadata
+
+Windows of consecutive frames (lengths drawn from ``window_lengths``, ``frames_per_step`` frames per
+step) are drawn from a generator seeded by (seed, step), so a resumed run sees exactly the batches an
+uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from fr3d_core.geometry import invert_rigid
+from fr3d_core.losses.teacher import TeacherLossWeights, teacher_loss
+from fr3d_core.teacher.checkpoint import load_teacher, save_teacher
+from fr3d_core.teacher.config import get_preset
+from fr3d_core.teacher.model import Teacher
+from fr3d_core.teacher.preprocess import apply_crop, plan_crop, transform_intrinsics
+from pipeline import paths
+from pipeline.atomic import atomic_path, write_json
+from pipeline.frames import SequenceFrames, load_sequences
+from pipeline.ingest import dataset_root_of, load_manifest
+
+
+@dataclass
+class TeacherTrainConfig:
+    """Settings of one teacher training run."""
+
+    preset: str = "cut3r-tiny"
+    model_overrides: dict = field(default_factory=dict)  # TeacherConfig fields to change (tests, ablations)
+    data: tuple[str, ...] = ("synthetic/teacher-train", "synthetic/train")  # dataset/split manifests
+    steps: int = 1000
+    frames_per_step: int = 32
+    window_lengths: tuple[int, ...] = (4, 8, 16)
+    lr: float = 1e-3
+    min_lr_ratio: float = 0.02
+    warmup_steps: int = 100
+    weight_decay: float = 0.05
+    grad_clip: float = 1.0
+    bf16: bool = False  # measured here: bf16 autocast makes the backward pass 5-10x slower on CPU
+    flip: bool = True
+    brightness_jitter: float = 0.2  # images scaled by a gain in [1 - j, 1 + j] per window
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 250
+    keep_checkpoints: int = 2
+    threads: int | None = None
+    out: str | None = None
+    loss: TeacherLossWeights = field(default_factory=TeacherLossWeights)
+
+    def out_dir(self) -> Path:
+        return Path(self.out) if self.out else paths.cache_root() / "teacher" / self.preset
+
+
+def load_training_sequences(specs: tuple[str, ...], long_side: int, log=print) -> list[dict]:
+    """Every sequence of the given dataset/split manifests, preprocessed to the teacher's input size.
+
+    Returns dicts of numpy arrays: rgb (T, 3, H, W) uint8, depth (T, H, W), K (T, 3, 3), c2w (T, 4, 4).
+    """
+    out = []
+    for spec in specs:
+        dataset, split = spec.split("/", 1)
+        table = load_manifest(dataset, split)
+        t0 = time.perf_counter()
+        seqs = load_sequences(table, dataset_root_of(table))
+        for s in seqs:
+            out.append(_prepare(s, long_side))
+        log(f"loaded {spec}: {len(seqs)} sequences, {sum(len(s) for s in seqs)} frames "
+            f"({time.perf_counter() - t0:.1f} s)")
+    return out
+
+
+def _prepare(s: SequenceFrames, long_side: int) -> dict:
+    H, W = s.rgb.shape[1:3]
+    rec = plan_crop((H, W), long_side)
+    rgb = torch.from_numpy(s.rgb).permute(0, 3, 1, 2)
+    if rec.out_size != (H, W) or rec.resized != (H, W):
+        rgb = apply_crop(rgb.float(), rec).round().clamp(0, 255).to(torch.uint8)
+        depth = apply_crop(torch.from_numpy(s.depth)[:, None], rec, mode="nearest-exact")[:, 0].numpy()
+    else:
+        depth = s.depth
+    K = transform_intrinsics(torch.from_numpy(s.K), rec).numpy()
+    return {"id": f"{s.split}/{s.sequence_id}", "rgb": rgb.numpy(), "depth": depth, "K": K, "c2w": s.c2w}
+
+
+_FLIP = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+
+def make_batch(seqs: list[dict], cfg: TeacherTrainConfig, step: int) -> dict[str, torch.Tensor]:
+    """The batch of ``step``: B windows of length L, deterministic in (seed, step)."""
+    rng = np.random.default_rng([cfg.seed, step])
+    L = int(rng.choice(cfg.window_lengths))
+    B = max(1, cfg.frames_per_step // L)
+    imgs, depths, Ks, rels = [], [], [], []
+    for _ in range(B):
+        s = seqs[rng.integers(len(seqs))]
+        T = len(s["rgb"])
+        L_ = min(L, T)
+        t0 = int(rng.integers(T - L_ + 1))
+        sl = slice(t0, t0 + L_)
+        img, dep, K = s["rgb"][sl], s["depth"][sl], s["K"][sl].copy()
+        rel = invert_rigid(s["c2w"][t0])[None] @ s["c2w"][sl]
+        if cfg.flip and rng.random() < 0.5:
+            # Mirror x in image, camera and world frames alike, so geometry stays consistent.
+            img, dep = img[..., ::-1], dep[..., ::-1]
+            K[:, 0, 2] = img.shape[-1] - 1 - K[:, 0, 2]
+            rel = _FLIP @ rel @ _FLIP
+        gain = rng.uniform(1 - cfg.brightness_jitter, 1 + cfg.brightness_jitter)
+        imgs.append(np.clip(img.astype(np.float32) * gain, 0, 255))
+        depths.append(dep)
+        Ks.append(K)
+        rels.append(rel)
+    images = torch.from_numpy(np.stack(imgs)) / 127.5 - 1.0  # (B, L, 3, H, W) in [-1, 1]
+    return {
+        "images": images,
+        "depth": torch.from_numpy(np.ascontiguousarray(np.stack(depths))).float(),
+        "K": torch.from_numpy(np.stack(Ks)).float(),
+        "rel_c2w": torch.from_numpy(np.stack(rels)).float(),
+        "rgb": images.permute(0, 1, 3, 4, 2),
+    }
+
+
+def lr_at(step: int, cfg: TeacherTrainConfig) -> float:
+    """Linear warmup, then cosine decay to min_lr_ratio * lr."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    p = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+
+
+def _save_checkpoint(run: Path, step: int, model, opt, keep: int) -> Path:
+    ck_root = run / "checkpoints"
+    target = ck_root / f"{step:06d}"
+    with atomic_path(target) as tmp:
+        tmp.mkdir()
+        save_teacher(model, tmp / "model.safetensors")
+        torch.save({"optimizer": opt.state_dict(), "step": step}, tmp / "training_state.pt")
+    link = ck_root / "last"
+    tmp_link = ck_root / ".last.tmp"
+    if tmp_link.is_symlink():
+        tmp_link.unlink()
+    os.symlink(target.name, tmp_link)
+    os.replace(tmp_link, link)
+    for old in sorted(p for p in ck_root.iterdir() if p.name.isdigit())[:-keep]:
+        shutil.rmtree(old)
+    return target
+
+
+def _resume(run: Path, model, opt) -> int:
+    last = run / "checkpoints" / "last"
+    if not last.exists():
+        return 0
+    model.load_state_dict(load_teacher(last / "model.safetensors").state_dict())
+    state = torch.load(last / "training_state.pt", weights_only=True)
+    opt.load_state_dict(state["optimizer"])
+    return int(state["step"])
+
+
+def plot_loss(csv_path: Path, png_path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(csv_path)))
+    if not rows:
+        return
+    steps = [int(r["step"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key in ("loss", "err_self", "err_world", "log_depth", "pose_t", "pose_q"):
+        ax.plot(steps, [float(r[key]) for r in rows], label=key, lw=1)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_title("teacher training")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(png_path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+
+
+def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> dict:
+    """Train (or resume) the teacher; returns the run folder, final weights and last losses."""
+    run = cfg.out_dir()
+    run.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    write_json(run / "config.json", asdict(cfg))
+    torch.manual_seed(cfg.seed)
+    mcfg = dataclasses.replace(get_preset(cfg.preset), **cfg.model_overrides)
+    model = Teacher(mcfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
+    start = _resume(run, model, opt)
+    if start:
+        log(f"resuming from step {start}")
+    if start >= cfg.steps:
+        log("already trained")
+    seqs = load_training_sequences(cfg.data, mcfg.long_side, log) if start < cfg.steps else []
+
+    csv_path = run / "loss.csv"
+    fields = ["step", "lr", "seconds", "loss", "conf_self", "conf_world", "err_self", "err_world", "log_depth",
+              "pose_t", "pose_q", "rgb"]
+    if start == 0 or not csv_path.exists():
+        with open(csv_path, "w", newline="") as f:
+            csv.writer(f).writerow(fields)
+    else:  # drop rows logged after the checkpoint we resume from
+        rows = [r for r in csv.DictReader(open(csv_path)) if int(r["step"]) <= start]
+        with open(csv_path, "w", newline="") as f:
+            wr = csv.DictWriter(f, fields)
+            wr.writeheader()
+            wr.writerows(rows)
+
+    model.train()
+    bar = tqdm(total=cfg.steps, initial=start, desc="train-teacher", unit="step", disable=not progress)
+    t_start = time.perf_counter()
+    last = {}
+    acc: dict[str, float] = {}
+    for step in range(start, cfg.steps):
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, cfg)
+        batch = make_batch(seqs, cfg, step)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            out = model(batch["images"])
+        out = {k: v.float() for k, v in out.items()}
+        loss, parts = teacher_loss(out, batch, cfg.loss)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite teacher loss at step {step}: {parts}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        for k, v in parts.items():
+            acc[k] = acc.get(k, 0.0) + v
+        acc["_n"] = acc.get("_n", 0) + 1
+        bar.update(1)
+        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+            n = acc.pop("_n")
+            last = {k: v / n for k, v in acc.items()}
+            acc = {}
+            with open(csv_path, "a", newline="") as f:
+                csv.writer(f).writerow([step + 1, f"{lr_at(step, cfg):.3e}", f"{time.perf_counter() - t_start:.1f}"]
+                                       + [f"{last[k]:.5f}" for k in fields[3:]])
+            bar.set_postfix(loss=f"{last['loss']:.3f}", depth=f"{last['log_depth']:.3f}")
+            if (step + 1) % (cfg.log_every * 10) == 0:
+                log(f"step {step + 1}/{cfg.steps}: " + ", ".join(f"{k} {v:.4f}" for k, v in last.items()))
+        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+            _save_checkpoint(run, step + 1, model, opt, cfg.keep_checkpoints)
+    bar.close()
+    final = run / "teacher.safetensors"
+    save_teacher(model, final)
+    plot_loss(csv_path, run / "loss.png")
+    return {"run": str(run), "weights": str(final), "steps": cfg.steps, "last": last,
+            "seconds": time.perf_counter() - t_start}

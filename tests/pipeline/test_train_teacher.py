@@ -1,0 +1,114 @@
+"""Teacher training: batches follow the data, the loss goes down, and a killed run resumes exactly."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from fr3d_core.geometry import invert_rigid
+from fr3d_core.teacher.checkpoint import load_teacher
+from pipeline import train_teacher as tt
+from pipeline.ingest import ingest_frames
+
+MICRO = dict(enc_dim=32, enc_depth=1, enc_heads=2, ray_enc_depth=1, dec_dim=32, dec_depth=2, dec_heads=2,
+             state_size=16, state_dec_heads=2, mem_size=8, mem_heads=2, dpt_dims=(8, 8, 8, 8), dpt_features=8,
+             dpt_head_dim=8)
+
+
+@pytest.fixture
+def ingested(tiny_world_copy, roots):
+    ingest_frames("synthetic", splits=["train", "val"], log=lambda *_: None)
+    return roots
+
+
+def _cfg(out, **kw):
+    base = dict(model_overrides=MICRO, data=("synthetic/train",), steps=4, frames_per_step=4, window_lengths=(2, 4),
+                warmup_steps=1, log_every=1, checkpoint_every=2, out=str(out), lr=3e-3)
+    base.update(kw)
+    return tt.TeacherTrainConfig(**base)
+
+
+def test_batches_are_windows_of_the_data_with_consistent_flips(ingested, tmp_path):
+    cfg = _cfg(tmp_path, flip=True, brightness_jitter=0.0)
+    seqs = tt.load_training_sequences(cfg.data, 224, log=lambda *_: None)
+    index = {s["rgb"][t].tobytes(): (s, t, False) for s in seqs for t in range(len(s["rgb"]))}
+    index.update({np.ascontiguousarray(s["rgb"][t][..., ::-1]).tobytes(): (s, t, True)
+                  for s in seqs for t in range(len(s["rgb"]))})
+    flips = set()
+    for step in range(8):
+        b = tt.make_batch(seqs, cfg, step)
+        B, L = b["images"].shape[:2]
+        assert B * L == cfg.frames_per_step and L in cfg.window_lengths
+        assert torch.allclose(b["rel_c2w"][:, 0], torch.eye(4).expand(B, 4, 4), atol=1e-5)
+        for i in range(B):
+            u8 = ((b["images"][i] + 1) * 127.5).round().to(torch.uint8).numpy()
+            s, t0, flip = index[u8[0].tobytes()]  # KeyError: not a frame of the data
+            flips.add(flip)
+            for k in range(L):  # consecutive frames of the same sequence, mirrored alike
+                ref = s["rgb"][t0 + k][..., ::-1] if flip else s["rgb"][t0 + k]
+                assert np.array_equal(u8[k], ref)
+                dep = s["depth"][t0 + k][..., ::-1] if flip else s["depth"][t0 + k]
+                assert np.array_equal(b["depth"][i, k].numpy(), dep)
+            rel = invert_rigid(s["c2w"][t0]) @ s["c2w"][t0 + L - 1]
+            if flip:
+                rel = tt._FLIP @ rel @ tt._FLIP
+                W = u8.shape[-1]
+                assert b["K"][i, 0, 0, 2].item() == pytest.approx(W - 1 - s["K"][t0][0, 2])
+            assert np.allclose(b["rel_c2w"][i, -1].numpy(), rel, atol=1e-4)
+    assert flips == {False, True}
+
+
+def test_resume_after_kill_equals_uninterrupted(ingested, tmp_path, monkeypatch):
+    full = tt.train_teacher(_cfg(tmp_path / "full"), progress=False, log=lambda *_: None)
+
+    real = tt.make_batch
+
+    def dies_at_step_3(seqs, cfg, step):
+        if step == 3:
+            raise KeyboardInterrupt("killed")
+        return real(seqs, cfg, step)
+
+    monkeypatch.setattr(tt, "make_batch", dies_at_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        tt.train_teacher(_cfg(tmp_path / "resumed"), progress=False, log=lambda *_: None)
+    monkeypatch.setattr(tt, "make_batch", real)
+    lines = []
+    resumed = tt.train_teacher(_cfg(tmp_path / "resumed"), progress=False, log=lines.append)
+    assert "resuming from step 2" in lines
+    a, b = load_teacher(full["weights"]).state_dict(), load_teacher(resumed["weights"]).state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+    def losses(run):
+        return [(r["step"], r["loss"]) for r in csv.DictReader(open(f"{run}/loss.csv"))]
+
+    assert losses(full["run"]) == losses(resumed["run"])
+    assert (tmp_path / "resumed" / "checkpoints" / "last").resolve().name == "000004"
+    assert (tmp_path / "full" / "loss.png").stat().st_size > 1000
+
+
+def test_loss_decreases_on_a_fixed_batch(ingested, tmp_path):
+    """The supervision is learnable: a few steps on one batch reduce depth and pose errors."""
+    cfg = _cfg(tmp_path, window_lengths=(4,), frames_per_step=4)
+    seqs = tt.load_training_sequences(cfg.data, 224, log=lambda *_: None)
+    batch = tt.make_batch(seqs, cfg, 0)
+    torch.manual_seed(0)
+    import dataclasses
+
+    from fr3d_core.losses.teacher import teacher_loss
+    from fr3d_core.teacher.config import get_preset
+    from fr3d_core.teacher.model import Teacher
+
+    model = Teacher(dataclasses.replace(get_preset("cut3r-tiny"), **MICRO))
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(15):
+        loss, parts = teacher_loss(model(batch["images"]), batch)
+        first = first or parts
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert parts["loss"] < 0.7 * first["loss"]
+    assert parts["log_depth"] < first["log_depth"]
