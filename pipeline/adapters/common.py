@@ -121,7 +121,9 @@ def image_size(path: Path, where: str | None = None) -> tuple[int, int]:
     where = where or str(path)
     try:
         with open(path, "rb") as f:
-            head = f.read(64 * 1024)
+            head = f.read(32)  # a PNG's size sits in its first 24 bytes
+            if head.startswith(b"\xff\xd8"):
+                head += f.read(64 * 1024)  # a JPEG's frame header follows its EXIF/JFIF segments
     except FileNotFoundError:
         raise ValidationError(where, "file does not exist") from None
     if head.startswith(_PNG_SIGNATURE):
