@@ -14,7 +14,7 @@ export PREFECT_SERVER_UI_ENABLED := false
 export PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW := ignore
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 90
 
-.PHONY: venv demo test bench lock render ingest clean-cache
+.PHONY: venv demo test bench lock render ingest clean-cache serve serve-stop
 
 venv: $(STAMP)
 
@@ -39,6 +39,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/render.py
+	$(BIN)/python bench/extract.py
 
 # Re-resolve the pinned versions from the current environment.
 lock: $(STAMP)
@@ -47,3 +48,20 @@ lock: $(STAMP)
 
 clean-cache:
 	rm -rf $(FR3D_CACHE)
+
+# Local Prefect server (127.0.0.1, SQLite under .prefect/, no UI, no telemetry) serving the stage deployments.
+PREFECT_PORT ?= 4200
+serve: $(STAMP)
+	mkdir -p $(PREFECT_HOME)
+	PREFECT_HOME=$(PREFECT_HOME) $(BIN)/prefect server start --host 127.0.0.1 --port $(PREFECT_PORT) --no-ui \
+	  > $(PREFECT_HOME)/server.log 2>&1 & echo $$! > $(PREFECT_HOME)/server.pid
+	for i in $$(seq 60); do curl -sf http://127.0.0.1:$(PREFECT_PORT)/api/health >/dev/null && break; sleep 1; done
+	PREFECT_API_URL=http://127.0.0.1:$(PREFECT_PORT)/api PREFECT_RUNNER_POLL_FREQUENCY=2 \
+	  $(BIN)/python -m flows.serve > $(PREFECT_HOME)/serve.log 2>&1 & echo $$! > $(PREFECT_HOME)/serve.pid
+	@echo "Prefect API on http://127.0.0.1:$(PREFECT_PORT)/api; deployments served (logs in $(PREFECT_HOME))."
+	@echo "export PREFECT_API_URL=http://127.0.0.1:$(PREFECT_PORT)/api, then e.g.:"
+	@echo "  prefect deployment run 'extract-tokens/default' --param split=val --watch"
+
+serve-stop:
+	-test -f $(PREFECT_HOME)/serve.pid && kill $$(cat $(PREFECT_HOME)/serve.pid); rm -f $(PREFECT_HOME)/serve.pid
+	-test -f $(PREFECT_HOME)/server.pid && kill $$(cat $(PREFECT_HOME)/server.pid); rm -f $(PREFECT_HOME)/server.pid

@@ -17,6 +17,9 @@ def _demo(args) -> int:
     summary = IngestSummary(ing["dataset"], ing["root"], [SplitIngest(**s) for s in ing["splits"]])
     print("\nManifest summary")
     print("\n".join(summary.lines()))
+    print("\nToken stores")
+    for t in result["tokens"]:
+        print(f"  {t['store']}: {t['frames']} frames extracted now, {t['bytes'] / 1e6:.1f} MB")
     return 0
 
 
@@ -25,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     p = sub.add_parser(
         "demo",
-        help="run the main job on the embedded default (render -> ingest -> summary)",
+        help="run the main job on the embedded default (render -> ingest -> extract tokens -> summary)",
         description="The whole pipeline on the embedded synthetic world, as Prefect flows.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )

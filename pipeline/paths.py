@@ -36,3 +36,12 @@ def tokens_dir(cache: Path | None = None) -> Path:
 
 def results_dir(cache: Path | None = None) -> Path:
     return (cache or cache_root()) / C.RESULTS_DIR
+
+
+# The small teacher trained by the project on the synthetic world ships with the code.
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+DEFAULT_TEACHER = "cut3r-tiny-synthetic.safetensors"
+
+
+def default_teacher_weights() -> Path:
+    return WEIGHTS_DIR / DEFAULT_TEACHER

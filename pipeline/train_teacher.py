@@ -205,6 +205,8 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
     run.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    # Denormal floats (tiny activations and gradients late in training) are very slow on x86 CPUs.
+    torch.set_flush_denormal(True)
     write_json(run / "config.json", asdict(cfg))
     torch.manual_seed(cfg.seed)
     mcfg = dataclasses.replace(get_preset(cfg.preset), **cfg.model_overrides)

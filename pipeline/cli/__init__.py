@@ -14,6 +14,8 @@ from cache_schema.errors import ValidationError
 COMMAND_MODULES = [
     "pipeline.cli.data",
     "pipeline.cli.teacher",
+    "pipeline.cli.teacher_training",
+    "pipeline.cli.tokens",
 ]
 
 

@@ -12,10 +12,7 @@ from fr3d_core.geometry import invert_rigid
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline import train_teacher as tt
 from pipeline.ingest import ingest_frames
-
-MICRO = dict(enc_dim=32, enc_depth=1, enc_heads=2, ray_enc_depth=1, dec_dim=32, dec_depth=2, dec_heads=2,
-             state_size=16, state_dec_heads=2, mem_size=8, mem_heads=2, dpt_dims=(8, 8, 8, 8), dpt_features=8,
-             dpt_head_dim=8)
+from tests.factories import MICRO
 
 
 @pytest.fixture
