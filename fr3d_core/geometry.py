@@ -1,11 +1,13 @@
 """Camera geometry in OpenCV conventions (x right, y down, z forward; pixel centres at integers).
 
-All functions are numpy, float64 unless the input is float32, and batch over leading axes.
+All functions are numpy and batch over leading axes. Rigid transforms live in ``fr3d_core.rigid``.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from fr3d_core import rigid
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -35,36 +37,6 @@ def project(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([u, v], axis=-1), z
 
 
-def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 rigid transform to points (..., 3)."""
-    return points @ T[:3, :3].T + T[:3, 3]
-
-
-def invert_rigid(T: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms (..., 4, 4) without a general matrix inverse."""
-    R = T[..., :3, :3]
-    t = T[..., :3, 3]
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(R, -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -(Rt @ t[..., None])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """4x4 transform from a rotation (3, 3) and a translation (3,)."""
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
-    return T
-
-
-def rot_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def relative_to_first(c2w: np.ndarray) -> np.ndarray:
     """Express poses (N, 4, 4) in the first pose's frame (so pose 0 becomes the identity)."""
-    return invert_rigid(c2w[0])[None] @ c2w
+    return rigid.relative_to(c2w[0], c2w)

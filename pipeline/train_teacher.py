@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from fr3d_core.geometry import invert_rigid
+from fr3d_core import rigid
 from fr3d_core.losses.teacher import TeacherLossWeights, teacher_loss
 from fr3d_core.teacher.checkpoint import load_teacher, save_teacher
 from fr3d_core.teacher.config import get_preset
@@ -119,7 +119,7 @@ def make_batch(seqs: list[dict], cfg: TeacherTrainConfig, step: int) -> dict[str
         t0 = int(rng.integers(T - L_ + 1))
         sl = slice(t0, t0 + L_)
         img, dep, K = s["rgb"][sl], s["depth"][sl], s["K"][sl].copy()
-        rel = invert_rigid(s["c2w"][t0])[None] @ s["c2w"][sl]
+        rel = rigid.invert(s["c2w"][t0])[None] @ s["c2w"][sl]
         if cfg.flip and rng.random() < 0.5:
             # Mirror x in image, camera and world frames alike, so geometry stays consistent.
             img, dep = img[..., ::-1], dep[..., ::-1]

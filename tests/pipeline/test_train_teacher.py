@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from fr3d_core.geometry import invert_rigid
+from fr3d_core import rigid
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline import train_teacher as tt
 from pipeline.ingest import ingest_frames
@@ -49,7 +49,7 @@ def test_batches_are_windows_of_the_data_with_consistent_flips(ingested, tmp_pat
                 assert np.array_equal(u8[k], ref)
                 dep = s["depth"][t0 + k][..., ::-1] if flip else s["depth"][t0 + k]
                 assert np.array_equal(b["depth"][i, k].numpy(), dep)
-            rel = invert_rigid(s["c2w"][t0]) @ s["c2w"][t0 + L - 1]
+            rel = rigid.invert(s["c2w"][t0]) @ s["c2w"][t0 + L - 1]
             if flip:
                 rel = tt._FLIP @ rel @ tt._FLIP
                 W = u8.shape[-1]

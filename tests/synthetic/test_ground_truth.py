@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fr3d_core.geometry import intrinsics_matrix, invert_rigid, project, transform_points, unproject
+from fr3d_core import rigid
+from fr3d_core.geometry import intrinsics_matrix, project, unproject
 from fr3d_core.synthetic import make_scenario, render_frame
 from fr3d_core.synthetic.config import tiny_world
 from pipeline import images
@@ -51,8 +52,8 @@ def test_static_pixels_reproject_exactly(tiny_world_dir, split):
         s0 &= images.read_instances(seq_dir / "instance" / f"frame_{t:04d}.png") == 0
         s1 = images.read_instances(seq_dir / "instance" / f"frame_{t + 1:04d}.png") == 0
         pts = unproject(d0, K)[(d0 > 0) & (d0 < 80) & s0]
-        world_pts = transform_points(c2w[t], pts)
-        uv1, z1 = project(transform_points(invert_rigid(c2w[t + 1]), world_pts), K)
+        world_pts = rigid.apply(c2w[t], pts)
+        uv1, z1 = project(rigid.apply(rigid.invert(c2w[t + 1]), world_pts), K)
         ok = (z1 > 0.5) & _smooth_static_neighbourhood(d1, s1, uv1)
         # Inverse depth is linear in pixel coordinates on planar faces: interpolate it, not depth.
         d1_at = 1.0 / _bilinear(1.0 / np.where(d1 > 0, d1, 1.0), uv1[ok])
@@ -68,7 +69,7 @@ def test_static_pixels_reproject_exactly(tiny_world_dir, split):
         assert np.median(rel) < 0.001
         # Round trip: unproject at the reprojected position with t+1's depth, back into frame t.
         back = unproject_at(uv1[ok], d1_at, K)
-        uv0, _ = project(transform_points(invert_rigid(c2w[t]) @ c2w[t + 1], back), K)
+        uv0, _ = project(rigid.apply(rigid.invert(c2w[t]) @ c2w[t + 1], back), K)
         uv0_expected, _ = project(pts[ok], K)
         px = np.linalg.norm(uv0 - uv0_expected, axis=1)
         assert np.percentile(px, 99) < 0.5, f"{split} frame {t}: pixel error p99 {np.percentile(px, 99):.3f}"
