@@ -17,6 +17,7 @@ This is the only module of the package that touches files.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -87,15 +88,30 @@ def safe_torch_load(path: str | os.PathLike) -> object:
         unknown = torch.serialization.get_unsafe_globals_in_checkpoint(str(path))
         with torch.serialization.safe_globals([(_stand_in(name), name) for name in unknown]):
             return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except (RuntimeError, ValueError, EOFError, OSError, pickle.UnpicklingError) as e:
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(path, f"refused: the pickle asks for code that is never run: {_reason(e)}") from e
+    except (RuntimeError, ValueError, EOFError, OSError) as e:
         raise CheckpointError(path, f"not a readable torch checkpoint (truncated or corrupt?): {e}") from e
+
+
+def _reason(e: Exception) -> str:
+    """The line of torch's weights-only error that says what was refused (it also suggests
+    ``weights_only=False``, which is exactly what must not be done here)."""
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    telling = [line for line in lines if re.search(r"GLOBAL|global|Can only|reduce|persistent", line)]
+    return (telling or lines or [type(e).__name__])[0]
 
 
 def expected_shapes(config: TeacherConfig) -> dict[str, tuple[int, ...]]:
     """Every state-dict key of a Teacher with this config and its shape (built on the meta device)."""
+    return dict(_expected_shapes(config))
+
+
+@functools.lru_cache(maxsize=8)
+def _expected_shapes(config: TeacherConfig) -> tuple[tuple[str, tuple[int, ...]], ...]:
     with torch.device("meta"):
         model = Teacher(config)
-    return {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    return tuple((k, tuple(v.shape)) for k, v in model.state_dict().items())
 
 
 def _listing(keys: Iterable[str]) -> str:
@@ -221,7 +237,7 @@ def read_teacher_header(path: str | os.PathLike) -> tuple[TeacherConfig, dict[st
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
-            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f}
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 (not iterable)
     except (SafetensorError, OSError) as e:
         raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from e
     if meta.get("format") != FORMAT_NAME or "config" not in meta:

@@ -12,6 +12,8 @@ everywhere; images are (B, 3, H, W) in [-1, 1] with H and W multiples of 16 (see
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor, nn
 
@@ -109,6 +111,7 @@ class Teacher(nn.Module):
         Returns:
             EncodedFrame: tokens (B, N, C_enc), pos (N, 2), grid (h, w), N = h * w.
         """
+        images = images.to(self.patch_embed.proj.weight.dtype)
         return run_encoder(images, self.patch_embed, self.enc_blocks, self.enc_norm)
 
     def encode_raymap(self, raymap: Tensor, add_masked_img_token: bool = False) -> EncodedFrame:
@@ -119,6 +122,7 @@ class Teacher(nn.Module):
             add_masked_img_token: add ``masked_img_token`` as the training path does for ray-only views;
                 the official step-wise inference paths leave it out.
         """
+        raymap = raymap.to(self.patch_embed_ray_map.proj.weight.dtype)
         enc = run_encoder(raymap, self.patch_embed_ray_map, self.enc_blocks_ray_map, self.enc_norm_ray_map)
         if add_masked_img_token:
             enc.tokens = enc.tokens + self.masked_img_token
@@ -184,7 +188,8 @@ class Teacher(nn.Module):
         """Heads on one frame's tokens (from :meth:`step` or forecast by a student).
 
         Args:
-            tokens: pose (B, D_dec) and spatial (B, h, w, C_spatial); the image is (16h, 16w).
+            tokens: pose (B, D_dec) and spatial (B, h, w, C_spatial), any float dtype (cached tokens are
+                often half precision); the image is (16h, 16w).
             with_intrinsics: also estimate the focal length (10 reweighting passes over the pointmap).
 
         Returns:
@@ -194,7 +199,8 @@ class Teacher(nn.Module):
             camera-to-world in the first frame's OpenCV camera frame; intrinsics (B, 3, 3) if asked for.
             All float32.
         """
-        out = self.downstream_head(tokens.pose, tokens.spatial)
+        dtype = self.pose_token.dtype
+        out = self.downstream_head(tokens.pose.to(dtype), tokens.spatial.to(dtype))
         out["depth"] = out["pts3d_self"][..., 2]
         out["camera_pose"] = pose_to_matrix(out["pose_enc"])
         if with_intrinsics:
@@ -267,12 +273,12 @@ def token_shapes(
         encoder (B, N, C_enc), state (B, S, D_dec), memory (B, M, 2 D_dec), pose (B, D_dec),
         spatial (B, h, w, C_spatial).
     """
+    model = _meta_teacher(config)
     with torch.device("meta"):
-        model = Teacher(config)
         encoded = model.encode(torch.empty(batch, 3, height, width))
         state, memory = model.init_state(batch)
+        memory = PoseMemory(memory.tokens, primed=True)  # a later frame: exercise the memory read too
         tokens, state, memory = model.step(state, memory, encoded)
-        tokens, state, memory = model.step(state, memory, encoded)  # second frame: the memory-read path
     return {
         "encoder": tuple(encoded.tokens.shape),
         "state": tuple(state.shape),
@@ -280,3 +286,9 @@ def token_shapes(
         "pose": tuple(tokens.pose.shape),
         "spatial": tuple(tokens.spatial.shape),
     }
+
+
+@functools.lru_cache(maxsize=4)
+def _meta_teacher(config: TeacherConfig) -> Teacher:
+    with torch.device("meta"):
+        return Teacher(config)
