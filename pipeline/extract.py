@@ -50,8 +50,9 @@ CODECS = {
     "blosc-zstd3-shuffle": lambda: BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"),
     "blosc-zstd3-bitshuffle": lambda: BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle"),
 }
-# Chosen by bench/extract.py on real teacher tokens (see docs/results of that bench).
-DEFAULT_CODEC = "zstd1"
+# Chosen by bench/extract.py on the shipped teacher's tokens: best ratio (1.11 vs 1.06 for zstd1) at about
+# the same write speed; extraction is bound by the teacher, not the codec.
+DEFAULT_CODEC = "blosc-zstd3-bitshuffle"
 
 
 class StaleStoreError(ValidationError):
@@ -213,6 +214,17 @@ def open_or_create_store(path: Path, attrs: dict, seqs: list[dict], overwrite: b
 # ----------------------------------------------------------------------------------------- extraction
 
 _TEACHERS: dict[str, torch.nn.Module] = {}
+_MANIFESTS: dict[tuple, object] = {}
+
+
+def _manifest(dataset: str, split: str):
+    """The split's manifest, read and validated once per worker process (and again if the file changed)."""
+    path = manifest_path(dataset, split)
+    key = (dataset, split, path.stat().st_mtime_ns)
+    if key not in _MANIFESTS:
+        _MANIFESTS.clear()
+        _MANIFESTS[key] = load_manifest(dataset, split)
+    return _MANIFESTS[key]
 
 
 def _teacher(weights: str, sha: str):
@@ -255,8 +267,10 @@ def extract_sequence(store: str, seq_index: int, threads: int | None = None) -> 
     if g[TS.SEQ_COMPLETE][seq_index]:
         return {"sequence": sid, "frames": 0, "seconds": 0.0, "skipped": True}
     offset, length = int(g[TS.SEQ_OFFSET][seq_index]), int(g[TS.SEQ_LENGTH][seq_index])
-    table = load_manifest(attrs["dataset"], attrs["split"])
-    seq = load_sequences(table, dataset_root_of(table), sequences=[sid], depth=False)[0]
+    table = _manifest(attrs["dataset"], attrs["split"])
+    rows = g[TS.MANIFEST_ROW][offset : offset + length]
+    # only this sequence's rows: per-sequence cost must not grow with the size of the split
+    seq = load_sequences(table.take(rows), dataset_root_of(table), sequences=[sid], depth=False)[0]
     from fr3d_core.teacher.preprocess import CropRecord, apply_crop
 
     crop = CropRecord(**{k: tuple(v) if isinstance(v, list) else v for k, v in attrs["crop"].items()})

@@ -39,7 +39,7 @@ def test_store_layout_index_and_tokens_equal_a_direct_run(setup):
     s = extract_tokens(ExtractConfig(split="val", weights=str(setup)), **quiet)
     attrs = TS.validate_token_store(s.store)
     assert attrs["teacher_preset"] == "cut3r-micro" and attrs["input_size"] == [144, 224]
-    assert attrs["manifest_fingerprint"] and attrs["codec"] == "zstd1" and attrs["weights_sha256"]
+    assert attrs["manifest_fingerprint"] and attrs["codec"] == "blosc-zstd3-bitshuffle" and attrs["weights_sha256"]
     g = zarr.open_group(s.store, mode="r")
     assert g["spatial"].shape == (12, 9, 14, 32 + 3 * 32) and g["spatial"].dtype == np.float16
     assert g["spatial"].chunks == (1, 9, 14, 128) and g["pose"].shape == (12, 32)
