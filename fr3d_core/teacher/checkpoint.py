@@ -89,7 +89,9 @@ def safe_torch_load(path: str | os.PathLike) -> object:
         with torch.serialization.safe_globals([(_stand_in(name), name) for name in unknown]):
             return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except pickle.UnpicklingError as e:
-        raise CheckpointError(path, f"refused: the pickle asks for code that is never run: {_reason(e)}") from e
+        raise CheckpointError(
+            path, f"refused: the pickle asks for code that is never run: {_reason(e)}"
+        ) from e
     except (RuntimeError, ValueError, EOFError, OSError) as e:
         raise CheckpointError(path, f"not a readable torch checkpoint (truncated or corrupt?): {e}") from e
 

@@ -22,20 +22,22 @@ def estimate_focal(pts3d: Tensor, iters: int = 10) -> Tensor:
         (B,) float32 focal lengths.
     """
     B, H, W, _ = pts3d.shape
-    pts3d = pts3d.float()
+    pts3d = pts3d.float().reshape(B, H * W, 3)
     v, u = torch.meshgrid(
         torch.arange(H, device=pts3d.device, dtype=torch.float32),
         torch.arange(W, device=pts3d.device, dtype=torch.float32),
         indexing="ij",
     )
-    p = torch.stack([u - W // 2, v - H // 2], dim=-1).reshape(1, -1, 2)  # (1, HW, 2)
+    px, py = (u - W // 2).reshape(1, -1), (v - H // 2).reshape(1, -1)  # (1, HW) centred pixels
+    # x and y are kept apart: reductions over a trailing axis of size 2 are slow on CPU.
     # Points at Z = 0 give inf/nan rays; zero them so they pull towards neither side.
-    a = (pts3d[..., :2] / pts3d[..., 2:3]).nan_to_num(nan=0.0, posinf=0.0, neginf=0.0).reshape(B, -1, 2)
-    a_p = (a * p).sum(-1)  # (B, HW)
-    a_a = a.square().sum(-1)
+    ax, ay = (pts3d[..., :2] / pts3d[..., 2:]).nan_to_num(nan=0.0, posinf=0.0, neginf=0.0).unbind(-1)
+    a_p = ax * px + ay * py  # (B, HW)
+    a_a = ax * ax + ay * ay
     focal = a_p.mean(1) / a_a.mean(1)
     for _ in range(iters):
-        weight = (p - focal[:, None, None] * a).norm(dim=-1).clamp(min=1e-8).reciprocal()
+        f = focal[:, None]
+        weight = torch.hypot(px - f * ax, py - f * ay).clamp(min=1e-8).reciprocal()
         focal = (weight * a_p).mean(1) / (weight * a_a).mean(1)
     return focal
 

@@ -93,7 +93,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "fr3d teacher .safetensors, map it strictly onto its preset, and print the preset, the "
             "number of tensors and parameters loaded, and the pose / spatial token shapes for one input size."
         ),
-        formatter_class=fmt,
+        formatter_class=argparse.HelpFormatter,  # the defaults depend on the file, so the help text says them
     )
     q.add_argument(
         "checkpoint",
