@@ -57,7 +57,7 @@ class TeacherTrainConfig:
     warmup_steps: int = 100
     weight_decay: float = 0.05
     grad_clip: float = 1.0
-    bf16: bool = False  # measured here: bf16 autocast makes the backward pass 5-10x slower on CPU
+    bf16: bool = False  # bf16 autocast gave no real gain here (1.7 vs 1.8 s per step quiet; far slower under load)
     flip: bool = True
     brightness_jitter: float = 0.2  # images scaled by a gain in [1 - j, 1 + j] per window
     seed: int = 0
