@@ -11,7 +11,7 @@ import torch
 from fr3d_core.geometry import relative_to_first
 from fr3d_core.metrics import depth_errors, pose_errors
 from fr3d_core.teacher.checkpoint import load_teacher
-from pipeline import paths
+from pipeline import images, paths
 from pipeline.atomic import write_json
 from pipeline.frames import load_sequences, sequence_ids
 from pipeline.ingest import dataset_root_of, load_manifest
@@ -34,7 +34,8 @@ def evaluate_teacher(
 
     Returns ``{split: {"depth": {align: {abs_rel, delta1}}, "pose": {ate, rpe_t, rpe_r}, "frames", ...}}``
     (means over frames for depth, over sequences for pose), also written as JSON to ``out``
-    (default ``$FR3D_CACHE/results/teacher/<weights stem>.json``).
+    (default ``$FR3D_CACHE/results/teacher/<weights stem>.json``), with a PNG per split beside it
+    (rows: RGB, GT depth, predicted depth for four frames of the first sequence).
     """
     model = load_teacher(weights).freeze()
     long_side = model.config.long_side
@@ -46,10 +47,11 @@ def evaluate_teacher(
         per_align = {a: {"abs_rel": [], "delta1": []} for a in DEPTH_ALIGNMENTS}
         poses = {"ate": [], "rpe_t": [], "rpe_r": []}
         frames = 0
+        panel = None
         for seq in load_sequences(table, dataset_root_of(table), sequences=ids):
             s = _prepare(seq, long_side)
-            images = torch.from_numpy(s["rgb"]).float()[None] / 127.5 - 1.0
-            pred = model(images)
+            x = torch.from_numpy(s["rgb"]).float()[None] / 127.5 - 1.0  # (1, T, 3, H, W)
+            pred = model(x)
             depth = pred["depth"][0].numpy()
             for t in range(len(depth)):
                 for a in DEPTH_ALIGNMENTS:
@@ -61,6 +63,11 @@ def evaluate_teacher(
             for k in poses:
                 poses[k].append(p[k])
             frames += len(depth)
+            if panel is None:  # quick-look figure of the first sequence: RGB, GT depth, predicted depth
+                ts = np.linspace(0, len(depth) - 1, 4).astype(int)
+                rgb = s["rgb"].transpose(0, 2, 3, 1)
+                panel = [[rgb[t] for t in ts], [images.colourise_depth(s["depth"][t]) for t in ts],
+                         [images.colourise_depth(depth[t]) for t in ts]]
         results[split] = {
             "depth": {a: {k: float(np.mean(v)) for k, v in m.items()} for a, m in per_align.items()},
             "pose": {k: float(np.mean(v)) for k, v in poses.items()},
@@ -68,6 +75,9 @@ def evaluate_teacher(
             "sequences": len(ids),
             "input_size": list(s["rgb"].shape[-2:]),
         }
+        stem = Path(out).stem if out else Path(weights).stem
+        fig_dir = Path(out).parent if out else paths.results_dir() / "teacher"
+        images.write_panel(fig_dir / f"{stem}_{split}.png", panel)
         r = results[split]
         log(f"teacher on {dataset}/{split}: AbsRel {r['depth']['scale_shift']['abs_rel']:.3f} / "
             f"d1 {r['depth']['scale_shift']['delta1']:.3f} (scale+shift), metric AbsRel "

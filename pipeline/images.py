@@ -81,3 +81,21 @@ def read_instances(path: Path) -> np.ndarray:
     if img.dtype != np.uint16:
         raise ValidationError(str(path), f"instance PNG must be uint16, got {img.dtype}")
     return img
+
+
+def colourise_depth(depth_m: np.ndarray, max_depth: float = 80.0) -> np.ndarray:
+    """(H, W) metres -> (H, W, 3) uint8 RGB (turbo on inverse depth, 2 m = red, max_depth = blue; invalid = black)."""
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    near = 2.0
+    inv = 1.0 / np.clip(np.where(valid, depth_m, max_depth), near, max_depth)
+    scaled = (inv - 1.0 / max_depth) / (1.0 / near - 1.0 / max_depth)  # 0 at max_depth, 1 at 2 m
+    u8 = np.clip(np.sqrt(scaled) * 255.0, 0, 255).astype(np.uint8)  # sqrt spreads the far range
+    rgb = cv2.applyColorMap(u8, cv2.COLORMAP_TURBO)[..., ::-1].copy()
+    rgb[~valid] = 0
+    return rgb
+
+
+def write_panel(path: Path, rows: list[list[np.ndarray]]) -> None:
+    """Write rows of equally sized (H, W, 3) uint8 tiles as one PNG (a quick-look figure)."""
+    img = np.concatenate([np.concatenate(r, axis=1) for r in rows], axis=0)
+    write_rgb(Path(path), img)
