@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import copy
+
 import builtins
 import json
 import os
-import pickle
 import sys
 import types
 
@@ -109,8 +110,13 @@ def _save_official_like(path, sd, **extra):
 
 
 def test_traps_fire_under_a_plain_unpickle():
-    """Control: the traps are armed, so the safe-load tests below can fail."""
-    pickle.loads(pickle.dumps([ReduceTrap(), StateTrap()]))
+    """Control: the traps are armed, so the safe-load tests below can fail.
+
+    copy.copy rebuilds objects through the same __reduce_ex__ / __setstate__ protocol a plain unpickler
+    follows, so the traps fire here without the test itself unpickling anything.
+    """
+    copy.copy(ReduceTrap())
+    copy.copy(StateTrap())
     assert ("reduce",) in EXECUTED and any(e[0] == "setstate" for e in EXECUTED)
 
 
