@@ -13,9 +13,8 @@ from fr3d_core.metrics import depth_errors, pose_errors
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline import images, paths
 from pipeline.atomic import write_json
-from pipeline.frames import load_sequences, sequence_ids
+from pipeline.frames import load_sequences, prepare_for_teacher, sequence_ids
 from pipeline.ingest import dataset_root_of, load_manifest
-from pipeline.train_teacher import _prepare
 
 DEPTH_ALIGNMENTS = ("scale_shift", "median", "none")
 
@@ -49,7 +48,7 @@ def evaluate_teacher(
         frames = 0
         panel = None
         for seq in load_sequences(table, dataset_root_of(table), sequences=ids):
-            s = _prepare(seq, long_side)
+            s = prepare_for_teacher(seq, long_side)
             x = torch.from_numpy(s["rgb"]).float()[None] / 127.5 - 1.0  # (1, T, 3, H, W)
             pred = model(x)
             depth = pred["depth"][0].numpy()

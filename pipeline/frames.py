@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import json
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import torch
 
 from cache_schema import constants as C
 from cache_schema.manifest import resolve_path
+from fr3d_core.teacher.preprocess import apply_crop, plan_crop, transform_intrinsics
 from pipeline import images
 
 
@@ -56,8 +59,6 @@ def load_sequences(
 
     PNG/JPEG decoding releases the GIL, so a small thread pool keeps both cores busy.
     """
-    import json
-
     wanted = sequences or sequence_ids(table)
     rows = table.to_pylist()
     by_seq: dict[str, list[dict]] = {s: [] for s in wanted}
@@ -98,3 +99,20 @@ def load_sequences(
                 )
             )
     return out
+
+
+def prepare_for_teacher(s: SequenceFrames, long_side: int) -> dict:
+    """A sequence resized and cropped as the teacher expects, with depth and intrinsics to match.
+
+    Returns numpy arrays: rgb (T, 3, H, W) uint8, depth (T, H, W) (nearest resampling), K (T, 3, 3), c2w.
+    """
+    H, W = s.rgb.shape[1:3]
+    rec = plan_crop((H, W), long_side)
+    rgb = torch.from_numpy(s.rgb).permute(0, 3, 1, 2)
+    if rec.out_size != (H, W) or rec.resized != (H, W):
+        rgb = apply_crop(rgb.float(), rec).round().clamp(0, 255).to(torch.uint8)
+        depth = apply_crop(torch.from_numpy(s.depth)[:, None], rec, mode="nearest-exact")[:, 0].numpy()
+    else:
+        depth = s.depth
+    K = transform_intrinsics(torch.from_numpy(s.K), rec).numpy()
+    return {"id": f"{s.split}/{s.sequence_id}", "rgb": rgb.numpy(), "depth": depth, "K": K, "c2w": s.c2w}

@@ -35,10 +35,9 @@ from fr3d_core.losses.teacher import TeacherLossWeights, teacher_loss
 from fr3d_core.teacher.checkpoint import load_teacher, save_teacher
 from fr3d_core.teacher.config import get_preset
 from fr3d_core.teacher.model import Teacher
-from fr3d_core.teacher.preprocess import apply_crop, plan_crop, transform_intrinsics
 from pipeline import paths
 from pipeline.atomic import atomic_path, write_json
-from pipeline.frames import SequenceFrames, load_sequences
+from pipeline.frames import load_sequences, prepare_for_teacher
 from pipeline.ingest import dataset_root_of, load_manifest
 
 
@@ -84,23 +83,10 @@ def load_training_sequences(specs: tuple[str, ...], long_side: int, log=print) -
         t0 = time.perf_counter()
         seqs = load_sequences(table, dataset_root_of(table))
         for s in seqs:
-            out.append(_prepare(s, long_side))
+            out.append(prepare_for_teacher(s, long_side))
         log(f"loaded {spec}: {len(seqs)} sequences, {sum(len(s) for s in seqs)} frames "
             f"({time.perf_counter() - t0:.1f} s)")
     return out
-
-
-def _prepare(s: SequenceFrames, long_side: int) -> dict:
-    H, W = s.rgb.shape[1:3]
-    rec = plan_crop((H, W), long_side)
-    rgb = torch.from_numpy(s.rgb).permute(0, 3, 1, 2)
-    if rec.out_size != (H, W) or rec.resized != (H, W):
-        rgb = apply_crop(rgb.float(), rec).round().clamp(0, 255).to(torch.uint8)
-        depth = apply_crop(torch.from_numpy(s.depth)[:, None], rec, mode="nearest-exact")[:, 0].numpy()
-    else:
-        depth = s.depth
-    K = transform_intrinsics(torch.from_numpy(s.K), rec).numpy()
-    return {"id": f"{s.split}/{s.sequence_id}", "rgb": rgb.numpy(), "depth": depth, "K": K, "c2w": s.c2w}
 
 
 _FLIP = np.diag([-1.0, 1.0, 1.0, 1.0])
