@@ -4,7 +4,15 @@ Depth: AbsRel, SqRel, RMSE, log-RMSE, delta<1.25^k on valid ground-truth pixels 
 after per-frame least-squares scale-and-shift alignment, GT median scaling, or none.
 Pose: ATE, RPE_t, RPE_R (degrees) as root-mean-square errors after a Sim(3) (Umeyama) alignment of the
 predicted camera centres to the ground truth, as the ``evo`` package computes APE / RPE with
-``--align --correct_scale`` (RPE with delta = 1 frame).
+``--align --correct_scale`` (RPE with delta = 1 frame); ``evo_pose_errors`` computes the same with evo
+itself when that package is installed (a cross-check).
+Forecast consistency (FR3D): ``depth_scale_ratio`` (scale drift of a forecast against the oracle's depth),
+``log_depth_change`` (mean |log| depth change between horizons, in percent, optionally after frame-wise
+scale alignment; fixed-camera disentanglement of static vs dynamic regions), and for point clouds
+``icp`` (rigid point-to-point ICP), ``chamfer_distance`` (symmetric, Euclidean) and ``shape_stability``
+(Chamfer between consecutive ICP-aligned clouds of one dynamic instance across horizons).
+Nearest neighbours use ``scipy.spatial.cKDTree`` when scipy is installed, else a chunked brute-force
+numpy search (same results).
 """
 
 from __future__ import annotations
@@ -139,3 +147,231 @@ def pose_errors(pred_c2w: np.ndarray, gt_c2w: np.ndarray, align: bool = True) ->
     rpe_t = float(np.sqrt(np.mean(np.sum(err[:, :3, 3] ** 2, axis=1))))
     rpe_r = float(np.sqrt(np.mean(_rotation_angle_deg(err[:, :3, :3]) ** 2)))
     return {"ate": ate, "rpe_t": rpe_t, "rpe_r": rpe_r, "n": int(len(P))}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Forecast consistency: depth scale drift and depth change between horizons.
+
+
+def _positive(x: np.ndarray, min_depth: float = 1e-3) -> np.ndarray:
+    return np.isfinite(x) & (x > min_depth)
+
+
+def depth_scale_ratio(
+    pred: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None, max_depth: float = 80.0
+) -> float:
+    """Relative depth scale of ``pred`` against ``ref``: the median of pred / ref ("scale drift").
+
+    Args:
+        pred: (H, W) depth, e.g. a forecast.
+        ref: (H, W) reference depth, e.g. the oracle's (same frame).
+        mask: optional (H, W) bool restricting the pixels.
+        max_depth: pixels with ref beyond this are ignored.
+
+    Returns:
+        median of pred / ref over pixels where both are finite and > 1e-3, ref <= max_depth and mask;
+        NaN if there is no such pixel.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    ref = np.asarray(ref, dtype=np.float64)
+    if pred.shape != ref.shape:
+        raise ValueError(f"pred {pred.shape} and ref {ref.shape} differ in shape")
+    valid = _positive(pred) & _positive(ref) & (ref <= max_depth)
+    if mask is not None:
+        valid &= np.asarray(mask, dtype=bool)
+    if not valid.any():
+        return float("nan")
+    return float(np.median(pred[valid] / ref[valid]))
+
+
+def log_depth_change(
+    a: np.ndarray,
+    b: np.ndarray,
+    mask: np.ndarray | None = None,
+    align_scale: bool = False,
+    scale_mask: np.ndarray | None = None,
+) -> float:
+    """Mean absolute log depth change |log(b / a)| between two depth maps, in percent (x100).
+
+    Args:
+        a: (H, W) depth, e.g. the t+0.2 s forecast of a fixed camera.
+        b: (H, W) depth, e.g. a later horizon's forecast of the same camera.
+        mask: optional (H, W) bool, the evaluated pixels (e.g. static or dynamic regions).
+        align_scale: frame-wise scale alignment: multiply b first by the median of a / b over the pixels
+            of ``scale_mask``, so that a global scale change does not count.
+        scale_mask: optional (H, W) bool, the pixels the scale is fitted on (where both depths are also
+            finite and > 1e-3); default: the evaluated pixels.
+
+    Returns:
+        100 * mean |log(b / a)| over pixels where both are finite and > 1e-3 and in ``mask``; NaN if there
+        is no such pixel (or, when aligning, no pixel to fit the scale on).
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"a {a.shape} and b {b.shape} differ in shape")
+    both = _positive(a) & _positive(b)
+    valid = both if mask is None else both & np.asarray(mask, dtype=bool)
+    if not valid.any():
+        return float("nan")
+    if align_scale:
+        fit = valid if scale_mask is None else both & np.asarray(scale_mask, dtype=bool)
+        if not fit.any():
+            return float("nan")
+        b = b * float(np.median(a[fit] / b[fit]))
+    return float(100.0 * np.mean(np.abs(np.log(b[valid] / a[valid]))))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Point clouds: nearest neighbours, ICP, Chamfer, shape stability.
+
+try:  # optional: scipy's KD-tree is much faster than the brute-force fallback
+    from scipy.spatial import cKDTree as _KDTree
+except ImportError:  # pragma: no cover - depends on the environment
+    _KDTree = None
+
+
+def _nearest(query: np.ndarray, ref: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """Euclidean distance (Q,) and index (Q,) of each query point's nearest neighbour among ref (M, 3)."""
+    if _KDTree is not None:
+        d, i = _KDTree(ref).query(query, k=1)
+        return np.asarray(d, dtype=np.float64), np.asarray(i, dtype=np.int64)
+    dist = np.empty(len(query))
+    idx = np.empty(len(query), dtype=np.int64)
+    ref_sq = (ref**2).sum(1)
+    for lo in range(0, len(query), chunk):
+        q = query[lo : lo + chunk]
+        d2 = (q**2).sum(1)[:, None] - 2.0 * q @ ref.T + ref_sq[None, :]
+        j = np.argmin(d2, axis=1)
+        idx[lo : lo + chunk] = j
+        # exact distance of the chosen neighbour (the expanded form above loses precision near 0)
+        dist[lo : lo + chunk] = np.linalg.norm(q - ref[j], axis=1)
+    return dist, idx
+
+
+def _points(x: np.ndarray, name: str) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if x.size == 0:
+        x = x.reshape(0, 3)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"{name} must be (N, 3) points, got {x.shape}")
+    return x
+
+
+def icp(
+    src: np.ndarray, dst: np.ndarray, iters: int = 30, tol: float = 1e-7
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rigid point-to-point ICP (no scale) of ``src`` onto ``dst``.
+
+    Starts from the translation that matches the centroids; each iteration pairs every transformed source
+    point with its nearest destination point and refits (R, t) in closed form (Kabsch, ``umeyama`` without
+    scale). Stops after ``iters`` refits or when the RMS nearest-neighbour distance changes by < ``tol``.
+
+    Args:
+        src: (N, 3) points to move, N >= 1.
+        dst: (M, 3) target points, M >= 1.
+
+    Returns:
+        R (3, 3), t (3,) with ``src @ R.T + t`` aligned to dst, and the RMS nearest-neighbour distance of
+        the aligned source points to dst (for that R, t).
+    """
+    src, dst = _points(src, "src"), _points(dst, "dst")
+    if len(src) == 0 or len(dst) == 0:
+        raise ValueError("icp needs non-empty point sets")
+    R, t = np.eye(3), dst.mean(0) - src.mean(0)
+    d, idx = _nearest(src @ R.T + t, dst)
+    rms = float(np.sqrt(np.mean(d**2)))
+    for _ in range(iters):
+        _, R, t = umeyama(src, dst[idx], with_scale=False)
+        d, idx = _nearest(src @ R.T + t, dst)
+        new = float(np.sqrt(np.mean(d**2)))
+        done = abs(rms - new) < tol
+        rms = new
+        if done:
+            break
+    return R, t, rms
+
+
+def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric Chamfer distance between point sets a (N, 3) and b (M, 3).
+
+    Convention: (mean over a of the Euclidean distance to its nearest point in b + mean over b of the
+    distance to its nearest point in a) / 2 -- distances, not squared, so the result is in metres.
+    NaN if either set is empty.
+    """
+    a, b = _points(a, "a"), _points(b, "b")
+    if len(a) == 0 or len(b) == 0:
+        return float("nan")
+    return float((_nearest(a, b)[0].mean() + _nearest(b, a)[0].mean()) / 2.0)
+
+
+def shape_stability(clouds: list[np.ndarray], min_points: int = 20) -> float:
+    """Shape change of one dynamic instance across consecutive forecast horizons (lower = more stable).
+
+    Each cloud is rigidly ICP-aligned onto the previous one (``icp``), and the symmetric Chamfer distance
+    (``chamfer_distance``) of the aligned pair is averaged over the consecutive pairs. Rigid motion of the
+    instance therefore costs nothing; deformation or a scale change does.
+
+    Args:
+        clouds: list of (N_k, 3) point clouds of the instance at consecutive horizons, already ego-motion
+            compensated and globally scaled by the caller.
+        min_points: pairs where either cloud has fewer points are skipped.
+
+    Returns:
+        mean Chamfer distance over the kept pairs; NaN if no pair is kept.
+    """
+    pts = [_points(c, f"clouds[{k}]") for k, c in enumerate(clouds)]
+    dists = []
+    for prev, cur in zip(pts[:-1], pts[1:]):
+        if len(prev) < min_points or len(cur) < min_points:
+            continue
+        R, t, _ = icp(cur, prev)
+        dists.append(chamfer_distance(cur @ R.T + t, prev))
+    return float(np.mean(dists)) if dists else float("nan")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Cross-check with the evo package.
+
+
+def evo_pose_errors(pred_c2w: np.ndarray, gt_c2w: np.ndarray) -> dict | None:
+    """``pose_errors`` computed by the ``evo`` package itself; None if evo is not installed.
+
+    The prediction is Sim(3)-aligned once (``PoseTrajectory3D.align(gt, correct_scale=True)``, Umeyama on
+    the camera centres), then on that aligned copy: APE (translation part, RMSE) and RPE with delta = 1
+    frame over all pairs (translation part RMSE; rotation angle RMSE in degrees). Unlike ``pose_errors``
+    there is no fallback for degenerate centres: evo raises ``evo.core.geometry.GeometryException`` when
+    their covariance has rank < 2 (N = 2, a static or an exactly straight-line ground truth), where
+    ``pose_errors`` still returns values.
+
+    Args:
+        pred_c2w, gt_c2w: (N, 4, 4) camera-to-world SE(3) trajectories, N >= 2, same frames.
+
+    Returns:
+        dict with ate, rpe_t, rpe_r (floats), or None.
+    """
+    try:
+        from evo.core import metrics as evo_metrics
+        from evo.core.trajectory import PoseTrajectory3D
+    except ImportError:
+        return None
+    pred_c2w = np.asarray(pred_c2w, dtype=np.float64)
+    gt_c2w = np.asarray(gt_c2w, dtype=np.float64)
+    if pred_c2w.shape != gt_c2w.shape or pred_c2w.ndim != 3 or pred_c2w.shape[0] < 2:
+        raise ValueError(f"need two (N>=2, 4, 4) trajectories, got {pred_c2w.shape} and {gt_c2w.shape}")
+    stamps = np.arange(len(gt_c2w), dtype=np.float64)
+    ref = PoseTrajectory3D(poses_se3=list(gt_c2w), timestamps=stamps)
+    est = PoseTrajectory3D(poses_se3=list(pred_c2w), timestamps=stamps)  # a fresh copy, aligned in place
+    est.align(ref, correct_scale=True)
+    rmse = evo_metrics.StatisticsType.rmse
+    ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    out = {"ate": float(ape.get_statistic(rmse))}
+    for key, relation in (
+        ("rpe_t", evo_metrics.PoseRelation.translation_part),
+        ("rpe_r", evo_metrics.PoseRelation.rotation_angle_deg),
+    ):
+        rpe = evo_metrics.RPE(relation, delta=1, delta_unit=evo_metrics.Unit.frames, all_pairs=True)
+        rpe.process_data((ref, est))
+        out[key] = float(rpe.get_statistic(rmse))
+    return out

@@ -36,7 +36,7 @@ from fr3d_core.teacher.config import TeacherConfig
 from fr3d_core.teacher.preprocess import plan_crop
 from fr3d_core.teacher.tokens import EncodedFrame
 from pipeline import paths
-from pipeline.frames import load_sequences, sequence_ids
+from pipeline.frames import load_sequences, sequence_ids, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest, manifest_path
 
 POSE_STAGING = "_pose_staging"
@@ -271,13 +271,7 @@ def extract_sequence(store: str, seq_index: int, threads: int | None = None) -> 
     rows = g[TS.MANIFEST_ROW][offset : offset + length]
     # only this sequence's rows: per-sequence cost must not grow with the size of the split
     seq = load_sequences(table.take(rows), dataset_root_of(table), sequences=[sid], depth=False)[0]
-    from fr3d_core.teacher.preprocess import CropRecord, apply_crop
-
-    crop = CropRecord(**{k: tuple(v) if isinstance(v, list) else v for k, v in attrs["crop"].items()})
-    x = torch.from_numpy(seq.rgb).permute(0, 3, 1, 2).float()
-    if crop.out_size != crop.in_size or crop.resized != crop.in_size:
-        x = apply_crop(x, crop).clamp(0, 255)
-    images = x / 127.5 - 1.0
+    images = teacher_images(seq.rgb, store_crop(attrs))
     teacher = _teacher(attrs["weights_path"], attrs["weights_sha256"])
     pose, spatial = sequence_tokens(teacher, images)
     g[TS.SPATIAL][offset : offset + length] = spatial.astype(np.float16)

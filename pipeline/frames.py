@@ -13,7 +13,7 @@ import torch
 
 from cache_schema import constants as C
 from cache_schema.manifest import resolve_path
-from fr3d_core.teacher.preprocess import apply_crop, plan_crop, transform_intrinsics
+from fr3d_core.teacher.preprocess import CropRecord, apply_crop, plan_crop, transform_intrinsics
 from pipeline import images
 
 
@@ -101,18 +101,45 @@ def load_sequences(
     return out
 
 
-def prepare_for_teacher(s: SequenceFrames, long_side: int) -> dict:
-    """A sequence resized and cropped as the teacher expects, with depth and intrinsics to match.
+def store_crop(attrs: dict) -> CropRecord:
+    """The preprocessing record of a token store (its ``crop`` attribute)."""
+    return CropRecord(**{k: tuple(v) if isinstance(v, list) else v for k, v in attrs["crop"].items()})
 
-    Returns numpy arrays: rgb (T, 3, H, W) uint8, depth (T, H, W) (nearest resampling), K (T, 3, 3), c2w.
+
+def teacher_images(rgb: np.ndarray, crop: CropRecord) -> torch.Tensor:
+    """(T, H, W, 3) uint8 frames -> (T, 3, H', W') float in [-1, 1], resized and cropped as ``crop`` says."""
+    x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2).float()
+    if crop.out_size != crop.in_size or crop.resized != crop.in_size:
+        x = apply_crop(x, crop).clamp(0, 255)
+    return x / 127.5 - 1.0
+
+
+def prepare_for_teacher(s: SequenceFrames, long_side: int, crop: CropRecord | None = None) -> dict:
+    """A sequence resized and cropped as the teacher expects, with depth, masks and intrinsics to match.
+
+    Args:
+        crop: the record to apply (a token store's); default: planned for ``long_side``.
+
+    Returns numpy arrays: rgb (T, 3, H, W) uint8, depth (T, H, W) (nearest resampling), K (T, 3, 3), c2w,
+    and motion (T, H, W) bool / instance (T, H, W) int where the sequence has them.
     """
     H, W = s.rgb.shape[1:3]
-    rec = plan_crop((H, W), long_side)
+    rec = crop or plan_crop((H, W), long_side)
     rgb = torch.from_numpy(s.rgb).permute(0, 3, 1, 2)
-    if rec.out_size != (H, W) or rec.resized != (H, W):
+    same = rec.out_size == (H, W) and rec.resized == (H, W)
+
+    def nearest(m):
+        if m is None or same:
+            return m
+        t = torch.from_numpy(np.ascontiguousarray(m).astype(np.float32))[:, None]
+        return apply_crop(t, rec, mode="nearest-exact")[:, 0].numpy().astype(m.dtype)
+
+    if not same:
         rgb = apply_crop(rgb.float(), rec).round().clamp(0, 255).to(torch.uint8)
-        depth = apply_crop(torch.from_numpy(s.depth)[:, None], rec, mode="nearest-exact")[:, 0].numpy()
-    else:
-        depth = s.depth
     K = transform_intrinsics(torch.from_numpy(s.K), rec).numpy()
-    return {"id": f"{s.split}/{s.sequence_id}", "rgb": rgb.numpy(), "depth": depth, "K": K, "c2w": s.c2w}
+    out = {"id": f"{s.split}/{s.sequence_id}", "rgb": rgb.numpy(), "depth": nearest(s.depth), "K": K, "c2w": s.c2w}
+    if s.motion is not None:
+        out["motion"] = nearest(s.motion)
+    if s.instance is not None:
+        out["instance"] = nearest(s.instance)
+    return out

@@ -16,12 +16,9 @@ uninterrupted one would.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
-import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,9 +33,10 @@ from fr3d_core.teacher.checkpoint import load_teacher, save_teacher
 from fr3d_core.teacher.config import get_preset
 from fr3d_core.teacher.model import Teacher
 from pipeline import paths
-from pipeline.atomic import atomic_path, write_json
+from pipeline.atomic import write_json
 from pipeline.frames import load_sequences, prepare_for_teacher
 from pipeline.ingest import dataset_root_of, load_manifest
+from pipeline.training_run import MetricsLog, last_checkpoint, plot_loss, save_checkpoint
 
 
 @dataclass
@@ -134,57 +132,6 @@ def lr_at(step: int, cfg: TeacherTrainConfig) -> float:
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
 
 
-def _save_checkpoint(run: Path, step: int, model, opt, keep: int) -> Path:
-    ck_root = run / "checkpoints"
-    target = ck_root / f"{step:06d}"
-    with atomic_path(target) as tmp:
-        tmp.mkdir()
-        save_teacher(model, tmp / "model.safetensors")
-        torch.save({"optimizer": opt.state_dict(), "step": step}, tmp / "training_state.pt")
-    link = ck_root / "last"
-    tmp_link = ck_root / ".last.tmp"
-    if tmp_link.is_symlink():
-        tmp_link.unlink()
-    os.symlink(target.name, tmp_link)
-    os.replace(tmp_link, link)
-    for old in sorted(p for p in ck_root.iterdir() if p.name.isdigit())[:-keep]:
-        shutil.rmtree(old)
-    return target
-
-
-def _resume(run: Path, model, opt) -> int:
-    last = run / "checkpoints" / "last"
-    if not last.exists():
-        return 0
-    model.load_state_dict(load_teacher(last / "model.safetensors").state_dict())
-    state = torch.load(last / "training_state.pt", weights_only=True)
-    opt.load_state_dict(state["optimizer"])
-    return int(state["step"])
-
-
-def plot_loss(csv_path: Path, png_path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = list(csv.DictReader(open(csv_path)))
-    if not rows:
-        return
-    steps = [int(r["step"]) for r in rows]
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for key in ("loss", "err_self", "err_world", "log_depth", "pose_t", "pose_q"):
-        ax.plot(steps, [float(r[key]) for r in rows], label=key, lw=1)
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_title("teacher training")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_path(png_path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
-
-
 def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> dict:
     """Train (or resume) the teacher; returns the run folder, final weights and last losses."""
     run = cfg.out_dir()
@@ -198,7 +145,12 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
     mcfg = dataclasses.replace(get_preset(cfg.preset), **cfg.model_overrides)
     model = Teacher(mcfg)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
-    start = _resume(run, model, opt)
+    start = 0
+    if (ck := last_checkpoint(run)) is not None:
+        folder, state = ck
+        model.load_state_dict(load_teacher(folder / "model.safetensors").state_dict())
+        opt.load_state_dict(state["optimizer"])
+        start = int(state["step"])
     if start:
         log(f"resuming from step {start}")
     if start >= cfg.steps:
@@ -208,15 +160,7 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
     csv_path = run / "loss.csv"
     fields = ["step", "lr", "seconds", "loss", "conf_self", "conf_world", "err_self", "err_world", "log_depth",
               "pose_t", "pose_q", "rgb"]
-    if start == 0 or not csv_path.exists():
-        with open(csv_path, "w", newline="") as f:
-            csv.writer(f).writerow(fields)
-    else:  # drop rows logged after the checkpoint we resume from
-        rows = [r for r in csv.DictReader(open(csv_path)) if int(r["step"]) <= start]
-        with open(csv_path, "w", newline="") as f:
-            wr = csv.DictWriter(f, fields)
-            wr.writeheader()
-            wr.writerows(rows)
+    metrics = MetricsLog(csv_path, fields, start)
 
     model.train()
     bar = tqdm(total=cfg.steps, initial=start, desc="train-teacher", unit="step", disable=not progress)
@@ -245,17 +189,19 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
             n = acc.pop("_n")
             last = {k: v / n for k, v in acc.items()}
             acc = {}
-            with open(csv_path, "a", newline="") as f:
-                csv.writer(f).writerow([step + 1, f"{lr_at(step, cfg):.3e}", f"{time.perf_counter() - t_start:.1f}"]
-                                       + [f"{last[k]:.5f}" for k in fields[3:]])
+            metrics.append({"step": step + 1, "lr": f"{lr_at(step, cfg):.3e}",
+                            "seconds": f"{time.perf_counter() - t_start:.1f}",
+                            **{k: f"{last[k]:.5f}" for k in fields[3:]}})
             bar.set_postfix(loss=f"{last['loss']:.3f}", depth=f"{last['log_depth']:.3f}")
             if (step + 1) % (cfg.log_every * 10) == 0:
                 log(f"step {step + 1}/{cfg.steps}: " + ", ".join(f"{k} {v:.4f}" for k, v in last.items()))
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
-            _save_checkpoint(run, step + 1, model, opt, cfg.keep_checkpoints)
+            save_checkpoint(run, step + 1, lambda p: save_teacher(model, p), {"optimizer": opt.state_dict()},
+                            cfg.keep_checkpoints)
     bar.close()
     final = run / "teacher.safetensors"
     save_teacher(model, final)
-    plot_loss(csv_path, run / "loss.png")
+    plot_loss(csv_path, run / "loss.png", ("loss", "err_self", "err_world", "log_depth", "pose_t", "pose_q"),
+              "teacher training")
     return {"run": str(run), "weights": str(final), "steps": cfg.steps, "last": last,
             "seconds": time.perf_counter() - t_start}

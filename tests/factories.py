@@ -25,3 +25,34 @@ def micro_teacher_file(path: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     save_teacher(Teacher(micro_config()), path)
     return path
+
+
+def fake_token_store(path: Path, seq_lengths: list[int], pose_dim: int = 16, grid: tuple[int, int] = (3, 4),
+                     enc_dim: int = 8, dec_dim: int = 8, seed: int = 0) -> Path:
+    """A complete token store in the real layout (written by the extract stage's own functions) holding
+    known tokens: frame f of the store has pose[f] = f + 0.25 * arange(pose_dim) / pose_dim (exact in
+    float16 for the small f used in tests) and random spatial tokens."""
+    import numpy as np
+
+    from pipeline.extract import POSE_STAGING, finalize_store, open_or_create_store
+
+    cfg = dataclasses.replace(micro_config(), enc_dim=enc_dim, dec_dim=dec_dim, dec_heads=2, enc_heads=2)
+    H, W = grid[0] * cfg.patch_size, grid[1] * cfg.patch_size
+    attrs = {"schema_version": "1.0", "dataset": "fake", "split": path.stem, "teacher_preset": cfg.name,
+             "teacher_config": cfg.to_dict(), "weights_sha256": "0" * 64, "weights_path": "none",
+             "input_size": [H, W], "crop": {}, "normalisation": "none", "manifest_fingerprint": "f",
+             "codec": "zstd1",
+             "channel_groups": {"encoder": [0, enc_dim]}}
+    seqs, off = [], 0
+    for i, L in enumerate(seq_lengths):
+        seqs.append({"id": f"s{i}", "offset": off, "length": L, "rows": list(range(off, off + L)),
+                     "timestamps": [t * 100_000_000 for t in range(L)]})
+        off += L
+    g = open_or_create_store(path, attrs, seqs)
+    n = off
+    rng = np.random.default_rng(seed)
+    g[POSE_STAGING][:] = (np.arange(n)[:, None] + 0.25 * np.arange(pose_dim)[None] / pose_dim).astype(np.float16)
+    g["spatial"][:] = rng.standard_normal((n, *grid, enc_dim + 3 * dec_dim)).astype(np.float16)
+    g["seq_complete"][:] = 1
+    finalize_store(str(path))
+    return path

@@ -93,6 +93,17 @@ class DownstreamHead(nn.Module):
         self.dpt_cross = DPT(in_dims, c.dpt_dims, c.dpt_features, c.dpt_head_dim, 4)
         self.dpt_rgb = DPT(in_dims, c.dpt_dims, c.dpt_features, c.dpt_head_dim, 3)
 
+    def self_pointmap(self, spatial: Tensor) -> tuple[Tensor, Tensor]:
+        """Only the self-view DPT (what depth needs): pts3d_self (B, H, W, 3), conf_self (B, H, W)."""
+        B, h, w, _ = spatial.shape
+        hooks = list(spatial.reshape(B, h * w, -1).split([self.enc_dim] + [self.dec_dim] * 3, dim=-1))
+        m = self.dpt_self(hooks, (h, w)).float().permute(0, 2, 3, 1)
+        return pointmap_activation(m[..., :3]), conf_activation(m[..., 3])
+
+    def pose(self, pose_token: Tensor) -> Tensor:
+        """pose_enc (B, 7) [t, q (w, x, y, z)] camera-to-world, from the pose token alone."""
+        return pose_activation(self.pose_head(pose_token).float())
+
     def forward(self, pose_token: Tensor, spatial: Tensor) -> dict[str, Tensor]:
         """Decode one frame's tokens.
 

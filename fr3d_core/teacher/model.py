@@ -208,6 +208,22 @@ class Teacher(nn.Module):
             out["intrinsics"] = intrinsics_from_focal(estimate_focal(out["pts3d_self"]), H, W)
         return out
 
+    def decode_geometry(self, tokens: FrameTokens, with_intrinsics: bool = True) -> dict[str, Tensor]:
+        """The part of :meth:`decode` that forecasting is scored on, at a third of its cost (no world or
+        RGB DPT): depth, pts3d_self, conf_self, pose_enc, camera_pose and (optionally) intrinsics."""
+        dtype = self.pose_token.dtype
+        pts, conf = self.downstream_head.self_pointmap(tokens.spatial.to(dtype))
+        out = {"pts3d_self": pts, "conf_self": conf, "depth": pts[..., 2], **self.decode_pose(tokens.pose)}
+        if with_intrinsics:
+            _, H, W, _ = pts.shape
+            out["intrinsics"] = intrinsics_from_focal(estimate_focal(pts), H, W)
+        return out
+
+    def decode_pose(self, pose: Tensor) -> dict[str, Tensor]:
+        """Camera pose from pose tokens (B, D_dec) alone: pose_enc (B, 7) and camera_pose (B, 4, 4)."""
+        enc = self.downstream_head.pose(pose.to(self.pose_token.dtype))
+        return {"pose_enc": enc, "camera_pose": pose_to_matrix(enc)}
+
     def query(
         self, state: Tensor, memory: PoseMemory, raymap: Tensor, add_masked_img_token: bool = False
     ) -> dict[str, Tensor]:

@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "pipeline.cli.teacher",
     "pipeline.cli.teacher_training",
     "pipeline.cli.tokens",
+    "pipeline.cli.student",
 ]
 
 

@@ -1,0 +1,84 @@
+"""Pure pieces of forecasting evaluation: horizons in seconds -> rollout steps, and pose baselines.
+
+Horizons are given in seconds and mapped to frames by each sequence's own timestamps, so one spec serves
+10 Hz and 12 Hz data; indoor data without meaningful timing uses frame counts (``"frames:1,3,5"``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fr3d_core import rigid
+
+# The paper's horizons: 10 Hz driving (Waymo / KITTI), 12 Hz (nuScenes-style), indoor frames.
+HORIZONS_10HZ = (0.2, 0.6, 1.0, 2.0)
+HORIZONS_12HZ = (0.75, 1.25, 2.5)
+HORIZONS_INDOOR = "frames:1,3,5"
+
+
+@dataclass(frozen=True)
+class Horizon:
+    label: str  # "1.0s" or "t+3"
+    steps: int  # forecast steps after the last context frame
+    seconds: float | None  # nominal seconds (None for frame horizons)
+
+
+def frame_interval_s(timestamps_ns: np.ndarray) -> float:
+    """Median spacing of a sequence's timestamps, seconds."""
+    ts = np.asarray(timestamps_ns, dtype=np.int64)
+    if len(ts) < 2:
+        raise ValueError("need two timestamps to know the frame rate")
+    dt = float(np.median(np.diff(ts))) / 1e9
+    if dt <= 0:
+        raise ValueError(f"timestamps do not increase (median step {dt} s)")
+    return dt
+
+
+def horizon_steps(spec, timestamps_ns: np.ndarray) -> list[Horizon]:
+    """Map a horizon spec to rollout steps for a sequence.
+
+    Args:
+        spec: seconds (a sequence of floats, e.g. (0.2, 1.0)) or ``"frames:1,3,5"``.
+        timestamps_ns: the sequence's timestamps (its frame rate decides seconds -> steps).
+
+    Returns:
+        Horizons in the given order; seconds become round(seconds / frame interval) steps (at least 1).
+    """
+    if isinstance(spec, str):
+        if not spec.startswith("frames:"):
+            raise ValueError(f"horizon spec {spec!r}: use seconds or 'frames:1,3,5'")
+        return [Horizon(f"t+{int(k)}", int(k), None) for k in spec.split(":", 1)[1].split(",")]
+    dt = frame_interval_s(timestamps_ns)
+    return [Horizon(f"{s:g}s", max(1, int(round(s / dt))), float(s)) for s in spec]
+
+
+def default_horizons(timestamps_ns: np.ndarray):
+    """The paper's horizons for a sequence's frame rate: 12 Hz-like -> 0.75/1.25/2.5 s, else 0.2/0.6/1.0/2.0 s."""
+    hz = 1.0 / frame_interval_s(timestamps_ns)
+    return HORIZONS_12HZ if abs(hz - 12.0) < 1.5 else HORIZONS_10HZ
+
+
+def constant_velocity(c2w_context: np.ndarray, steps: int) -> np.ndarray:
+    """Extrapolate camera-to-world poses (N >= 2, 4, 4) by repeating the last relative motion.
+
+    Returns:
+        (steps, 4, 4): pose k = last @ (inv(prev) @ last)^k.
+    """
+    c2w_context = np.asarray(c2w_context, dtype=np.float64)
+    if len(c2w_context) < 2:
+        raise ValueError("constant velocity needs two context poses")
+    step = rigid.invert(c2w_context[-2]) @ c2w_context[-1]
+    out, cur = [], c2w_context[-1]
+    for _ in range(steps):
+        cur = cur @ step
+        out.append(cur)
+    return np.stack(out)
+
+
+def eval_window_starts(length: int, context: int, max_steps: int, stride: int) -> list[int]:
+    """First context frames of the evaluation windows of a sequence of ``length`` frames: every
+    ``stride``-th start whose context and longest horizon fit."""
+    last = length - context - max_steps
+    return list(range(0, last + 1, max(1, stride))) if last >= 0 else []

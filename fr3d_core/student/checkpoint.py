@@ -1,0 +1,64 @@
+"""Student weights as safetensors, with the :class:`StudentConfig`, the variant and the teacher the tokens
+came from in the header metadata. The token statistics are buffers, so they travel with the weights."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+
+from fr3d_core.student.config import StudentConfig
+from fr3d_core.student.model import Forecaster
+from fr3d_core.teacher.checkpoint import CheckpointError
+
+FORMAT_NAME = "fr3d-student"
+FORMAT_VERSION = "1"
+
+
+def save_student(model: Forecaster, path: str | os.PathLike, info: dict | None = None) -> None:
+    """Write weights + config (+ ``info``: variant, teacher weights hash, ...) atomically."""
+    path = Path(path)
+    sd = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
+    meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION,
+            "config": json.dumps(model.config.to_dict(), sort_keys=True),
+            "info": json.dumps(info or {}, sort_keys=True)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file(sd, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+
+
+def read_student_header(path: str | os.PathLike) -> tuple[StudentConfig, dict]:
+    """Config and info of a student file, without reading the tensors."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(path, "no such file")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from e
+    if meta.get("format") != FORMAT_NAME or "config" not in meta:
+        raise CheckpointError(path, f"no {FORMAT_NAME} config in the safetensors metadata")
+    try:
+        return StudentConfig.from_dict(json.loads(meta["config"])), json.loads(meta.get("info", "{}"))
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(path, f"bad student config in the metadata: {e}") from e
+
+
+def load_student(path: str | os.PathLike) -> tuple[Forecaster, dict]:
+    """The forecaster (eval mode) and its info dict; strict: any missing or extra tensor is an error."""
+    config, info = read_student_header(path)
+    model = Forecaster(config)
+    try:
+        sd = load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(path, f"not a readable safetensors file: {e}") from e
+    try:
+        model.load_state_dict(sd, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(path, f"weights do not fit the config in its header: {e}") from e
+    return model.eval(), info

@@ -1,0 +1,141 @@
+"""Markdown tables laid out like the paper's, from the aggregated rollout results table."""
+
+from __future__ import annotations
+
+import math
+
+STUDENT_NAMES = {"A2": "CUT3R-Foresight (A2)", "A3": "A3: A2 + M_z", "A4": "A4: A3 + autoregressive",
+                 "A5": "A5: A3 + info share", "A6": "FR3D (A6)"}
+ORDER = ["Oracle", "Copy Last", "CUT3R-Prompt", "Const. velocity", *STUDENT_NAMES.values()]
+FR3D = STUDENT_NAMES["A6"]
+FORESIGHT = STUDENT_NAMES["A2"]
+
+
+def method_order(methods) -> list[str]:
+    known = [m for m in ORDER if m in set(methods)]
+    return known + sorted(set(methods) - set(known))
+
+
+def _fmt(v, digits=3) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _value(df, **sel):
+    q = df
+    for k, v in sel.items():
+        q = q[q[k] == v]
+    return float(q["value"].iloc[0]) if len(q) else float("nan")
+
+
+def _horizons(df) -> list[str]:
+    h = df[df["steps"] > 0][["horizon", "steps"]].drop_duplicates().sort_values("steps")
+    return h["horizon"].tolist()
+
+
+def table(df, metrics: list[tuple[str, str]], region: str = "all", methods=None, horizons=None,
+          bold_best: bool = True) -> str:
+    """Rows = methods, column groups = horizons, columns = (metric, label). Lower is better except delta."""
+    horizons = horizons or _horizons(df)
+    methods = methods or method_order(df["method"].unique())
+    head = "| Method | " + " | ".join(f"{label} @{h}" for h in horizons for _, label in metrics) + " |"
+    sep = "|---|" + "---|" * (len(horizons) * len(metrics))
+    vals = {(m, h, k): _value(df, method=m, horizon=h, metric=k, region=region)
+            for m in methods for h in horizons for k, _ in metrics}
+    best = {}
+    for h in horizons:
+        for k, _ in metrics:
+            col = [(vals[(m, h, k)], m) for m in methods if m != "Oracle" and not math.isnan(vals[(m, h, k)])]
+            if col:
+                best[(h, k)] = (max if k.startswith("delta") else min)(col)[1]
+    lines = [head, sep]
+    for m in methods:
+        if all(math.isnan(vals[(m, h, k)]) for h in horizons for k, _ in metrics):
+            continue
+        cells = []
+        for h in horizons:
+            for k, _ in metrics:
+                s = _fmt(vals[(m, h, k)])
+                cells.append(f"**{s}**" if bold_best and best.get((h, k)) == m and s != "-" else s)
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def gap_closed(df, metric: str = "abs_rel_ss", method: str = FR3D) -> dict[str, float]:
+    """Fraction of the Copy-Last-to-Oracle gap a method closes per horizon: (CL - m) / (CL - Oracle)."""
+    out = {}
+    for h in _horizons(df):
+        cl, orc, m = (_value(df, method=x, horizon=h, metric=metric, region="all") for x in ("Copy Last", "Oracle", method))
+        out[h] = (cl - m) / (cl - orc) if abs(cl - orc) > 1e-9 else float("nan")
+    return out
+
+
+def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str | None = None) -> str:
+    """The whole Markdown report: per split, the paper's tables."""
+    lines = [f"# Rollout evaluation: {cfg.dataset} ({', '.join(cfg.splits)})", ""]
+    if command:
+        lines += [f"Regenerate with `{command}`.", ""]
+    lines += ["Depth: AbsRel / delta1 (< 1.25) on GT pixels up to 80 m at the teacher's input resolution, mean "
+              "over frames; `ss` = per-frame least-squares scale and shift, `med` = GT median scaling. Pose: ATE, "
+              "RPE_t (teacher units after Sim(3) to GT metres, i.e. metres), RPE_R (degrees) after Sim(3) alignment "
+              "of [last context frame, forecasts up to the horizon] to GT. n = windows (or instances) averaged.", ""]
+    for split in cfg.splits:
+        d = df[df["split"] == split]
+        if d.empty:
+            continue
+        hs = _horizons(d)
+        nwin = int(d[(d["method"] == "Oracle") & (d["metric"] == "abs_rel_ss") & (d["region"] == "all")]["n"].max()
+                   if len(d[d["method"] == "Oracle"]) else 0)
+        lines += [f"## {cfg.dataset} / {split} ({nwin} windows, horizons {', '.join(hs)})", ""]
+        lines += ["### Depth, scale & shift", "", table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1")]), ""]
+        lines += ["### Depth, GT median scaling", "", table(d, [("abs_rel_med", "AbsRel"), ("delta1_med", "δ1")]), ""]
+        lines += ["### Camera pose", "", table(d, [("ate", "ATE"), ("rpe_t", "RPE_t"), ("rpe_r", "RPE_R")],
+                                                horizons=[h for h in hs if not d[(d["horizon"] == h) & (d["metric"] == "ate")].empty]), ""]
+        abl = [m for m in method_order(d["method"].unique()) if m in ("Oracle", "Copy Last", *STUDENT_NAMES.values())]
+        lines += ["### Ablation (paper Table 3 layout)", "",
+                  table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1"), ("ate", "ATE"), ("rpe_t", "RPE_t"),
+                            ("rpe_r", "RPE_R")], methods=abl, horizons=hs[-2:]), ""]
+        for region in ("static", "dynamic"):
+            lines += [f"### Depth on {region} regions, scale & shift", "",
+                      table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1")], region=region), ""]
+        if FR3D in set(d["method"]):
+            gc = gap_closed(d)
+            lines += ["### Copy-Last-to-Oracle gap closed by FR3D (AbsRel, scale & shift)", "",
+                      "| " + " | ".join(gc) + " |", "|" + "---|" * len(gc), "| " + " | ".join(_fmt(v, 2) for v in gc.values()) + " |", ""]
+        if not d[d["metric"] == "scale_vs_oracle"].empty:
+            lines += ["### Scale drift: median depth ratio forecast / oracle", "",
+                      table(d[d["method"] != "Oracle"], [("scale_vs_oracle", "scale")], bold_best=False), ""]
+        dis = d[d["metric"].str.startswith("logdepth_change")]
+        if not dis.empty:
+            lines += [f"### Fixed-camera disentanglement (static-camera sequences): mean |log depth ratio| (%) vs the "
+                      f"{hs[0]} forecast", ""]
+            for region in ("static", "dynamic"):
+                lines += [f"{region} regions:", "",
+                          table(dis, [("logdepth_change_pct", "raw"), ("logdepth_change_pct_aligned", "scale-aligned")],
+                                region=region, horizons=[h for h in hs[1:]], bold_best=False), ""]
+        sh = d[d["metric"] == "shape_chamfer"]
+        if not sh.empty:
+            lines += ["### Shape stability of dynamic instances: Chamfer between consecutive horizons (m)", "",
+                      "| Method | Chamfer | instances |", "|---|---|---|"]
+            for m in method_order(sh["method"].unique()):
+                r = sh[sh["method"] == m]
+                lines.append(f"| {m} | {_fmt(float(r['value'].iloc[0]), 4)} | {int(r['n'].iloc[0])} |")
+            lines.append("")
+    if runtime:
+        lines += ["## Runtime (4 context + 10 forecast frames)", "", "| preset | device | context step (ms) | "
+                  "forecast step (ms) | head decode (ms) | total (s) | peak memory (MB) |", "|---|---|---|---|---|---|---|"]
+        for name, r in runtime.items():
+            lines.append(f"| {name} | {r['device']} | {r['context_step_ms']:.1f} | {r['forecast_step_ms']:.1f} | "
+                         f"{r['decode_ms']:.1f} | {r['total_s']:.2f} | {r['peak_mb']:.0f} |")
+        lines.append("")
+    if figures:
+        lines += ["## Pictures", ""] + [f"![{f.stem}]({f.as_posix()})" for f in figures] + [""]
+    return "\n".join(lines)
+
+
+def headline(df, split: str) -> dict:
+    """A few numbers for logs and closing notes: AbsRel (ss) per method at each horizon of a split."""
+    d = df[(df["split"] == split) & (df["metric"] == "abs_rel_ss") & (df["region"] == "all")]
+    return {m: {h: round(_value(d, method=m, horizon=h), 4) for h in _horizons(d)} for m in method_order(d["method"].unique())}
+
+
+__all__ = ["FR3D", "FORESIGHT", "STUDENT_NAMES", "gap_closed", "headline", "method_order", "render_report", "table"]

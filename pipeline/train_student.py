@@ -1,0 +1,404 @@
+"""The ``train-student`` stage: distil the teacher's token dynamics into the FR3D forecaster.
+
+Run folder (default ``$FR3D_CACHE/students/<variant>/<preset>-<key>``, ``key`` a hash of the training
+config and of the token stores' identities, so another config or another teacher never reuses a run)::
+
+    config.json         the resolved StudentTrainConfig, the stores and their identities
+    loss.csv, loss.png  step, lr, horizon, loss parts (training_run layout)
+    checkpoints/        resumable: model.safetensors + training_state.pt (optimiser, step, RNG)
+    student.safetensors the final weights (config, variant and teacher hash in the metadata)
+
+Every step draws its global batch of windows from a generator seeded by (seed, step) and its horizon
+from (seed, step, 1); data-parallel ranks take interleaved shares of that batch, so a resumed run, a
+single process and N ranks with 1/N of the batch each all follow the same trajectory.
+
+Autoregressive variants (A4, A6) train on windows of context + k frames, k drawn from 1..k_max with
+k_max growing from 1 to ``max_horizon`` over the first ``horizon_ramp`` of training: the student first
+rolls k - 1 steps from the teacher's context without gradients, so the context of the graded step holds
+k - 1 of its own predictions, as at test time.
+
+Multi-process: ``torchrun --nproc_per_node N -m pipeline.train_student --config run.json`` (gloo on CPU,
+nccl on GPU).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+import cache_schema.token_store as TS
+from cache_schema.errors import ValidationError
+from fr3d_core.losses.distill import DistillLossWeights, distill_loss
+from fr3d_core.student.checkpoint import load_student, save_student
+from fr3d_core.student.config import VARIANTS, for_tokens, get_preset, get_variant
+from fr3d_core.student.model import Forecaster
+from pipeline import paths
+from pipeline.atomic import write_json
+from pipeline.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
+from pipeline.training_run import MetricsLog, last_checkpoint, plot_loss, save_checkpoint
+
+
+@dataclass
+class StudentTrainConfig:
+    """Settings of one student training run (the defaults are the paper's pretraining recipe)."""
+
+    preset: str = "fr3d-tiny"
+    variant: str = "A6"
+    model_overrides: dict = field(default_factory=dict)  # StudentConfig fields to change (tests)
+    train: tuple[str, ...] = ("synthetic/train",)  # token stores: "dataset/split" or paths to .zarr
+    teacher_weights: str | None = None  # which teacher's stores "dataset/split" means (default: shipped)
+    steps: int = 1000
+    batch: int = 32  # windows per optimiser step, over all ranks and accumulation micro-steps
+    accum: int = 1  # micro-steps per optimiser step (per rank)
+    lr: float = 1e-4  # 1e-4 pretraining, 5e-5 finetuning (paper)
+    min_lr_ratio: float = 0.0
+    warmup_steps: int = 0
+    weight_decay: float = 0.05
+    betas: tuple[float, float] = (0.9, 0.99)
+    grad_clip: float = 1.0
+    max_horizon: int = 5  # the longest rollout of autoregressive training
+    horizon_ramp: float = 0.5  # fraction of the steps over which k_max grows from 1 to max_horizon
+    standardise: bool = True  # per-channel token standardisation (statistics of the training stores)
+    loss: DistillLossWeights = field(default_factory=DistillLossWeights)
+    init: str | None = None  # finetune from these student weights (another resolution or dataset)
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 100
+    keep_checkpoints: int = 2
+    prefetch: int = 2
+    threads: int | None = None
+    out: str | None = None
+
+
+# ------------------------------------------------------------------------------------------- planning
+
+
+def resolve_stores(specs: tuple[str, ...], teacher_weights: str | None = None) -> list[Path]:
+    """Token store paths for "dataset/split" specs (the store the extract stage made for that teacher)
+    or explicit ``.zarr`` paths. A missing store is a ValidationError naming it."""
+    from pipeline.extract import ExtractConfig, plan_store
+
+    out = []
+    for spec in specs:
+        if spec.rstrip("/").endswith(".zarr"):
+            path = Path(spec)
+        else:
+            dataset, split = spec.split("/", 1)
+            path, _, _ = plan_store(ExtractConfig(dataset=dataset, split=split, weights=teacher_weights))
+        if not (path / "zarr.json").exists():
+            raise ValidationError(str(path), f"no token store for {spec}; run `fr3d extract` first")
+        out.append(path)
+    return out
+
+
+def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
+    """Hash of everything that decides the result: the config (minus logging/placement) and the stores."""
+    d = asdict(cfg)
+    for k in ("out", "log_every", "checkpoint_every", "keep_checkpoints", "prefetch", "threads", "train",
+              "teacher_weights"):
+        d.pop(k)
+    d["stores"] = [{k: a.get(k) for k in ("dataset", "split", "weights_sha256", "input_size",
+                                          "manifest_fingerprint")} for a in store_attrs]
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def run_dir(cfg: StudentTrainConfig, store_attrs: list[dict]) -> Path:
+    if cfg.out:
+        return Path(cfg.out)
+    v = get_variant(cfg.variant)
+    return paths.cache_root() / "students" / v.name / f"{cfg.preset}-{run_key(cfg, store_attrs)}"
+
+
+def lr_at(step: int, cfg: StudentTrainConfig) -> float:
+    """Linear warmup, then cosine decay to ``min_lr_ratio * lr`` at the last step."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    p = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+
+
+def horizon_at(step: int, cfg: StudentTrainConfig) -> int:
+    """Rollout horizon k of ``step``: 1 unless the variant trains autoregressively."""
+    if not get_variant(cfg.variant).autoregressive or cfg.max_horizon <= 1:
+        return 1
+    ramp = max(1.0, cfg.horizon_ramp * cfg.steps)
+    k_max = 1 + int((cfg.max_horizon - 1) * min(1.0, step / ramp))
+    return int(np.random.default_rng([cfg.seed, step, 1]).integers(1, k_max + 1))
+
+
+# --------------------------------------------------------------------------------------------- steps
+
+
+def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k: int,
+                weights: DistillLossWeights, forward=None) -> tuple[torch.Tensor, dict]:
+    """Loss of one batch of windows: roll k - 1 steps without gradients, then predict frame N + k - 1.
+
+    Args:
+        model: the forecaster (its ``step`` runs the ungraded rollout).
+        pose, spatial: (B, N + k, ...) teacher-space windows.
+        forward: the graded call (a DDP wrapper of ``model``); default ``model``.
+    """
+    N = model.config.context
+    zp, sp = model.normalise(pose, spatial)
+    ctx_z, ctx_s = zp[:, :N], sp[:, :N]
+    if k > 1:
+        with torch.no_grad():
+            for _ in range(k - 1):
+                z, s = model.step(ctx_z, ctx_s)
+                ctx_z, ctx_s = torch.cat([ctx_z[:, 1:], z[:, None]], 1), torch.cat([ctx_s[:, 1:], s[:, None]], 1)
+    tgt_z, tgt_s = zp[:, N + k - 1], sp[:, N + k - 1]
+    pred_z, pred_s = (forward or model)(torch.cat([ctx_z, tgt_z[:, None]], 1), torch.cat([ctx_s, tgt_s[:, None]], 1))
+    return distill_loss(pred_z if model.config.pose_stream else None, pred_s, tgt_z, tgt_s, weights)
+
+
+def _setup_distributed() -> tuple[int, int, torch.device]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    if torch.cuda.is_available():
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        return rank, world, torch.device("cuda", local)
+    return rank, world, torch.device("cpu")
+
+
+def build_model(cfg: StudentTrainConfig, windows: TokenWindows, log=print) -> Forecaster:
+    """The forecaster sized to the stores, initialised (seeded) or from ``cfg.init``, with token statistics."""
+    variant = get_variant(cfg.variant)
+    torch.manual_seed(cfg.seed)
+    mcfg = for_tokens(cfg.preset, windows.token_attrs, variant, **cfg.model_overrides)
+    model = Forecaster(mcfg)
+    if cfg.init:
+        init, _ = load_student(cfg.init)
+        missing, unexpected = model.load_state_dict(init.state_dict(), strict=False)
+        log(f"initialised from {cfg.init} (new: {missing}, dropped: {unexpected})")
+    elif cfg.standardise:
+        model.set_token_stats(**{k: torch.from_numpy(v) for k, v in token_statistics(windows).items()})
+    return model
+
+
+def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> dict:
+    """Train (or resume) one student; returns the run folder, final weights and the last logged losses."""
+    rank, world, device = _setup_distributed()
+    if cfg.batch % (world * cfg.accum):
+        raise ValueError(f"batch {cfg.batch} must be divisible by ranks x accum = {world} x {cfg.accum}")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.set_flush_denormal(True)  # denormals late in training are very slow on x86 CPUs
+    stores = resolve_stores(cfg.train, cfg.teacher_weights)
+    variant = get_variant(cfg.variant)
+    N = cfg.model_overrides.get("context", get_preset(cfg.preset).context)
+    # One window set for every variant (long enough for the longest rollout), so ablations see the same data.
+    windows = TokenWindows(stores, max_length=N + cfg.max_horizon)
+    run = run_dir(cfg, windows.attrs)
+    model = build_model(cfg, windows, log).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+    start = 0
+    if (ck := last_checkpoint(run)) is not None:
+        folder, state = ck
+        model.load_state_dict(load_student(folder / "model.safetensors")[0].state_dict())
+        opt.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        start = int(state["step"])
+        log(f"resuming from step {start}")
+    if rank == 0:
+        run.mkdir(parents=True, exist_ok=True)
+        write_json(run / "config.json", {"config": asdict(cfg), "stores": [str(s) for s in stores],
+                                         "variant": asdict(variant), "model": model.config.to_dict(),
+                                         "key": run_key(cfg, windows.attrs)})
+    info = {"variant": variant.name, "label": variant.label, "teacher_weights_sha256":
+            windows.token_attrs["weights_sha256"], "train": [str(s) for s in stores], "steps": cfg.steps}
+    forward = model
+    if world > 1:
+        forward = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    fields = ["step", "lr", "seconds", "horizon", "loss", "spatial", "pose", "grad_norm", "windows_per_s"]
+    metrics = MetricsLog(run / "loss.csv", fields, start) if rank == 0 else None
+
+    def make(step: int):
+        idx = batch_indices(len(windows), cfg.batch, cfg.seed, step)[rank::world]
+        k = horizon_at(step, cfg)
+        return k, [windows.read(part, N + k) for part in np.array_split(idx, cfg.accum)]
+
+    def write_model(p: Path) -> None:
+        save_student(model, p, info)
+
+    model.train()
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"train-student {variant.name}", unit="step",
+               disable=not progress or rank != 0)
+    t_start = time.perf_counter()
+    last: dict = {}
+    acc: dict[str, float] = {}
+    prefetch = Prefetcher(make, range(start, cfg.steps), depth=cfg.prefetch)
+    try:
+        for step, (k, micro) in prefetch:
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, cfg)
+            opt.zero_grad(set_to_none=True)
+            parts_sum: dict[str, float] = {}
+            for j, (pose, spatial) in enumerate(micro):
+                pose, spatial = torch.from_numpy(pose).to(device), torch.from_numpy(spatial).to(device)
+                sync = j == len(micro) - 1 or world == 1
+                ctx = forward.no_sync() if (world > 1 and not sync) else contextlib.nullcontext()
+                with ctx:
+                    loss, parts = window_loss(model, pose, spatial, k, cfg.loss, forward)
+                    (loss / cfg.accum).backward()
+                for key, v in parts.items():
+                    parts_sum[key] = parts_sum.get(key, 0.0) + v / cfg.accum
+            if not math.isfinite(parts_sum["loss"]):
+                raise FloatingPointError(f"non-finite student loss at step {step}: {parts_sum}")
+            gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+            opt.step()
+            for key, v in {**parts_sum, "grad_norm": gn, "horizon": k}.items():
+                acc[key] = acc.get(key, 0.0) + v
+            acc["_n"] = acc.get("_n", 0) + 1
+            bar.update(1)
+            if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+                n = acc.pop("_n")
+                last = {key: v / n for key, v in acc.items()}
+                acc = {}
+                elapsed = time.perf_counter() - t_start
+                if metrics is not None:
+                    metrics.append({"step": step + 1, "lr": f"{lr_at(step, cfg):.3e}", "seconds": f"{elapsed:.1f}",
+                                    **{key: f"{v:.6f}" for key, v in last.items()},
+                                    "windows_per_s": f"{(step + 1 - start) * cfg.batch / elapsed:.1f}"})
+                bar.set_postfix(loss=f"{last['loss']:.4f}", k=k)
+                if (step + 1) % (cfg.log_every * 10) == 0 and rank == 0:
+                    log(f"step {step + 1}/{cfg.steps}: " + ", ".join(f"{key} {v:.4f}" for key, v in last.items()))
+            if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+                if rank == 0:
+                    save_checkpoint(run, step + 1, write_model,
+                                    {"optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state()},
+                                    cfg.keep_checkpoints)
+                if world > 1:
+                    dist.barrier()
+    finally:
+        prefetch.close()
+        bar.close()
+    final = run / "student.safetensors"
+    if rank == 0:
+        save_student(model, final, info)
+        plot_loss(run / "loss.csv", run / "loss.png", ("loss", "spatial", "pose"), f"student {variant.name} ({variant.label})")
+    return {"run": str(run), "weights": str(final), "variant": variant.name, "steps": cfg.steps, "last": last,
+            "seconds": time.perf_counter() - t_start, "rank": rank, "world": world}
+
+
+# Named recipes. "demo" is what `make demo` / `make train` run on the synthetic caches; the paper's two
+# stages are here so a GPU user gets them by name.
+SCHEDULES: dict[str, dict] = {
+    "demo": {"about": "minutes per variant on 2 CPU cores (make demo / make train)",
+             "steps": 200, "batch": 8, "lr": 1e-3, "warmup_steps": 20, "min_lr_ratio": 0.02},
+    "long": {"about": "about 10x the demo (make train-long)",
+             "steps": 3000, "batch": 16, "lr": 5e-4, "warmup_steps": 100, "min_lr_ratio": 0.02},
+    "paper-pretrain": {"about": "paper pretraining: lr 1e-4, cosine, effective batch 32",
+                       "steps": 100_000, "batch": 32, "lr": 1e-4, "warmup_steps": 1000},
+    "paper-finetune": {"about": "paper finetuning at a second resolution: lr 5e-5 (pass --init)",
+                       "steps": 20_000, "batch": 32, "lr": 5e-5, "warmup_steps": 500},
+}
+
+
+def schedule_config(variant: str, schedule: str = "demo", **overrides) -> StudentTrainConfig:
+    """The StudentTrainConfig of ``variant`` trained with a named schedule (fields overridable)."""
+    if schedule not in SCHEDULES:
+        raise ValueError(f"unknown schedule {schedule!r}; known: {', '.join(SCHEDULES)}")
+    fields = {k: v for k, v in SCHEDULES[schedule].items() if k != "about"}
+    return StudentTrainConfig(variant=get_variant(variant).name, **{**fields, **overrides})
+
+
+def expand_variants(names) -> list[str]:
+    if isinstance(names, str):
+        names = [names]
+    if any(n.lower() == "all" for n in names):
+        return list(VARIANTS)
+    return [get_variant(n).name for n in names]
+
+
+def finished_run(cfg: StudentTrainConfig) -> Path | None:
+    """The final weights of ``cfg``'s run if it already trained to the end, else None."""
+    stores = resolve_stores(cfg.train, cfg.teacher_weights)
+    attrs = [TS.validate_token_store(s) for s in stores]
+    run = run_dir(cfg, attrs)
+    final = run / "student.safetensors"
+    ck = last_checkpoint(run)
+    return final if final.exists() and ck is not None and int(ck[1]["step"]) >= cfg.steps else None
+
+
+def launch_torchrun(cfg: StudentTrainConfig, nproc: int, log=print) -> dict:
+    """Run ``train_student(cfg)`` on ``nproc`` data-parallel processes with torchrun; returns rank 0's summary."""
+    import subprocess
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+        json.dump({"config": asdict(cfg)}, f)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+           "-m", "pipeline.train_student", "--config", f.name]
+    log("launching: " + " ".join(cmd))
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    os.unlink(f.name)
+    if proc.returncode:
+        raise RuntimeError(f"torchrun failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def train_variants(variants=("A6",), schedule: str = "demo", overrides: dict | None = None, nproc: int = 1,
+                   progress: bool = True, log=print, **fields) -> list[dict]:
+    """Train each variant with one schedule (skipping finished runs); returns one summary per variant."""
+    out = []
+    for v in expand_variants(variants):
+        cfg = schedule_config(v, schedule, **fields, **(overrides or {}))
+        done = finished_run(cfg)
+        if done is not None:
+            log(f"{v}: already trained ({done})")
+            out.append({"variant": v, "weights": str(done), "run": str(done.parent), "steps": cfg.steps,
+                        "skipped": True, "last": _last_logged(done.parent)})
+            continue
+        r = launch_torchrun(cfg, nproc, log) if nproc > 1 else train_student(cfg, progress=progress, log=log)
+        r.setdefault("last", _last_logged(Path(r["run"])))
+        out.append(r)
+    return out
+
+
+def _last_logged(run: Path) -> dict:
+    rows = MetricsLog.read(run / "loss.csv")
+    return {k: float(v) for k, v in rows[-1].items() if v not in ("", None)} if rows else {}
+
+
+def config_from_json(path: str | Path) -> StudentTrainConfig:
+    d = json.loads(Path(path).read_text())
+    d = d.get("config", d)
+    d["train"] = tuple(d["train"])
+    d["betas"] = tuple(d["betas"])
+    d["loss"] = DistillLossWeights(**d.get("loss", {}))
+    return StudentTrainConfig(**d)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pipeline.train_student --config run.json`` (what torchrun launches on every rank)."""
+    import argparse
+
+    p = argparse.ArgumentParser(description="train one student from a JSON StudentTrainConfig (torchrun-ready)")
+    p.add_argument("--config", required=True, help="JSON file with StudentTrainConfig fields")
+    args = p.parse_args(argv)
+    r = train_student(config_from_json(args.config), progress=os.environ.get("RANK", "0") == "0")
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    if r["rank"] == 0:
+        print(json.dumps({k: v for k, v in r.items() if k != "last"}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

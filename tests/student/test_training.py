@@ -1,0 +1,158 @@
+"""Student training: loader windows, autoregressive windows, resume after a kill, 2-process DDP."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from cache_schema.errors import ValidationError
+from fr3d_core.losses.distill import DistillLossWeights, distill_loss
+from fr3d_core.student.checkpoint import load_student
+from pipeline import train_student as ts
+from pipeline.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
+from tests.factories import fake_token_store
+
+TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
+        "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
+
+
+@pytest.fixture
+def stores(tmp_path):
+    return [fake_token_store(tmp_path / "a.zarr", [9, 12, 5]), fake_token_store(tmp_path / "b.zarr", [10], seed=1)]
+
+
+def _cfg(stores, out, **kw):
+    base = dict(train=tuple(str(s) for s in stores), variant="A6", steps=6, batch=4, lr=1e-3, warmup_steps=2,
+                log_every=1, checkpoint_every=2, model_overrides=TINY, out=str(out), max_horizon=3,
+                horizon_ramp=0.3)
+    return ts.StudentTrainConfig(**{**base, **kw})
+
+
+def test_windows_match_the_store_and_stay_within_sequences(stores):
+    w = TokenWindows(stores, max_length=7)
+    # sequences of 9, 12 and 5 frames (5 is too short) in a, 10 frames in b: 3 + 6 + 0 + 4 windows
+    assert len(w) == 3 + 6 + 4
+    g = zarr.open_group(str(stores[0]), mode="r")
+    for i in range(len(w)):
+        pose, spatial = w.read([i], 7)
+        si, start = w.starts[i]
+        frames = pose[0, :, 0]  # the fake store's pose[f, 0] is the frame number f within its store
+        assert np.array_equal(frames, np.arange(start, start + 7))
+        seq_of = zarr.open_group(str(stores[si]), mode="r")["sequence_id"][:]
+        assert len(set(seq_of[start : start + 7])) == 1  # one sequence
+        if si == 0:
+            assert np.array_equal(spatial[0], g["spatial"][start : start + 7].astype(np.float32))
+    # shorter reads of the same window are its first frames
+    assert np.array_equal(w.read([4], 5)[1][0], w.read([4], 7)[1][0, :5])
+    with pytest.raises(ValueError, match="max_length"):
+        w.lazy(0, 8)
+    with pytest.raises(ValidationError, match="no sequence has 13 frames"):
+        TokenWindows([stores[0]], max_length=13)
+
+
+def test_token_statistics_and_batches_are_deterministic(stores):
+    w = TokenWindows(stores, max_length=5)
+    st = token_statistics(w, max_frames=10_000)
+    g = zarr.open_group(str(stores[0]), mode="r")
+    g2 = zarr.open_group(str(stores[1]), mode="r")
+    allp = np.concatenate([g["pose"][:], g2["pose"][:]]).astype(np.float64)
+    assert np.allclose(st["pose_mean"], allp.mean(0), atol=1e-4) and np.allclose(st["pose_std"], allp.std(0), atol=1e-4)
+    a, b = batch_indices(len(w), 4, 0, 7), batch_indices(len(w), 4, 0, 7)
+    assert np.array_equal(a, b) and len(set(a.tolist())) == 4
+    assert not np.array_equal(a, batch_indices(len(w), 4, 0, 8))
+    got = [s for s, _ in Prefetcher(lambda s: s * 2, range(3, 7))]
+    assert got == [3, 4, 5, 6]
+
+
+def test_autoregressive_windows_use_the_students_own_predictions(stores):
+    cfg = _cfg(stores, "unused")
+    w = TokenWindows(stores, max_length=7)
+    model = ts.build_model(cfg, w, log=lambda *_: None).eval()
+    with torch.no_grad():
+        for p in model.parameters():  # non-trivial outputs (outputs are zero-initialised)
+            p.add_(torch.randn_like(p) * 0.05)
+    pose, spatial = (torch.from_numpy(a) for a in w.read([0, 5], 7))
+    k, N = 3, 4
+    loss, parts = ts.window_loss(model, pose, spatial, k, DistillLossWeights())
+    # by hand: two ungraded steps from the teacher's frames 0-3, then predict frame N + k - 1 = 6
+    zp, sp = model.normalise(pose, spatial)
+    cz, cs = zp[:, :N], sp[:, :N]
+    for _ in range(k - 1):
+        z, s = model.step(cz, cs)
+        cz, cs = torch.cat([cz[:, 1:], z[:, None]], 1), torch.cat([cs[:, 1:], s[:, None]], 1)
+    pz, ps = model.step(cz, cs)
+    ref, _ = distill_loss(pz, ps, zp[:, 6], sp[:, 6])
+    assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=1e-6)
+    # teacher frames 4 and 5 are replaced by predictions: changing them changes nothing; the target does
+    sp2 = spatial.clone()
+    sp2[:, 4:6] += 5.0
+    assert float(ts.window_loss(model, pose, sp2, k, DistillLossWeights())[0].detach()) == pytest.approx(float(loss), rel=1e-6)
+    sp2[:, 6] += 5.0
+    assert float(ts.window_loss(model, pose, sp2, k, DistillLossWeights())[0].detach()) != pytest.approx(float(loss), rel=1e-3)
+
+
+def test_horizon_schedule():
+    ar = ts.StudentTrainConfig(variant="A6", steps=100, max_horizon=5, horizon_ramp=0.5)
+    ks = [ts.horizon_at(s, ar) for s in range(100)]
+    assert ks[0] == 1 and max(ks) == 5 and all(1 <= k <= 5 for k in ks)
+    assert all(k <= 1 + int(4 * min(1, s / 50)) for s, k in enumerate(ks))  # never ahead of the ramp
+    assert {ts.horizon_at(s, ts.StudentTrainConfig(variant="A5", steps=100)) for s in range(100)} == {1}
+
+
+def test_resume_after_kill_equals_uninterrupted(stores, tmp_path, monkeypatch):
+    quiet = dict(progress=False, log=lambda *_: None)
+    full = ts.train_student(_cfg(stores, tmp_path / "full"), **quiet)
+    real = TokenWindows.read
+    calls = {"n": 0}
+
+    def dies(self, idx, length):
+        calls["n"] += 1
+        if calls["n"] == 4:  # batch of step 3: steps 0-2 done, checkpoint at step 2
+            raise KeyboardInterrupt("killed")
+        return real(self, idx, length)
+
+    monkeypatch.setattr(TokenWindows, "read", dies)
+    with pytest.raises(KeyboardInterrupt):
+        ts.train_student(_cfg(stores, tmp_path / "resumed", prefetch=1), **quiet)
+    monkeypatch.setattr(TokenWindows, "read", real)
+    lines = []
+    resumed = ts.train_student(_cfg(stores, tmp_path / "resumed"), progress=False, log=lines.append)
+    assert any(line.startswith("resuming from step 2") for line in lines)
+    a, b = load_student(full["weights"])[0].state_dict(), load_student(resumed["weights"])[0].state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+    def losses(run):
+        return [(r["step"], r["loss"], r["horizon"]) for r in csv.DictReader(open(f"{run}/loss.csv"))]
+
+    assert losses(full["run"]) == losses(resumed["run"]) and len(losses(full["run"])) == 6
+    assert (tmp_path / "full" / "loss.png").stat().st_size > 1000
+
+
+def test_two_process_ddp_step_equals_single_process_with_the_doubled_batch(stores, tmp_path):
+    single = ts.train_student(_cfg(stores, tmp_path / "single", steps=2, batch=4), progress=False, log=lambda *_: None)
+    ddp = ts.launch_torchrun(_cfg(stores, tmp_path / "ddp", steps=2, batch=4), nproc=2, log=lambda *_: None)
+    assert ddp["world"] == 2
+    a, b = load_student(single["weights"])[0].state_dict(), load_student(ddp["weights"])[0].state_dict()
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    # and it is not trivially equal: a different batch gives different weights
+    other = ts.train_student(_cfg(stores, tmp_path / "other", steps=2, batch=4, seed=1), progress=False,
+                             log=lambda *_: None)
+    c = load_student(other["weights"])[0].state_dict()
+    assert not all(torch.allclose(a[k], c[k], atol=1e-6) for k in a)
+
+
+def test_run_folders_are_keyed_by_config_and_finished_runs_are_skipped(stores, tmp_path, monkeypatch):
+    monkeypatch.setenv("FR3D_CACHE", str(tmp_path / "cache"))
+    fields = dict(train=tuple(str(s) for s in stores), model_overrides=TINY, steps=2, batch=4, max_horizon=3)
+    r1 = ts.train_variants(["A2", "fr3d"], "demo", overrides=fields, progress=False, log=lambda *_: None)
+    assert [r["variant"] for r in r1] == ["A2", "A6"]
+    assert "students/A2/fr3d-tiny-" in r1[0]["run"]
+    lines = []
+    r2 = ts.train_variants(["A2"], "demo", overrides=fields, progress=False, log=lines.append)
+    assert r2[0]["skipped"] and r2[0]["weights"] == r1[0]["weights"] and "already trained" in lines[0]
+    r3 = ts.train_variants(["A2"], "demo", overrides={**fields, "lr": 5e-4}, progress=False, log=lambda *_: None)
+    assert r3[0]["run"] != r1[0]["run"]
