@@ -14,7 +14,7 @@ export PREFECT_SERVER_UI_ENABLED := false
 export PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW := ignore
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 90
 
-.PHONY: venv demo test bench lock render ingest clean-cache serve serve-stop
+.PHONY: venv demo test bench lock render ingest train train-long eval eval-zeroshot clean-cache serve serve-stop
 
 venv: $(STAMP)
 
@@ -34,12 +34,26 @@ render: $(STAMP)
 ingest: $(STAMP)
 	$(FR3D) ingest --dataset synthetic
 
+# Students on the default synthetic caches (after `make demo` made them): every ablation variant, demo schedule.
+train: $(STAMP)
+	$(FR3D) train-student --variants all --schedule demo
+# About 10x longer (FR3D only); evaluate it with `$(FR3D) evaluate --schedule long`.
+train-long: $(STAMP)
+	$(FR3D) train-student --variants A6 --schedule long
+
+eval: $(STAMP)
+	$(FR3D) evaluate --splits val --tag val
+
+eval-zeroshot: $(STAMP)
+	$(FR3D) evaluate --splits zs-wide zs-12hz --tag zeroshot --no-runtime
+
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests
 
 bench: $(STAMP)
 	$(BIN)/python bench/render.py
 	$(BIN)/python bench/extract.py
+	$(BIN)/python bench/train.py
 
 # Re-resolve the pinned versions from the current environment.
 lock: $(STAMP)

@@ -20,6 +20,10 @@ def _demo(args) -> int:
     print("\nToken stores")
     for t in result["tokens"]:
         print(f"  {t['store']}: {t['frames']} frames extracted now, {t['bytes'] / 1e6:.1f} MB")
+    print("\nStudents")
+    for s in result["students"]:
+        print(f"  {s['variant']}: {s['weights']}")
+    print(f"\nReport: {result['report']}")
     return 0
 
 
@@ -28,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     p = sub.add_parser(
         "demo",
-        help="run the main job on the embedded default (render -> ingest -> extract tokens -> summary)",
+        help="run the main job on the embedded default (render -> ingest -> extract -> train -> evaluate -> report)",
         description="The whole pipeline on the embedded synthetic world, as Prefect flows.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )

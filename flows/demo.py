@@ -1,7 +1,8 @@
 """Flow ``fr3d-demo``: the main job on the embedded default, stage after stage.
 
-Now: render the default synthetic world -> ingest it -> extract teacher tokens of every split with the
-shipped small teacher -> print a summary. Later stages (student training, evaluation) join here.
+render the default synthetic world -> ingest it -> extract teacher tokens of every split with the shipped
+small teacher -> train the demo students (CUT3R-Foresight A2 and FR3D A6) -> evaluate rollouts on val
+(``make eval``) and on the zero-shot splits (``make eval-zeroshot``) -> one combined report.
 """
 
 from __future__ import annotations
@@ -9,16 +10,27 @@ from __future__ import annotations
 from prefect import flow, get_run_logger
 
 from flows.data import ingest_frames_flow, render_world_flow
+from flows.evaluate import evaluate_rollouts_flow
+from flows.student import train_student_flow
 from flows.tokens import extract_tokens_flow
+from pipeline.report import combine_reports
 
 DEMO_SPLITS = ("train", "val", "zs-wide", "zs-12hz")
+DEMO_VARIANTS = ("A2", "A6")  # `make train` adds A3-A5; the evaluation picks up whatever is trained
+ZERO_SHOT = ("zs-wide", "zs-12hz")
 
 
 @flow(name="fr3d-demo")
-def demo_flow(scale: float = 1.0, workers: int = 2) -> dict:
+def demo_flow(scale: float = 1.0, workers: int = 2, variants: list[str] | None = None) -> dict:
     logger = get_run_logger()
     render = render_world_flow(world="default", scale=scale, workers=workers)
     ingest = ingest_frames_flow(dataset="synthetic", root=render["out"], splits=list(DEMO_SPLITS))
     stores = [extract_tokens_flow(dataset="synthetic", split=s, workers=workers) for s in DEMO_SPLITS]
-    logger.info("demo done: %d splits ingested, %d token stores", len(ingest["splits"]), len(stores))
-    return {"render": render, "ingest": ingest, "tokens": stores}
+    students = train_student_flow(variants=list(variants or DEMO_VARIANTS), schedule="demo")
+    val = evaluate_rollouts_flow(splits=["val"], tag="val")
+    zs = evaluate_rollouts_flow(splits=list(ZERO_SHOT), tag="zeroshot", runtime=False)
+    summary = combine_reports([val["report"], zs["report"]])
+    logger.info("demo done: %d splits ingested, %d token stores, %d students; report %s", len(ingest["splits"]),
+                len(stores), len(students), summary)
+    return {"render": render, "ingest": ingest, "tokens": stores, "students": students, "eval": [val, zs],
+            "report": summary}

@@ -153,20 +153,17 @@ def score_window(f: Forecast, gt: dict, e: int, horizons, c2w_context_last: np.n
                  oracle: Forecast | None, static_camera: bool) -> list[dict]:
     """Metric records (horizon, region, metric, value) of one method's forecast of one window."""
     recs = []
-    regions = _region_masks(gt.get("motion")[e + 1 :] is not None and gt.get("motion") is not None and None)
     for hz in horizons:
         k, t = hz.steps, e + hz.steps
-        if k not in f.depth:
-            continue
-        gt_d = gt["depth"][t]
-        regions = _region_masks(gt["motion"][t] if "motion" in gt else None)
-        for region, mask in regions.items():
-            for short, align in ALIGNS.items():
-                r = M.depth_errors(f.depth[k], gt_d, align=align, mask=mask)
-                if r["n"] == 0:
-                    continue
-                recs += [(hz, region, f"abs_rel_{short}", r["abs_rel"]), (hz, region, f"delta1_{short}", r["delta1"])]
-        if oracle is not None and k in oracle.depth:
+        if k in f.depth:
+            regions = _region_masks(gt["motion"][t] if "motion" in gt else None)
+            for region, mask in regions.items():
+                for short, align in ALIGNS.items():
+                    r = M.depth_errors(f.depth[k], gt["depth"][t], align=align, mask=mask)
+                    if r["n"]:
+                        recs += [(hz, region, f"abs_rel_{short}", r["abs_rel"]),
+                                 (hz, region, f"delta1_{short}", r["delta1"])]
+        if oracle is not None and k in oracle.depth and k in f.depth:
             recs.append((hz, "all", "scale_vs_oracle", M.depth_scale_ratio(f.depth[k], oracle.depth[k])))
         if f.c2w is not None and c2w_context_last is not None and k >= 2:
             pred = np.concatenate([c2w_context_last[None], f.c2w[:k]])
@@ -329,7 +326,7 @@ def aggregate(records: list[dict]):
     return agg.rename(columns={"mean": "value", "count": "n"})
 
 
-def evaluate_rollouts(cfg: EvalConfig, log=print) -> dict:
+def evaluate_rollouts(cfg: EvalConfig, log=print, runtime: bool = False, command: str | None = None) -> dict:
     """Evaluate every split; write the tables, report and pictures. Returns paths and the aggregated table."""
     from pipeline.atomic import atomic_path
     from pipeline.report import render_report
@@ -341,12 +338,21 @@ def evaluate_rollouts(cfg: EvalConfig, log=print) -> dict:
     out = cfg.out_dir()
     out.mkdir(parents=True, exist_ok=True)
     students = load_students(cfg.students)
-    teacher = None
     records, samples = [], {}
     for split in cfg.splits:
-        recs, sample = evaluate_split(cfg, split, teacher, students, log)
+        recs, sample = evaluate_split(cfg, split, None, students, log)
         records += recs
         samples[split] = sample
+    profile = {}
+    if runtime and students:
+        from pipeline.runtime import runtime_profile
+        from pipeline.train_student import resolve_stores
+
+        attrs = TS.validate_token_store(resolve_stores((f"{cfg.dataset}/{cfg.splits[0]}",), cfg.teacher_weights)[0])
+        name, (model, _) = next(((n, s) for n, s in students.items() if "A6" in n), next(iter(students.items())))
+        H, W = attrs["input_size"]
+        profile[f"{attrs['teacher_preset']} + {model.config.name} ({name})"] = runtime_profile(
+            load_checkpoint(attrs["weights_path"]).freeze(), model, H, W, repeats=3)
     raw = pd.DataFrame.from_records(records)
     table = aggregate(records)
     for name, df in (("windows.parquet", raw), ("results.parquet", table)):
@@ -355,9 +361,9 @@ def evaluate_rollouts(cfg: EvalConfig, log=print) -> dict:
     with atomic_path(out / "results.csv") as tmp:
         table.to_csv(tmp, index=False)
     figures = write_figures(table, samples, out) if cfg.pictures else []
-    report = render_report(table, cfg, figures=[f.relative_to(out) for f in figures])
+    report = render_report(table, cfg, figures=[f.relative_to(out) for f in figures], runtime=profile, command=command)
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text(report)
     log(f"evaluate-rollouts: {len(raw)} window values, {len(table)} table rows in {time.perf_counter() - t0:.1f} s -> {out}")
     return {"out": str(out), "report": str(out / "report.md"), "results": str(out / "results.parquet"),
-            "figures": [str(f) for f in figures], "table": table, "seconds": time.perf_counter() - t0}
+            "figures": [str(f) for f in figures], "table": table, "runtime": profile, "seconds": time.perf_counter() - t0}

@@ -139,3 +139,21 @@ def headline(df, split: str) -> dict:
 
 
 __all__ = ["FR3D", "FORESIGHT", "STUDENT_NAMES", "gap_closed", "headline", "method_order", "render_report", "table"]
+
+
+def combine_reports(reports, out=None) -> str:
+    """One Markdown file from several reports (picture links rewritten relative to it); returns its path."""
+    from pathlib import Path
+
+    from pipeline.atomic import atomic_path
+
+    reports = [Path(r) for r in reports]
+    out = Path(out) if out else reports[0].parent.parent / "results.md"
+    parts = []
+    for r in reports:
+        rel = r.parent.relative_to(out.parent) if r.parent.is_relative_to(out.parent) else r.parent
+        text = r.read_text().replace("](", f"]({rel.as_posix()}/").replace(f"]({rel.as_posix()}/http", "](http")
+        parts.append(text)
+    with atomic_path(out) as tmp:
+        tmp.write_text("\n\n".join(parts))
+    return str(out)

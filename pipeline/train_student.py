@@ -402,3 +402,15 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def trained_students(schedule: str = "demo", variants=("all",), **fields) -> dict[str, str]:
+    """Report names -> weights of the variants already trained with ``schedule`` (others are left out)."""
+    from pipeline.report import STUDENT_NAMES
+
+    out = {}
+    for v in expand_variants(variants):
+        done = finished_run(schedule_config(v, schedule, **fields))
+        if done is not None:
+            out[STUDENT_NAMES[v]] = str(done)
+    return out

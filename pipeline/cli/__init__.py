@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "pipeline.cli.teacher_training",
     "pipeline.cli.tokens",
     "pipeline.cli.student",
+    "pipeline.cli.evaluate",
 ]
 
 

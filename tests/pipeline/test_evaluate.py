@@ -1,0 +1,108 @@
+"""evaluate-rollouts on the tiny world: tables, report, pictures; future-image blindness; scoring by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from fr3d_core import rigid
+from fr3d_core.forecast import horizon_steps
+from pipeline import images
+from pipeline.evaluate import Forecast, EvalConfig, evaluate_rollouts, score_window
+from pipeline.extract import ExtractConfig, extract_tokens
+from pipeline.ingest import dataset_root_of, ingest_frames, load_manifest
+from pipeline.train_student import StudentTrainConfig, train_student
+from tests.factories import micro_teacher_file
+
+quiet = dict(progress=False, log=lambda *_: None)
+TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
+        "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
+COLUMNS = ["dataset", "split", "method", "horizon", "seconds", "steps", "region", "metric", "value", "n"]
+
+
+@pytest.fixture
+def trained(tiny_world_copy, roots, tmp_path):
+    ingest_frames("synthetic", splits=["train", "val"], log=lambda *_: None)
+    weights = micro_teacher_file(tmp_path / "micro.safetensors")
+    for split in ("train", "val"):
+        extract_tokens(ExtractConfig(split=split, weights=str(weights)), **quiet)
+    r = train_student(StudentTrainConfig(train=("synthetic/train",), teacher_weights=str(weights), steps=3, batch=2,
+                                         max_horizon=2, model_overrides=TINY, out=str(tmp_path / "st")), **quiet)
+    return weights, r["weights"]
+
+
+def _cfg(weights, student, tmp_path, **kw):
+    return EvalConfig(splits=("val",), students={"FR3D (A6)": student}, teacher_weights=str(weights),
+                      horizons=(0.2, 0.4, 0.6), stride=1, out=str(tmp_path / "eval"), **kw)
+
+
+def test_report_tables_and_pictures_on_a_tiny_run(trained, tmp_path):
+    weights, student = trained
+    r = evaluate_rollouts(_cfg(weights, student, tmp_path), log=lambda *_: None, runtime=True)
+    df = pd.read_parquet(r["results"])
+    assert list(df.columns) == COLUMNS
+    assert set(df["method"]) == {"Oracle", "Copy Last", "CUT3R-Prompt", "Const. velocity", "FR3D (A6)"}
+    # 1 val sequence of 12 frames, context 4, longest horizon 6 steps, stride 1: 3 windows
+    d = df[(df["metric"] == "abs_rel_ss") & (df["region"] == "all")]
+    assert set(d["n"]) == {3} and set(d["horizon"]) == {"0.2s", "0.4s", "0.6s"}
+    assert df[(df["method"] == "Const. velocity")]["metric"].isin(["ate", "rpe_t", "rpe_r"]).all()
+    assert not df[(df["method"] == "Copy Last") & (df["metric"] == "ate")].size  # no pose forecast
+    # the oracle at every horizon is the teacher on the real frame: its scale ratio to itself is 1
+    assert np.allclose(df[(df["method"] == "Oracle") & (df["metric"] == "scale_vs_oracle")]["value"], 1.0)
+    text = open(r["report"]).read()
+    for heading in ("Depth, scale & shift", "Camera pose", "Ablation", "static regions", "gap closed", "Runtime"):
+        assert heading in text
+    assert "| FR3D (A6) |" in text
+    for f in r["figures"]:
+        assert f.endswith(".png") and open(f, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    assert {p.split("/")[-1] for p in r["figures"]} == {"val_depth_rows.png", "val_pointcloud.png", "val_errors.png"}
+
+
+def test_corrupting_future_images_leaves_forecasts_unchanged(trained, tmp_path):
+    weights, student = trained
+    cfg = _cfg(weights, student, tmp_path, max_windows=1, baselines=("Oracle",), pictures=False)
+    before = pd.read_parquet(evaluate_rollouts(cfg, log=lambda *_: None)["results"])
+    # the only window has context frames 0-3: overwrite every later image with noise
+    table = load_manifest("synthetic", "val")
+    root = dataset_root_of(table)
+    rng = np.random.default_rng(0)
+    for row in table.to_pylist():
+        if row["frame_index"] >= 4:
+            p = root / row["image_path"]
+            images.write_rgb(p, rng.integers(0, 256, images.read_rgb(p).shape, dtype=np.uint8))
+    ingest_frames("synthetic", splits=["val"], log=lambda *_: None)
+    extract_tokens(ExtractConfig(split="val", weights=str(weights), overwrite=True), **quiet)
+    after = pd.read_parquet(evaluate_rollouts(cfg, log=lambda *_: None)["results"])
+    key = ["method", "horizon", "region", "metric"]
+    a, b = before.set_index(key)["value"], after.set_index(key)["value"]
+    # every FR3D number against GT is unchanged (its scale relative to the oracle moves with the oracle)
+    fr3d = (a.index.get_level_values("method") == "FR3D (A6)") & (a.index.get_level_values("metric") != "scale_vs_oracle")
+    assert fr3d.any() and np.array_equal(a[fr3d].values, b[fr3d].values)
+    oracle = (a.index.get_level_values("method") == "Oracle") & (a.index.get_level_values("metric") == "abs_rel_ss")
+    assert not np.allclose(a[oracle].values, b[oracle].values)  # the corruption did reach the future frames
+
+
+def test_score_window_by_hand():
+    H, W, S = 6, 8, 3
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(2, 40, (10, H, W))
+    motion = np.zeros((10, H, W), bool)
+    motion[:, :2] = True
+    c2w = np.stack([rigid.make(rigid.rot_y(0.02 * t), np.array([0.1 * t, 0, 1.5 * t])) for t in range(10)])
+    gt = {"depth": depth, "motion": motion, "c2w": c2w}
+    e = 3
+    hz = horizon_steps("frames:1,3", np.arange(10))
+    # depth = 2 GT + 1 is exact after scale and shift; the poses are GT in another Sim(3) frame
+    sim = rigid.make(rigid.rot_z(0.5), np.array([3.0, 1.0, -2.0]))
+    pred_c2w = np.stack([sim @ np.diag([1, 1, 1, 1.0]) @ c2w[e + k] for k in range(1, S + 1)])
+    for T in pred_c2w:
+        T[:3, 3] *= 1.0
+    f = Forecast(depth={k: 2 * depth[e + k] + 1 for k in (1, 3)}, c2w=pred_c2w)
+    recs = {(r["horizon"], r["region"], r["metric"]): r["value"]
+            for r in score_window(f, gt, e, hz, sim @ c2w[e], None, static_camera=False)}
+    assert recs[("t+1", "all", "abs_rel_ss")] == pytest.approx(0, abs=1e-9)
+    assert recs[("t+3", "dynamic", "delta1_ss")] == pytest.approx(1.0)
+    assert recs[("t+3", "all", "ate")] == pytest.approx(0, abs=1e-9)
+    assert ("t+1", "all", "ate") not in recs  # one forecast pose is not a trajectory
+    assert recs[("t+1", "static", "abs_rel_med")] > 0.01  # median scaling cannot undo the shift
