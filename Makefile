@@ -54,6 +54,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/render.py
 	$(BIN)/python bench/extract.py
 	$(BIN)/python bench/train.py
+	$(BIN)/python bench/rollout.py
 
 # Re-resolve the pinned versions from the current environment.
 lock: $(STAMP)

@@ -20,13 +20,15 @@ def evaluate_rollouts_flow(
     max_windows: int | None = None,
     teacher_weights: str | None = None,
     runtime: bool = True,
+    horizons: list[float] | None = None,
 ) -> dict:
     """``students``: report name -> weights; default: every variant trained with ``schedule``."""
     logger = get_run_logger()
     students = students if students is not None else trained_students(schedule, teacher_weights=teacher_weights)
     logger.info("students: %s", ", ".join(students) or "none trained yet (baselines only)")
     cfg = EvalConfig(dataset=dataset, splits=tuple(splits or ["val"]), students=students, tag=tag, stride=stride,
-                     max_windows=max_windows, teacher_weights=teacher_weights)
+                     max_windows=max_windows, teacher_weights=teacher_weights,
+                     horizons=tuple(horizons) if horizons else None)
     r = evaluate_rollouts(cfg, log=logger.info, runtime=runtime)
     for split in cfg.splits:
         logger.info("%s AbsRel (scale & shift) by horizon: %s", split, headline(r["table"], split))

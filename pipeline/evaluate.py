@@ -41,9 +41,9 @@ from fr3d_core.student.checkpoint import load_student
 from fr3d_core.student.model import Forecaster
 from fr3d_core.teacher.checkpoint import load_checkpoint
 from fr3d_core.teacher.raymap import build_raymap
-from fr3d_core.teacher.tokens import EncodedFrame, FrameTokens
+from fr3d_core.teacher.tokens import FrameTokens
 from pipeline import paths
-from pipeline.frames import load_sequences, prepare_for_teacher, sequence_ids, store_crop, teacher_images
+from pipeline.frames import load_sequences, prepare_for_teacher, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest
 
 ORACLE, COPY_LAST, PROMPT, CONST_VEL = "Oracle", "Copy Last", "CUT3R-Prompt", "Const. velocity"

@@ -70,7 +70,9 @@ class StudentTrainConfig:
     grad_clip: float = 1.0
     max_horizon: int = 5  # the longest rollout of autoregressive training
     horizon_ramp: float = 0.5  # fraction of the steps over which k_max grows from 1 to max_horizon
-    standardise: bool = True  # per-channel token standardisation (statistics of the training stores)
+    # Per-channel token standardisation (statistics of the training stores). Off by measurement on the shipped
+    # teacher (docs/student.md): A5, 300 steps, val AbsRel at 1.0 / 2.0 s 0.313 / 0.340 with, 0.308 / 0.335 without.
+    standardise: bool = False
     loss: DistillLossWeights = field(default_factory=DistillLossWeights)
     init: str | None = None  # finetune from these student weights (another resolution or dataset)
     seed: int = 0
@@ -300,7 +302,7 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
 # stages are here so a GPU user gets them by name.
 SCHEDULES: dict[str, dict] = {
     "demo": {"about": "minutes per variant on 2 CPU cores (make demo / make train)",
-             "steps": 200, "batch": 8, "lr": 1e-3, "warmup_steps": 20, "min_lr_ratio": 0.02},
+             "steps": 300, "batch": 16, "lr": 1e-3, "warmup_steps": 20, "min_lr_ratio": 0.02},
     "long": {"about": "about 10x the demo (make train-long)",
              "steps": 3000, "batch": 16, "lr": 5e-4, "warmup_steps": 100, "min_lr_ratio": 0.02},
     "paper-pretrain": {"about": "paper pretraining: lr 1e-4, cosine, effective batch 32",

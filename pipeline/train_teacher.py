@@ -17,7 +17,6 @@ uninterrupted one would.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field

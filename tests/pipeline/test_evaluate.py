@@ -106,3 +106,19 @@ def test_score_window_by_hand():
     assert recs[("t+3", "all", "ate")] == pytest.approx(0, abs=1e-9)
     assert ("t+1", "all", "ate") not in recs  # one forecast pose is not a trajectory
     assert recs[("t+1", "static", "abs_rel_med")] > 0.01  # median scaling cannot undo the shift
+
+
+def test_train_and_evaluate_flows_skip_finished_work(trained, tmp_path):
+    from flows.evaluate import evaluate_rollouts_flow
+    from flows.student import train_student_flow
+
+    weights, student = trained
+    kw = dict(variants=["A2"], train=["synthetic/train"], teacher_weights=str(weights), steps=2, batch=2)
+    first = train_student_flow(**kw)
+    again = train_student_flow(**kw)
+    assert first[0]["weights"] == again[0]["weights"] and again[0].get("skipped")
+    r = evaluate_rollouts_flow(splits=["val"], students={"CUT3R-Foresight (A2)": first[0]["weights"]},
+                               teacher_weights=str(weights), tag="flow", stride=2, runtime=False,
+                               horizons=[0.2, 0.6])
+    text = open(r["report"]).read()
+    assert "| CUT3R-Foresight (A2) |" in text and "## synthetic / val (2 windows" in text
