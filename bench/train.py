@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -71,7 +70,9 @@ def _rss_child(store: str) -> None:
     w = TokenWindows([store], max_length=9)
     for s in range(20):
         w.read(batch_indices(len(w), 16, 0, s), 9)
-    print(json.dumps({"windows": len(w), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    # VmHWM, not ru_maxrss: the latter survives exec and would report the parent's peak (it built the store)
+    hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
+    print(json.dumps({"windows": len(w), "peak_rss_mb": hwm / 1024}))
 
 
 def rss_for(n_seq: int, tmp: Path, grid=(9, 14), channels=416, frames=40) -> dict:

@@ -6,8 +6,9 @@
 A window never crosses a sequence boundary: window ``i`` is a start frame from :attr:`starts`, which lists
 every frame that has at least ``max_length - 1`` frames after it in its own sequence. Only the frames of
 the requested windows are read (the spatial array is chunked one frame per chunk), so memory is bounded
-by the batch, not the number of sequences. :class:`Prefetcher` reads the next batches on a background
-thread while the current step trains.
+by the batch, not the number of sequences. :meth:`TokenWindows.lazy` gives a window as lazy Dask arrays
+(for notebooks); :meth:`TokenWindows.read` computes a batch as Dask tasks. :class:`Prefetcher` reads the
+next batches on a background thread while the current step trains.
 """
 
 from __future__ import annotations
@@ -41,11 +42,13 @@ class TokenWindows:
         self.max_length = max_length
         self.attrs = []
         self._pose, self._spatial = [], []
+        self._zarr: list[tuple[zarr.Array, zarr.Array]] = []
         starts = []
         for si, path in enumerate(self.stores):
             attrs = TS.validate_token_store(path)
             self.attrs.append(attrs)
             g = zarr.open_group(str(path), mode="r")
+            self._zarr.append((g[TS.POSE], g[TS.SPATIAL]))
             self._pose.append(da.from_zarr(g[TS.POSE]))
             self._spatial.append(da.from_zarr(g[TS.SPATIAL]))
             offs, lens = g[TS.SEQ_OFFSET][:], g[TS.SEQ_LENGTH][:]
@@ -78,11 +81,23 @@ class TokenWindows:
         return self._pose[si][o : o + length], self._spatial[si][o : o + length]
 
     def read(self, indices, length: int) -> tuple[np.ndarray, np.ndarray]:
-        """Windows ``indices`` of ``length`` frames, computed together: (B, L, C_z), (B, L, h, w, C_s) float32."""
-        parts = [self.lazy(int(i), length) for i in indices]
-        pose = da.stack([p for p, _ in parts]).astype(np.float32)
-        spatial = da.stack([s for _, s in parts]).astype(np.float32)
-        return dask.compute(pose, spatial, scheduler="threads")
+        """Windows ``indices`` of ``length`` frames, read in parallel as one Dask task per window:
+        (B, L, C_z), (B, L, h, w, C_s) float32.
+
+        One task per window rather than one per frame chunk: slicing and stacking the lazy arrays cost
+        2.2x the read itself in graph overhead (0.39 vs 0.18 s for 16 windows of 9 frames).
+        """
+        if length > self.max_length:
+            raise ValueError(f"window length {length} > max_length {self.max_length}")
+        tasks = [dask.delayed(_read_window)(self._zarr[si], int(o), length) for si, o in self.starts[np.asarray(indices)]]
+        parts = dask.compute(*tasks, scheduler="threads")
+        return (np.stack([p for p, _ in parts]).astype(np.float32, copy=False),
+                np.stack([s for _, s in parts]).astype(np.float32, copy=False))
+
+
+def _read_window(arrays: tuple[zarr.Array, zarr.Array], start: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+    pose, spatial = arrays
+    return pose[start : start + length], spatial[start : start + length]
 
 
 class Prefetcher:

@@ -185,7 +185,11 @@ def build_model(cfg: StudentTrainConfig, windows: TokenWindows, log=print) -> Fo
     model = Forecaster(mcfg)
     if cfg.init:
         init, _ = load_student(cfg.init)
-        missing, unexpected = model.load_state_dict(init.state_dict(), strict=False)
+        sd = init.state_dict()
+        if sd["spatial_pos"].shape != model.spatial_pos.shape:  # another resolution: resize the 2D table
+            h, w = mcfg.grid
+            sd["spatial_pos"] = init._spatial_positions(h, w).reshape(h, w, -1).detach()
+        missing, unexpected = model.load_state_dict(sd, strict=False)
         log(f"initialised from {cfg.init} (new: {missing}, dropped: {unexpected})")
     elif cfg.standardise:
         model.set_token_stats(**{k: torch.from_numpy(v) for k, v in token_statistics(windows).items()})
@@ -302,7 +306,7 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
 # stages are here so a GPU user gets them by name.
 SCHEDULES: dict[str, dict] = {
     "demo": {"about": "minutes per variant on 2 CPU cores (make demo / make train)",
-             "steps": 300, "batch": 16, "lr": 1e-3, "warmup_steps": 20, "min_lr_ratio": 0.02},
+             "steps": 200, "batch": 16, "lr": 1e-3, "warmup_steps": 20, "min_lr_ratio": 0.02},
     "long": {"about": "about 10x the demo (make train-long)",
              "steps": 3000, "batch": 16, "lr": 5e-4, "warmup_steps": 100, "min_lr_ratio": 0.02},
     "paper-pretrain": {"about": "paper pretraining: lr 1e-4, cosine, effective batch 32",

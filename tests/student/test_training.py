@@ -156,3 +156,16 @@ def test_run_folders_are_keyed_by_config_and_finished_runs_are_skipped(stores, t
     assert r2[0]["skipped"] and r2[0]["weights"] == r1[0]["weights"] and "already trained" in lines[0]
     r3 = ts.train_variants(["A2"], "demo", overrides={**fields, "lr": 5e-4}, progress=False, log=lambda *_: None)
     assert r3[0]["run"] != r1[0]["run"]
+
+
+def test_finetuning_at_another_resolution_starts_from_the_pretrained_weights(stores, tmp_path):
+    pre = ts.train_student(_cfg(stores, tmp_path / "pre", steps=2), progress=False, log=lambda *_: None)
+    other = fake_token_store(tmp_path / "wide.zarr", [10], grid=(2, 6), seed=3)
+    cfg = _cfg([other], tmp_path / "fine", steps=1, lr=5e-5, init=pre["weights"])
+    w = TokenWindows([other], max_length=cfg.model_overrides.get("context", 4) + cfg.max_horizon)
+    model = ts.build_model(cfg, w, log=lambda *_: None)
+    base, _ = load_student(pre["weights"])
+    assert model.config.grid == (2, 6) and model.spatial_pos.shape[:2] == (2, 6)
+    assert torch.equal(model.spatial_in.weight, base.spatial_in.weight)
+    assert torch.allclose(model.spatial_pos, base._spatial_positions(2, 6).reshape(2, 6, -1))
+    ts.train_student(cfg, progress=False, log=lambda *_: None)  # and it trains
