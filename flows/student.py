@@ -28,9 +28,11 @@ def train_student_flow(
     seed: int = 0,
     teacher_weights: str | None = None,
     nproc: int = 1,
+    frame_stride: int | None = None,
 ) -> list[dict]:
     fields = {"preset": preset, "seed": seed, "teacher_weights": teacher_weights,
-              **{k: v for k, v in (("steps", steps), ("batch", batch), ("lr", lr)) if v is not None}}
+              **{k: v for k, v in (("steps", steps), ("batch", batch), ("lr", lr),
+                                                ("frame_stride", frame_stride)) if v is not None}}
     if train:
         fields["train"] = tuple(train)
     return [train_variant_task(v, schedule, fields, nproc) for v in expand_variants(variants or ["A6"])]

@@ -35,7 +35,7 @@ import cache_schema.token_store as TS
 from cache_schema.errors import ValidationError
 from fr3d_core import metrics as M
 from fr3d_core import rigid
-from fr3d_core.forecast import constant_velocity, default_horizons, eval_window_starts, horizon_steps
+from fr3d_core.forecast import choose_stride, constant_velocity, default_horizons, eval_window_starts, horizon_steps
 from fr3d_core.geometry import unproject
 from fr3d_core.student.checkpoint import load_student
 from fr3d_core.student.model import Forecaster
@@ -61,6 +61,7 @@ class EvalConfig:
     teacher_weights: str | None = None  # which teacher's stores (default: the shipped one)
     horizons: tuple[float, ...] | str | None = None  # None: the paper's, by each sequence's frame rate
     stride: int = 4  # frames between evaluation windows
+    frame_stride: int | None = None  # frames per forecast step (None: matched to the students' trained step)
     max_windows: int | None = None  # per split (None: all)
     shape_instances: bool = True  # shape stability of dynamic instances (Oracle and students with poses)
     min_instance_pixels: int = 30
@@ -116,9 +117,9 @@ def token_forecast(teacher, pose_future: torch.Tensor | None, spatial_future: to
 
 
 def prompt_forecasts(teacher, images: torch.Tensor, K: np.ndarray, c2w_gt: np.ndarray, ends: list[int],
-                     steps: list[int]) -> dict[int, Forecast]:
+                     steps: list[int], stride: int = 1) -> dict[int, Forecast]:
     """CUT3R-Prompt: step the teacher through the frames up to each window's last context frame ``e`` and
-    query its state with the GT cameras of frames e + k (relative to the sequence's first frame)."""
+    query its state with the GT cameras of frames e + k * stride (relative to the sequence's first frame)."""
     H, W = images.shape[-2:]
     out: dict[int, Forecast] = {}
     wanted = set(ends)
@@ -129,8 +130,9 @@ def prompt_forecasts(teacher, images: torch.Tensor, K: np.ndarray, c2w_gt: np.nd
             _, state, memory = teacher.step(state, memory, enc)
             if t not in wanted:
                 continue
-            rel = np.stack([rigid.invert(c2w_gt[0]) @ c2w_gt[t + k] for k in steps])
-            ray = build_raymap(torch.from_numpy(rel).float(), torch.from_numpy(K[[t + k for k in steps]]).float(), H, W)
+            rel = np.stack([rigid.invert(c2w_gt[0]) @ c2w_gt[t + k * stride] for k in steps])
+            ray = build_raymap(torch.from_numpy(rel).float(),
+                               torch.from_numpy(K[[t + k * stride for k in steps]]).float(), H, W)
             f = Forecast()
             for i, k in enumerate(steps):
                 q = teacher.query(state, memory, ray[i : i + 1])
@@ -150,11 +152,12 @@ def _region_masks(motion: np.ndarray | None) -> dict[str, np.ndarray | None]:
 
 
 def score_window(f: Forecast, gt: dict, e: int, horizons, c2w_context_last: np.ndarray | None,
-                 oracle: Forecast | None, static_camera: bool) -> list[dict]:
-    """Metric records (horizon, region, metric, value) of one method's forecast of one window."""
+                 oracle: Forecast | None, static_camera: bool, stride: int = 1) -> list[dict]:
+    """Metric records (horizon, region, metric, value) of one method's forecast of one window whose last
+    context frame is ``e``; forecast step k is frame e + k * stride."""
     recs = []
     for hz in horizons:
-        k, t = hz.steps, e + hz.steps
+        k, t = hz.steps, e + hz.steps * stride
         if k in f.depth:
             regions = _region_masks(gt["motion"][t] if "motion" in gt else None)
             for region, mask in regions.items():
@@ -167,7 +170,7 @@ def score_window(f: Forecast, gt: dict, e: int, horizons, c2w_context_last: np.n
             recs.append((hz, "all", "scale_vs_oracle", M.depth_scale_ratio(f.depth[k], oracle.depth[k])))
         if f.c2w is not None and c2w_context_last is not None and k >= 2:
             pred = np.concatenate([c2w_context_last[None], f.c2w[:k]])
-            p = M.pose_errors(pred, gt["c2w"][e : t + 1])
+            p = M.pose_errors(pred, gt["c2w"][e : t + 1 : stride])
             recs += [(hz, "all", "ate", p["ate"]), (hz, "all", "rpe_t", p["rpe_t"]), (hz, "all", "rpe_r", p["rpe_r"])]
     if static_camera and len(horizons) > 1 and "motion" in gt:
         first = horizons[0]
@@ -175,8 +178,9 @@ def score_window(f: Forecast, gt: dict, e: int, horizons, c2w_context_last: np.n
             if hz.steps not in f.depth or first.steps not in f.depth:
                 continue
             a, b = f.depth[first.steps], f.depth[hz.steps]
-            motion = gt["motion"][e + hz.steps] | gt["motion"][e + first.steps]
-            valid = gt["depth"][e + hz.steps] > 0
+            t0, t1 = e + first.steps * stride, e + hz.steps * stride
+            motion = gt["motion"][t1] | gt["motion"][t0]
+            valid = gt["depth"][t1] > 0
             for region, mask in (("static", ~motion & valid), ("dynamic", motion & valid)):
                 if mask.sum() == 0:
                     continue
@@ -187,14 +191,15 @@ def score_window(f: Forecast, gt: dict, e: int, horizons, c2w_context_last: np.n
              "value": float(v)} for hz, region, m, v in recs if v is not None and np.isfinite(v)]
 
 
-def instance_clouds(f: Forecast, gt: dict, e: int, horizons, min_pixels: int) -> dict[int, list[np.ndarray]]:
+def instance_clouds(f: Forecast, gt: dict, e: int, horizons, min_pixels: int,
+                    stride: int = 1) -> dict[int, list[np.ndarray]]:
     """Per dynamic instance, its forecast points at each horizon in world coordinates of the forecast
     trajectory, with the global scale fixed on the static background (GT median ratio)."""
     if f.c2w is None or "instance" not in gt or "motion" not in gt:
         return {}
     clouds: dict[int, list[np.ndarray]] = {}
     for hz in horizons:
-        k, t = hz.steps, e + hz.steps
+        k, t = hz.steps, e + hz.steps * stride
         if k not in f.depth:
             continue
         d, gd = f.depth[k], gt["depth"][t]
@@ -237,11 +242,17 @@ def evaluate_split(cfg: EvalConfig, split: str, teacher=None, students=None, log
             raise ValidationError(str(cfg.students.get(name, name)), f"student {name} was trained on tokens of "
                                   f"another teacher than {store}; retrain it or pick the matching stores")
     N = next(iter(students.values()))[0].config.context if students else 4
+    steps_s = {round(float(info["step_s"]), 6) for _, info in students.values() if info.get("step_s")}
+    if len(steps_s) > 1:
+        raise ValidationError(split, f"students were trained with different steps {sorted(steps_s)} s; "
+                                     "evaluate them separately or set frame_stride")
+    step_s = steps_s.pop() if steps_s else None
     table = load_manifest(cfg.dataset, split)
     root = dataset_root_of(table)
     crop = store_crop(attrs)
     records: list[dict] = []
     sample: dict = {}
+    strides: set[int] = set()
     n_windows = 0
     seq_ids = [str(s) for s in g[TS.SEQ_ID][:]]
     offsets, lengths = g[TS.SEQ_OFFSET][:], g[TS.SEQ_LENGTH][:]
@@ -251,10 +262,12 @@ def evaluate_split(cfg: EvalConfig, split: str, teacher=None, students=None, log
         o, L = int(offsets[si]), int(lengths[si])
         rows = g[TS.MANIFEST_ROW][o : o + L]
         seq = load_sequences(table.take(rows), root, sequences=[sid], depth=True, motion=True, instance=True)[0]
-        horizons = horizon_steps(cfg.horizons or default_horizons(seq.timestamps_ns), seq.timestamps_ns)
+        stride = cfg.frame_stride or choose_stride(step_s, seq.timestamps_ns, cfg.horizons)
+        horizons = horizon_steps(cfg.horizons or default_horizons(seq.timestamps_ns), seq.timestamps_ns, stride)
         steps = sorted({h.steps for h in horizons})
         S = max(steps)
-        starts = eval_window_starts(L, N, S, cfg.stride)
+        starts = eval_window_starts(L, N, S, cfg.stride, stride)
+        strides.add(stride)
         if cfg.max_windows is not None:
             starts = starts[: cfg.max_windows - n_windows]
         if not starts:
@@ -265,11 +278,10 @@ def evaluate_split(cfg: EvalConfig, split: str, teacher=None, students=None, log
         static_camera = bool(seq.extras and seq.extras[0].get("static_camera"))
         pose_all = torch.from_numpy(g[TS.POSE][o : o + L].astype(np.float32))
         spatial_all = torch.from_numpy(g[TS.SPATIAL][o : o + L].astype(np.float32))
-        idx = torch.tensor(starts)
-        ctx = torch.stack([torch.arange(s, s + N) for s in starts])  # (B, N)
-        fut = torch.stack([torch.arange(s + N, s + N + S) for s in starts])  # (B, S)
+        ctx = torch.stack([s + stride * torch.arange(N) for s in starts])  # (B, N) frame indices
+        ends = ctx[:, -1].tolist()
+        fut = torch.stack([e + stride * torch.arange(1, S + 1) for e in ends])  # (B, S)
         ctx_pose, ctx_sp = pose_all[ctx], spatial_all[ctx]
-        ends = (idx + N - 1).tolist()
         with torch.no_grad():
             ctx_c2w = teacher.decode_pose(ctx_pose[:, -1])["camera_pose"].double().numpy()  # (B, 4, 4)
             prev_c2w = teacher.decode_pose(ctx_pose[:, -2])["camera_pose"].double().numpy()
@@ -289,15 +301,16 @@ def evaluate_split(cfg: EvalConfig, split: str, teacher=None, students=None, log
                                   for b in range(len(starts))]
         if PROMPT in cfg.baselines:
             images = teacher_images(seq.rgb[: max(ends) + 1], crop)
-            pf = prompt_forecasts(teacher, images, gt["K"], gt["c2w"], ends, steps)
+            pf = prompt_forecasts(teacher, images, gt["K"], gt["c2w"], ends, steps, stride)
             methods[PROMPT] = [pf[e] for e in ends]
         for name, fs in methods.items():
             for b, (s, e) in enumerate(zip(starts, ends)):
                 base = {"dataset": cfg.dataset, "split": split, "sequence": sid, "start": s, "method": name}
-                recs = score_window(fs[b], gt, e, horizons, ctx_c2w[b], oracle[b], static_camera)
+                recs = score_window(fs[b], gt, e, horizons, ctx_c2w[b], oracle[b], static_camera, stride)
                 records += [{**base, **r} for r in recs]
                 if cfg.shape_instances and fs[b].c2w is not None and fs[b].depth:
-                    for inst, clouds in instance_clouds(fs[b], gt, e, horizons, cfg.min_instance_pixels).items():
+                    for inst, clouds in instance_clouds(fs[b], gt, e, horizons, cfg.min_instance_pixels,
+                                                        stride).items():
                         v = M.shape_stability(clouds)
                         if np.isfinite(v):
                             records.append({**base, "horizon": "all", "seconds": None, "steps": 0, "region": "dynamic",
@@ -306,10 +319,12 @@ def evaluate_split(cfg: EvalConfig, split: str, teacher=None, students=None, log
             b = len(starts) // 2
             sample = {"sequence": sid, "start": starts[b], "end": ends[b], "horizons": horizons, "static_camera": static_camera,
                       "rgb_last": gt["rgb"][ends[b]].transpose(1, 2, 0), "K": gt["K"][ends[b]],
-                      "gt_depth": {h.steps: gt["depth"][ends[b] + h.steps] for h in horizons},
-                      "gt_c2w": gt["c2w"][ends[b] : ends[b] + S + 1], "ctx_c2w": ctx_c2w[b],
+                      "gt_depth": {h.steps: gt["depth"][ends[b] + h.steps * stride] for h in horizons},
+                      "gt_c2w": gt["c2w"][ends[b] : ends[b] + S * stride + 1 : stride], "ctx_c2w": ctx_c2w[b],
+                      "stride": stride,
                       "forecasts": {n: fs[b] for n, fs in methods.items()}}
-        log(f"evaluate {cfg.dataset}/{split}/{sid}: {len(starts)} windows, {len(methods)} methods")
+        log(f"evaluate {cfg.dataset}/{split}/{sid}: {len(starts)} windows at stride {stride}, {len(methods)} methods")
+    sample["meta"] = {"windows": n_windows, "frame_strides": sorted(strides), "step_s": step_s}
     return records, sample
 
 
@@ -361,7 +376,8 @@ def evaluate_rollouts(cfg: EvalConfig, log=print, runtime: bool = False, command
     with atomic_path(out / "results.csv") as tmp:
         table.to_csv(tmp, index=False)
     figures = write_figures(table, samples, out) if cfg.pictures else []
-    report = render_report(table, cfg, figures=[f.relative_to(out) for f in figures], runtime=profile, command=command)
+    report = render_report(table, cfg, figures=[f.relative_to(out) for f in figures], runtime=profile, command=command,
+                           meta={k: v.get("meta", {}) for k, v in samples.items()})
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text(report)
     log(f"evaluate-rollouts: {len(raw)} window values, {len(table)} table rows in {time.perf_counter() - t0:.1f} s -> {out}")

@@ -69,7 +69,8 @@ def gap_closed(df, metric: str = "abs_rel_ss", method: str = FR3D) -> dict[str, 
     return out
 
 
-def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str | None = None) -> str:
+def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str | None = None,
+                  meta: dict | None = None) -> str:
     """The whole Markdown report: per split, the paper's tables."""
     lines = [f"# Rollout evaluation: {cfg.dataset} ({', '.join(cfg.splits)})", ""]
     if command:
@@ -85,7 +86,11 @@ def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str
         hs = _horizons(d)
         nwin = int(d[(d["method"] == "Oracle") & (d["metric"] == "abs_rel_ss") & (d["region"] == "all")]["n"].max()
                    if len(d[d["method"] == "Oracle"]) else 0)
-        lines += [f"## {cfg.dataset} / {split} ({nwin} windows, horizons {', '.join(hs)})", ""]
+        m = (meta or {}).get(split) or {}
+        step = (f"; {'/'.join(map(str, m['frame_strides']))} frames per forecast step"
+                + (f" (students trained at {m['step_s']:.2f} s per step)" if m.get("step_s") else "")
+                if m.get("frame_strides") else "")
+        lines += [f"## {cfg.dataset} / {split} ({nwin} windows, horizons {', '.join(hs)}{step})", ""]
         lines += ["### Depth, scale & shift", "", table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1")]), ""]
         lines += ["### Depth, GT median scaling", "", table(d, [("abs_rel_med", "AbsRel"), ("delta1_med", "δ1")]), ""]
         lines += ["### Camera pose", "", table(d, [("ate", "ATE"), ("rpe_t", "RPE_t"), ("rpe_r", "RPE_R")],

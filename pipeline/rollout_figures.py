@@ -121,7 +121,7 @@ def error_curves(df, split: str, path: Path) -> Path | None:
 def write_figures(df, samples: dict, out: Path) -> list[Path]:
     files = []
     for split, sample in samples.items():
-        if not sample:
+        if "forecasts" not in sample:
             continue
         files.append(depth_rows(sample, out / f"{split}_depth_rows.png"))
         for p in (point_cloud(sample, out / f"{split}_pointcloud.png"), error_curves(df, split, out / f"{split}_errors.png")):

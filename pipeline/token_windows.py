@@ -4,7 +4,7 @@
     pose, spatial = windows.read([3, 17, 250], length=6)  # (3, 6, C_z), (3, 6, h, w, C_s) float32
 
 A window never crosses a sequence boundary: window ``i`` is a start frame from :attr:`starts`, which lists
-every frame that has at least ``max_length - 1`` frames after it in its own sequence. Only the frames of
+every frame that has ``max_length - 1`` more window frames (``stride`` apart) after it in its own sequence. Only the frames of
 the requested windows are read (the spatial array is chunked one frame per chunk), so memory is bounded
 by the batch, not the number of sequences. :meth:`TokenWindows.lazy` gives a window as lazy Dask arrays
 (for notebooks); :meth:`TokenWindows.read` computes a batch as Dask tasks. :class:`Prefetcher` reads the
@@ -33,13 +33,16 @@ class TokenWindows:
     Args:
         stores: token store paths; they must share the teacher (pose width, channels) and the patch grid.
         max_length: the longest window that will be read (context + the longest training horizon).
+        stride: frames between consecutive window frames (2 at 10 Hz: the paper's 0.2 s per step).
     """
 
-    def __init__(self, stores: list[str | Path], max_length: int):
+    def __init__(self, stores: list[str | Path], max_length: int, stride: int = 1):
         if not stores:
             raise ValueError("no token stores given")
         self.stores = [Path(s) for s in stores]
         self.max_length = max_length
+        self.stride = stride
+        span = (max_length - 1) * stride + 1
         self.attrs = []
         self._pose, self._spatial = [], []
         self._zarr: list[tuple[zarr.Array, zarr.Array]] = []
@@ -53,7 +56,7 @@ class TokenWindows:
             self._spatial.append(da.from_zarr(g[TS.SPATIAL]))
             offs, lens = g[TS.SEQ_OFFSET][:], g[TS.SEQ_LENGTH][:]
             for o, L in zip(offs.tolist(), lens.tolist()):
-                for t in range(L - max_length + 1):
+                for t in range(L - span + 1):
                     starts.append((si, o + t))
         first = self.attrs[0]
         for path, a in zip(self.stores[1:], self.attrs[1:]):
@@ -62,11 +65,19 @@ class TokenWindows:
                     raise ValidationError(str(path), f"{key} differs from {self.stores[0]}; one training run "
                                                      "needs one teacher and one resolution")
         if not starts:
-            raise ValidationError(str(self.stores[0]), f"no sequence has {max_length} frames")
+            raise ValidationError(str(self.stores[0]), f"no sequence has {span} frames "
+                                                        f"({max_length} at stride {stride})")
         self.starts = np.array(starts, dtype=np.int64)  # (n, 2): store index, global start frame
 
     def __len__(self) -> int:
         return len(self.starts)
+
+    def frame_interval_s(self) -> float:
+        """Median frame spacing of the first store's first sequence, seconds."""
+        from fr3d_core.forecast import frame_interval_s
+
+        g = zarr.open_group(str(self.stores[0]), mode="r")
+        return frame_interval_s(g[TS.TIMESTAMP][: int(g[TS.SEQ_LENGTH][0])])
 
     @property
     def token_attrs(self) -> dict:
@@ -78,7 +89,8 @@ class TokenWindows:
         if length > self.max_length:
             raise ValueError(f"window length {length} > max_length {self.max_length}")
         si, o = self.starts[i]
-        return self._pose[si][o : o + length], self._spatial[si][o : o + length]
+        sl = slice(o, o + (length - 1) * self.stride + 1, self.stride)
+        return self._pose[si][sl], self._spatial[si][sl]
 
     def read(self, indices, length: int) -> tuple[np.ndarray, np.ndarray]:
         """Windows ``indices`` of ``length`` frames, read in parallel as one Dask task per window:
@@ -89,15 +101,17 @@ class TokenWindows:
         """
         if length > self.max_length:
             raise ValueError(f"window length {length} > max_length {self.max_length}")
-        tasks = [dask.delayed(_read_window)(self._zarr[si], int(o), length) for si, o in self.starts[np.asarray(indices)]]
+        tasks = [dask.delayed(_read_window)(self._zarr[si], int(o), length, self.stride) for si, o in self.starts[np.asarray(indices)]]
         parts = dask.compute(*tasks, scheduler="threads")
         return (np.stack([p for p, _ in parts]).astype(np.float32, copy=False),
                 np.stack([s for _, s in parts]).astype(np.float32, copy=False))
 
 
-def _read_window(arrays: tuple[zarr.Array, zarr.Array], start: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+def _read_window(arrays: tuple[zarr.Array, zarr.Array], start: int, length: int,
+                 stride: int) -> tuple[np.ndarray, np.ndarray]:
     pose, spatial = arrays
-    return pose[start : start + length], spatial[start : start + length]
+    sl = slice(start, start + (length - 1) * stride + 1, stride)
+    return pose[sl], spatial[sl]
 
 
 class Prefetcher:

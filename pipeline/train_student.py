@@ -68,6 +68,9 @@ class StudentTrainConfig:
     weight_decay: float = 0.05
     betas: tuple[float, float] = (0.9, 0.99)
     grad_clip: float = 1.0
+    # Frames per forecast step: 2 at 10 Hz is the paper's 0.2 s step (Waymo stride 2). The evaluation picks
+    # each dataset's stride to match the step in seconds (fr3d_core.forecast.choose_stride).
+    frame_stride: int = 2
     max_horizon: int = 5  # the longest rollout of autoregressive training
     horizon_ramp: float = 0.5  # fraction of the steps over which k_max grows from 1 to max_horizon
     # Per-channel token standardisation (statistics of the training stores). Off by measurement on the shipped
@@ -208,7 +211,7 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
     variant = get_variant(cfg.variant)
     N = cfg.model_overrides.get("context", get_preset(cfg.preset).context)
     # One window set for every variant (long enough for the longest rollout), so ablations see the same data.
-    windows = TokenWindows(stores, max_length=N + cfg.max_horizon)
+    windows = TokenWindows(stores, max_length=N + cfg.max_horizon, stride=cfg.frame_stride)
     run = run_dir(cfg, windows.attrs)
     model = build_model(cfg, windows, log).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
@@ -226,7 +229,8 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
                                          "variant": asdict(variant), "model": model.config.to_dict(),
                                          "key": run_key(cfg, windows.attrs)})
     info = {"variant": variant.name, "label": variant.label, "teacher_weights_sha256":
-            windows.token_attrs["weights_sha256"], "train": [str(s) for s in stores], "steps": cfg.steps}
+            windows.token_attrs["weights_sha256"], "train": [str(s) for s in stores], "steps": cfg.steps,
+            "frame_stride": cfg.frame_stride, "step_s": cfg.frame_stride * windows.frame_interval_s()}
     forward = model
     if world > 1:
         forward = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)

@@ -38,3 +38,15 @@ def test_window_starts_fit_context_and_longest_horizon():
     assert eval_window_starts(40, 4, 20, 4) == [0, 4, 8, 12, 16]
     assert eval_window_starts(23, 4, 20, 4) == []
     assert eval_window_starts(24, 4, 20, 1) == [0]
+
+
+def test_stride_matches_the_trained_step_like_the_paper():
+    from fr3d_core.forecast import choose_stride
+
+    assert choose_stride(0.2, _ts(10)) == 2  # Waymo / KITTI at 10 Hz: stride 2
+    assert choose_stride(0.2, _ts(12)) == 3  # nuScenes-like 12 Hz: 0.25 s, so 0.75 / 1.25 / 2.5 s are 3 / 5 / 10 steps
+    assert [h.steps for h in horizon_steps(default_horizons(_ts(12)), _ts(12), 3)] == [3, 5, 10]
+    assert [h.steps for h in horizon_steps(default_horizons(_ts(10)), _ts(10), 2)] == [1, 3, 5, 10]
+    assert choose_stride(0.1, _ts(10)) == 1 and choose_stride(None, _ts(10)) == 1
+    assert choose_stride(0.2, _ts(30), "frames:1,3,5") == 1
+    assert eval_window_starts(40, 4, 10, 4, stride=2) == [0, 4, 8, 12]  # needs (3 + 10) * 2 + 1 = 27 frames

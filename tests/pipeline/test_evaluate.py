@@ -28,7 +28,8 @@ def trained(tiny_world_copy, roots, tmp_path):
     for split in ("train", "val"):
         extract_tokens(ExtractConfig(split=split, weights=str(weights)), **quiet)
     r = train_student(StudentTrainConfig(train=("synthetic/train",), teacher_weights=str(weights), steps=3, batch=2,
-                                         max_horizon=2, model_overrides=TINY, out=str(tmp_path / "st")), **quiet)
+                                         max_horizon=2, model_overrides=TINY, frame_stride=1,
+                                         out=str(tmp_path / "st")), **quiet)
     return weights, r["weights"]
 
 
@@ -113,7 +114,8 @@ def test_train_and_evaluate_flows_skip_finished_work(trained, tmp_path):
     from flows.student import train_student_flow
 
     weights, student = trained
-    kw = dict(variants=["A2"], train=["synthetic/train"], teacher_weights=str(weights), steps=2, batch=2)
+    kw = dict(variants=["A2"], train=["synthetic/train"], teacher_weights=str(weights), steps=2, batch=2,
+              frame_stride=1)
     first = train_student_flow(**kw)
     again = train_student_flow(**kw)
     assert first[0]["weights"] == again[0]["weights"] and again[0].get("skipped")
@@ -121,4 +123,4 @@ def test_train_and_evaluate_flows_skip_finished_work(trained, tmp_path):
                                teacher_weights=str(weights), tag="flow", stride=2, runtime=False,
                                horizons=[0.2, 0.6])
     text = open(r["report"]).read()
-    assert "| CUT3R-Foresight (A2) |" in text and "## synthetic / val (2 windows" in text
+    assert "| CUT3R-Foresight (A2) |" in text and "## synthetic / val (2 windows, horizons 0.2s, 0.6s; 1 frames per forecast step" in text

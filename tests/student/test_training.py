@@ -28,7 +28,7 @@ def stores(tmp_path):
 def _cfg(stores, out, **kw):
     base = dict(train=tuple(str(s) for s in stores), variant="A6", steps=6, batch=4, lr=1e-3, warmup_steps=2,
                 log_every=1, checkpoint_every=2, model_overrides=TINY, out=str(out), max_horizon=3,
-                horizon_ramp=0.3)
+                horizon_ramp=0.3, frame_stride=1)
     return ts.StudentTrainConfig(**{**base, **kw})
 
 
@@ -48,6 +48,12 @@ def test_windows_match_the_store_and_stay_within_sequences(stores):
             assert np.array_equal(spatial[0], g["spatial"][start : start + 7].astype(np.float32))
     # shorter reads of the same window are its first frames
     assert np.array_equal(w.read([4], 5)[1][0], w.read([4], 7)[1][0, :5])
+    # at stride 2 a window holds every second frame and needs 2 x 4 + 1 = 9 frames of its sequence
+    w2 = TokenWindows(stores, max_length=5, stride=2)
+    assert len(w2) == 1 + 4 + 0 + 2
+    for i in range(len(w2)):
+        assert np.array_equal(w2.read([i], 5)[0][0, :, 0], w2.starts[i][1] + 2 * np.arange(5))
+    assert w2.frame_interval_s() == pytest.approx(0.1)
     with pytest.raises(ValueError, match="max_length"):
         w.lazy(0, 8)
     with pytest.raises(ValidationError, match="no sequence has 13 frames"):
@@ -147,7 +153,8 @@ def test_two_process_ddp_step_equals_single_process_with_the_doubled_batch(store
 
 def test_run_folders_are_keyed_by_config_and_finished_runs_are_skipped(stores, tmp_path, monkeypatch):
     monkeypatch.setenv("FR3D_CACHE", str(tmp_path / "cache"))
-    fields = dict(train=tuple(str(s) for s in stores), model_overrides=TINY, steps=2, batch=4, max_horizon=3)
+    fields = dict(train=tuple(str(s) for s in stores), model_overrides=TINY, steps=2, batch=4, max_horizon=3,
+                  frame_stride=1)
     r1 = ts.train_variants(["A2", "fr3d"], "demo", overrides=fields, progress=False, log=lambda *_: None)
     assert [r["variant"] for r in r1] == ["A2", "A6"]
     assert "students/A2/fr3d-tiny-" in r1[0]["run"]
