@@ -47,7 +47,7 @@ from fr3d_core.student.model import Forecaster
 from pipeline import paths
 from pipeline.atomic import write_json
 from pipeline.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
-from pipeline.training_run import MetricsLog, last_checkpoint, plot_loss, save_checkpoint
+from pipeline.training_run import MetricsLog, RunningMeans, last_checkpoint, plot_loss, save_checkpoint
 
 
 @dataclass
@@ -251,7 +251,7 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
                disable=not progress or rank != 0)
     t_start = time.perf_counter()
     last: dict = {}
-    acc: dict[str, float] = {}
+    acc = RunningMeans()
     prefetch = Prefetcher(make, range(start, cfg.steps), depth=cfg.prefetch)
     try:
         for step, (k, micro) in prefetch:
@@ -272,14 +272,10 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
                 raise FloatingPointError(f"non-finite student loss at step {step}: {parts_sum}")
             gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
             opt.step()
-            for key, v in {**parts_sum, "grad_norm": gn, "horizon": k}.items():
-                acc[key] = acc.get(key, 0.0) + v
-            acc["_n"] = acc.get("_n", 0) + 1
+            acc.add({**parts_sum, "grad_norm": gn, "horizon": k})
             bar.update(1)
             if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-                n = acc.pop("_n")
-                last = {key: v / n for key, v in acc.items()}
-                acc = {}
+                last = acc.pop()
                 elapsed = time.perf_counter() - t_start
                 if metrics is not None:
                     metrics.append({"step": step + 1, "lr": f"{lr_at(step, cfg):.3e}", "seconds": f"{elapsed:.1f}",

@@ -35,7 +35,7 @@ from pipeline import paths
 from pipeline.atomic import write_json
 from pipeline.frames import load_sequences, prepare_for_teacher
 from pipeline.ingest import dataset_root_of, load_manifest
-from pipeline.training_run import MetricsLog, last_checkpoint, plot_loss, save_checkpoint
+from pipeline.training_run import MetricsLog, RunningMeans, last_checkpoint, plot_loss, save_checkpoint
 
 
 @dataclass
@@ -165,7 +165,7 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
     bar = tqdm(total=cfg.steps, initial=start, desc="train-teacher", unit="step", disable=not progress)
     t_start = time.perf_counter()
     last = {}
-    acc: dict[str, float] = {}
+    acc = RunningMeans()
     for step in range(start, cfg.steps):
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
@@ -180,14 +180,10 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
-        for k, v in parts.items():
-            acc[k] = acc.get(k, 0.0) + v
-        acc["_n"] = acc.get("_n", 0) + 1
+        acc.add(parts)
         bar.update(1)
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-            n = acc.pop("_n")
-            last = {k: v / n for k, v in acc.items()}
-            acc = {}
+            last = acc.pop()
             metrics.append({"step": step + 1, "lr": f"{lr_at(step, cfg):.3e}",
                             "seconds": f"{time.perf_counter() - t_start:.1f}",
                             **{k: f"{last[k]:.5f}" for k in fields[3:]}})

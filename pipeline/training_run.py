@@ -49,6 +49,24 @@ def last_checkpoint(run: Path) -> tuple[Path, dict] | None:
     return last.resolve(), torch.load(last / "training_state.pt", weights_only=True)
 
 
+class RunningMeans:
+    """Means of logged values since the last :meth:`pop` (one row of the metrics log)."""
+
+    def __init__(self):
+        self._sum: dict[str, float] = {}
+        self._n = 0
+
+    def add(self, values: dict[str, float]) -> None:
+        for k, v in values.items():
+            self._sum[k] = self._sum.get(k, 0.0) + v
+        self._n += 1
+
+    def pop(self) -> dict[str, float]:
+        out = {k: v / max(self._n, 1) for k, v in self._sum.items()}
+        self._sum, self._n = {}, 0
+        return out
+
+
 class MetricsLog:
     """Append-only CSV of logged steps; on resume, rows after the checkpoint's step are dropped."""
 

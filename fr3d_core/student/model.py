@@ -19,6 +19,7 @@ from torch import Tensor, nn
 
 from fr3d_core.student.config import StudentConfig
 from fr3d_core.student.layers import PoseLayer, ShareBlock, SpatialLayer
+from fr3d_core.teacher.blocks import init_weights  # the same trunc-normal(0.02) Linear / unit LayerNorm init
 
 
 class Forecaster(nn.Module):
@@ -63,7 +64,7 @@ class Forecaster(nn.Module):
         self._spatial_stages = [a.tolist() for a in np.array_split(np.arange(c.spatial_layers), stages)]
         self._pose_stages = ([a.tolist() for a in np.array_split(np.arange(c.pose_layers), stages)]
                              if c.pose_stream else [])
-        self.apply(_init)
+        self.apply(init_weights)
         for p in learned:
             nn.init.trunc_normal_(p, std=0.02)
         # Zero output weights (DINO-Foresight): with residual prediction the untrained model is Copy Last.
@@ -170,12 +171,3 @@ class Forecaster(nn.Module):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
-
-def _init(m: nn.Module) -> None:
-    if isinstance(m, nn.Linear):
-        nn.init.trunc_normal_(m.weight, std=0.02)
-        if m.bias is not None:
-            nn.init.zeros_(m.bias)
-    elif isinstance(m, nn.LayerNorm):
-        nn.init.ones_(m.weight)
-        nn.init.zeros_(m.bias)
