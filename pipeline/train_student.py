@@ -306,7 +306,7 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
 # stages are here so a GPU user gets them by name.
 SCHEDULES: dict[str, dict] = {
     "demo": {"about": "minutes per variant on 2 CPU cores (make demo / make train)",
-             "steps": 200, "batch": 16, "lr": 1e-3, "warmup_steps": 20, "min_lr_ratio": 0.02},
+             "steps": 400, "batch": 16, "lr": 1e-3, "warmup_steps": 20, "min_lr_ratio": 0.02},
     "long": {"about": "about 10x the demo (make train-long)",
              "steps": 3000, "batch": 16, "lr": 5e-4, "warmup_steps": 100, "min_lr_ratio": 0.02},
     "paper-pretrain": {"about": "paper pretraining: lr 1e-4, cosine, effective batch 32",
