@@ -77,7 +77,7 @@ def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str
         lines += [f"Regenerate with `{command}`.", ""]
     lines += ["Depth: AbsRel / delta1 (< 1.25) on GT pixels up to 80 m at the teacher's input resolution, mean "
               "over frames; `ss` = per-frame least-squares scale and shift, `med` = GT median scaling. Pose: ATE, "
-              "RPE_t (teacher units after Sim(3) to GT metres, i.e. metres), RPE_R (degrees) after Sim(3) alignment "
+              "RPE_t (metres, after the Sim(3) alignment to GT), RPE_R (degrees) after Sim(3) alignment "
               "of [last context frame, forecasts up to the horizon] to GT. n = windows (or instances) averaged.", ""]
     for split in cfg.splits:
         d = df[df["split"] == split]
