@@ -7,12 +7,12 @@ import json
 import os
 from pathlib import Path
 
-from safetensors import SafetensorError, safe_open
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from fr3d_core.student.config import StudentConfig
 from fr3d_core.student.model import Forecaster
-from fr3d_core.teacher.checkpoint import CheckpointError
+from fr3d_core.teacher.checkpoint import CheckpointError, read_safetensors_header
 
 FORMAT_NAME = "fr3d-student"
 FORMAT_VERSION = "1"
@@ -33,16 +33,7 @@ def save_student(model: Forecaster, path: str | os.PathLike, info: dict | None =
 
 def read_student_header(path: str | os.PathLike) -> tuple[StudentConfig, dict]:
     """Config and info of a student file, without reading the tensors."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(path, "no such file")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-    except (SafetensorError, OSError) as e:
-        raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from e
-    if meta.get("format") != FORMAT_NAME or "config" not in meta:
-        raise CheckpointError(path, f"no {FORMAT_NAME} config in the safetensors metadata")
+    meta, _ = read_safetensors_header(path, FORMAT_NAME)
     try:
         return StudentConfig.from_dict(json.loads(meta["config"])), json.loads(meta.get("info", "{}"))
     except (ValueError, TypeError) as e:

@@ -10,6 +10,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from fr3d_core.config_io import config_from_dict, config_to_dict
+
 
 @dataclass(frozen=True)
 class Variant:
@@ -100,20 +102,13 @@ class StudentConfig:
         return dataclasses.replace(self, pose_stream=variant.pose_stream, share=variant.share)
 
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["grid"] = list(self.grid)
-        return d
+        """JSON-ready dict (tuples become lists)."""
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> StudentConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown StudentConfig fields {unknown}")
-        d = dict(d)
-        if "grid" in d:
-            d["grid"] = tuple(d["grid"])
-        return cls(**d)
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a checkpoint from a different model)."""
+        return config_from_dict(cls, d)
 
 
 # The paper's sizes (Sec. 5, implementation details), for CUT3R's 512x336 tokens.

@@ -231,8 +231,9 @@ def save_teacher(model: Teacher, path: str | os.PathLike) -> str:
     return weights_sha256(sd)
 
 
-def read_teacher_header(path: str | os.PathLike) -> tuple[TeacherConfig, dict[str, tuple[int, ...]]]:
-    """Config and tensor shapes of one of our safetensors files, without reading the tensors."""
+def read_safetensors_header(path: str | os.PathLike, format_name: str) -> tuple[dict, dict[str, tuple[int, ...]]]:
+    """Metadata and tensor shapes of one of our safetensors files (``format`` = ``format_name``, with a
+    ``config``), without reading the tensors. Any problem is a CheckpointError naming the file."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "no such file")
@@ -242,8 +243,14 @@ def read_teacher_header(path: str | os.PathLike) -> tuple[TeacherConfig, dict[st
             shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 (not iterable)
     except (SafetensorError, OSError) as e:
         raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from e
-    if meta.get("format") != FORMAT_NAME or "config" not in meta:
-        raise CheckpointError(path, f"no {FORMAT_NAME} config in the safetensors metadata")
+    if meta.get("format") != format_name or "config" not in meta:
+        raise CheckpointError(path, f"no {format_name} config in the safetensors metadata")
+    return meta, shapes
+
+
+def read_teacher_header(path: str | os.PathLike) -> tuple[TeacherConfig, dict[str, tuple[int, ...]]]:
+    """Config and tensor shapes of one of our safetensors files, without reading the tensors."""
+    meta, shapes = read_safetensors_header(path, FORMAT_NAME)
     try:
         config = TeacherConfig.from_dict(json.loads(meta["config"]))
     except (ValueError, TypeError) as e:

@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from fr3d_core.config_io import config_from_dict, config_to_dict
+
 
 @dataclass(frozen=True)
 class TeacherConfig:
@@ -98,21 +100,12 @@ class TeacherConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples become lists)."""
-        d = dataclasses.asdict(self)
-        d["dpt_dims"] = list(self.dpt_dims)
-        return d
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TeacherConfig:
         """Inverse of :meth:`to_dict`; unknown keys are an error (a checkpoint from a different model)."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown TeacherConfig fields {unknown}")
-        d = dict(d)
-        if "dpt_dims" in d:
-            d["dpt_dims"] = tuple(d["dpt_dims"])
-        return cls(**d)
+        return config_from_dict(cls, d)
 
 
 CUT3R_512_DPT = TeacherConfig(name="cut3r-512-dpt", enc_rope_fp16=True)
