@@ -23,6 +23,7 @@ Outputs under ``<out>`` (default ``$FR3D_CACHE/results/rollouts/<tag>``): ``resu
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -224,6 +225,17 @@ def instance_clouds(f: Forecast, gt: dict, e: int, horizons, min_pixels: int,
 # -------------------------------------------------------------------------------------------- driver
 
 
+def frozen_teacher(weights: str):
+    """The frozen teacher of a token store, loaded once per process (every split and the runtime share it);
+    a rewritten weights file is loaded again."""
+    return _frozen_teacher(weights, Path(weights).stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=2)
+def _frozen_teacher(weights: str, mtime_ns: int):
+    return load_checkpoint(weights).freeze()
+
+
 def load_students(students: dict[str, str]) -> dict[str, tuple[Forecaster, dict]]:
     return {name: load_student(path) for name, path in students.items()}
 
@@ -235,7 +247,7 @@ def evaluate_split(cfg: EvalConfig, split: str, teacher=None, students=None, log
     store = resolve_stores((f"{cfg.dataset}/{split}",), cfg.teacher_weights)[0]
     attrs = TS.validate_token_store(store)
     g = zarr.open_group(str(store), mode="r")
-    teacher = teacher or load_checkpoint(attrs["weights_path"]).freeze()
+    teacher = teacher or frozen_teacher(attrs["weights_path"])
     students = students if students is not None else load_students(cfg.students)
     for name, (_, info) in students.items():
         if info.get("teacher_weights_sha256") not in (None, attrs["weights_sha256"]):
@@ -367,7 +379,7 @@ def evaluate_rollouts(cfg: EvalConfig, log=print, runtime: bool = False, command
         name, (model, _) = next(((n, s) for n, s in students.items() if "A6" in n), next(iter(students.items())))
         H, W = attrs["input_size"]
         profile[f"{attrs['teacher_preset']} + {model.config.name} ({name})"] = runtime_profile(
-            load_checkpoint(attrs["weights_path"]).freeze(), model, H, W, repeats=3)
+            frozen_teacher(attrs["weights_path"]), model, H, W, repeats=3)
     raw = pd.DataFrame.from_records(records)
     table = aggregate(records)
     for name, df in (("windows.parquet", raw), ("results.parquet", table)):
