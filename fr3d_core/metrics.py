@@ -43,6 +43,7 @@ def depth_errors(
     max_depth: float = 80.0,
     mask: np.ndarray | None = None,
     min_depth: float = 1e-3,
+    align_mask: np.ndarray | None = None,
 ) -> dict:
     """Errors of one depth map against ground truth.
 
@@ -54,6 +55,9 @@ def depth_errors(
         max_depth: pixels with GT beyond this are ignored; aligned predictions are clipped to
             [min_depth, max_depth].
         mask: optional (H, W) bool, restricts the evaluated pixels (e.g. dynamic regions).
+        align_mask: optional (H, W) bool, the pixels the alignment is fitted on (valid ones among them);
+            default: the evaluated pixels. ``np.ones`` scores a region under the whole frame's alignment, so
+            a small region (a moving car) gets no scale and shift of its own.
 
     Returns:
         dict with abs_rel, sq_rel, rmse, rmse_log, delta1, delta2, delta3, n (pixels), scale, shift.
@@ -70,8 +74,15 @@ def depth_errors(
     keys = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
     if n == 0:
         return {**{k: float("nan") for k in keys}, "n": 0, "scale": float("nan"), "shift": float("nan")}
-    p, g = pred[valid], gt[valid]
-    p, s, b = align_depth(p, g, align)
+    if align_mask is None:
+        p, s, b = align_depth(pred[valid], gt[valid], align)
+    else:
+        fit = np.isfinite(gt) & (gt > min_depth) & (gt <= max_depth) & np.isfinite(pred) & np.asarray(align_mask, bool)
+        if not fit.any():
+            raise ValueError("align_mask selects no valid pixel")
+        _, s, b = align_depth(pred[fit], gt[fit], align)
+        p = pred[valid] * s + b
+    g = gt[valid]
     p = np.clip(p, min_depth, max_depth)
     ratio = np.maximum(p / g, g / p)
     return {

@@ -14,7 +14,7 @@ Context tokens are the token store's: the teacher stepped causally through the s
 context frame, so nothing after it is read (tests/pipeline/test_evaluate.py corrupts future images to
 prove it). Depth is scored at the teacher's input resolution against GT up to 80 m, per frame, after
 least-squares scale-and-shift and after GT-median scaling, on all / static / dynamic pixels (motion
-masks); poses after Sim(3) alignment of [last context frame, forecasts up to the horizon] to GT.
+masks; the alignment is the whole frame's, so a region gets no fit of its own); poses after Sim(3) alignment of [last context frame, forecasts up to the horizon] to GT.
 
 Outputs under ``<out>`` (default ``$FR3D_CACHE/results/rollouts/<tag>``): ``results.parquet`` and
 ``results.csv`` (dataset, split, method, horizon, seconds, steps, region, metric, value, n),
@@ -163,7 +163,10 @@ def score_window(f: Forecast, gt: dict, e: int, horizons, c2w_context_last: np.n
             regions = _region_masks(gt["motion"][t] if "motion" in gt else None)
             for region, mask in regions.items():
                 for short, align in ALIGNS.items():
-                    r = M.depth_errors(f.depth[k], gt["depth"][t], align=align, mask=mask)
+                    # regions are scored under the whole frame's alignment: a few car pixels fitted on their
+                    # own would absorb exactly the error that makes dynamic regions hard
+                    r = M.depth_errors(f.depth[k], gt["depth"][t], align=align, mask=mask,
+                                       align_mask=None if mask is None else np.ones_like(mask))
                     if r["n"]:
                         recs += [(hz, region, f"abs_rel_{short}", r["abs_rel"]),
                                  (hz, region, f"delta1_{short}", r["delta1"])]

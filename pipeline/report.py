@@ -100,7 +100,7 @@ def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str
                   table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1"), ("ate", "ATE"), ("rpe_t", "RPE_t"),
                             ("rpe_r", "RPE_R")], methods=abl, horizons=hs[-2:]), ""]
         for region in ("static", "dynamic"):
-            lines += [f"### Depth on {region} regions, scale & shift", "",
+            lines += [f"### Depth on {region} regions, scale & shift (the frame's alignment)", "",
                       table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1")], region=region), ""]
         if FR3D in set(d["method"]):
             gc = gap_closed(d)

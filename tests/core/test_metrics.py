@@ -36,6 +36,26 @@ def test_depth_hand_computed_values_and_masking():
     assert empty["n"] == 0 and np.isnan(empty["abs_rel"])
 
 
+def test_depth_region_scored_under_the_frames_alignment():
+    # static background exact up to gt = 2 * pred + 1; one "car" pixel block off by 50 %
+    gt = np.full((10, 10), 20.0)
+    gt[:, 5:] = 40.0
+    car = np.zeros((10, 10), bool)
+    car[0, :2] = True
+    pred = (gt - 1.0) / 2.0
+    pred[car] *= 1.5
+    own = depth_errors(pred, gt, align="scale_shift", mask=car)  # the region fits its own scale/shift
+    assert own["abs_rel"] == pytest.approx(0.0, abs=1e-9)
+    frame = depth_errors(pred, gt, align="scale_shift", mask=car, align_mask=~car)
+    assert frame["scale"] == pytest.approx(2.0) and frame["shift"] == pytest.approx(1.0)
+    # car pred = 1.5 * 9.5 = 14.25 -> 2 * 14.25 + 1 = 29.5 against 20
+    assert frame["n"] == 2 and frame["abs_rel"] == pytest.approx(9.5 / 20)
+    static = depth_errors(pred, gt, align="scale_shift", mask=~car, align_mask=~car)
+    assert static["abs_rel"] == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="align_mask"):
+        depth_errors(pred, gt, mask=car, align_mask=np.zeros_like(car))
+
+
 def _traj(n=8, seed=0):
     rng = np.random.default_rng(seed)
     out = np.tile(np.eye(4), (n, 1, 1))

@@ -6,10 +6,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from fr3d_core import metrics as M
 from fr3d_core import rigid
 from fr3d_core.forecast import horizon_steps
 from pipeline import images
-from pipeline.evaluate import Forecast, EvalConfig, evaluate_rollouts, score_window
+from pipeline.evaluate import EvalConfig, Forecast, evaluate_rollouts, score_window
 from pipeline.extract import ExtractConfig, extract_tokens
 from pipeline.ingest import dataset_root_of, ingest_frames, load_manifest
 from pipeline.train_student import StudentTrainConfig, train_student
@@ -107,6 +108,14 @@ def test_score_window_by_hand():
     assert recs[("t+3", "all", "ate")] == pytest.approx(0, abs=1e-9)
     assert ("t+1", "all", "ate") not in recs  # one forecast pose is not a trajectory
     assert recs[("t+1", "static", "abs_rel_med")] > 0.01  # median scaling cannot undo the shift
+    # a forecast wrong only on the moving pixels (3 GT + 1 there): its own fit would hide that, the frame's does not
+    wrong = np.where(motion[e + 3], 3 * depth[e + 3] + 1, 2 * depth[e + 3] + 1)
+    f2 = Forecast(depth={1: f.depth[1], 3: wrong})
+    recs2 = {(r["horizon"], r["region"], r["metric"]): r["value"]
+             for r in score_window(f2, gt, e, hz, None, None, static_camera=False)}
+    assert M.depth_errors(wrong, depth[e + 3], mask=motion[e + 3])["abs_rel"] == pytest.approx(0, abs=1e-9)
+    assert recs2[("t+3", "dynamic", "abs_rel_ss")] > 0.1
+    assert recs2[("t+3", "dynamic", "abs_rel_ss")] > 2 * recs2[("t+3", "static", "abs_rel_ss")]
 
 
 def test_train_and_evaluate_flows_skip_finished_work(trained, tmp_path):
