@@ -12,10 +12,10 @@ Every step draws its global batch of windows from a generator seeded by (seed, s
 from (seed, step, 1); data-parallel ranks take interleaved shares of that batch, so a resumed run, a
 single process and N ranks with 1/N of the batch each all follow the same trajectory.
 
-Autoregressive variants (A4, A6) train on windows of context + k frames, k drawn from 1..k_max with
-k_max growing from 1 to ``max_horizon`` over the first ``horizon_ramp`` of training: the student first
-rolls k - 1 steps from the teacher's context without gradients, so the context of the graded step holds
-k - 1 of its own predictions, as at test time.
+Autoregressive variants (A4, A6) train on windows of context + k frames, k drawn per window from
+1..k_max with k_max growing from 1 to ``max_horizon`` over the first ``horizon_ramp`` of training: the
+student first rolls k - 1 steps from the teacher's context without gradients, so the context of the
+graded step holds k - 1 of its own predictions, as at test time.
 
 Multi-process: ``torchrun --nproc_per_node N -m pipeline.train_student --config run.json`` (gloo on CPU,
 nccl on GPU).
@@ -73,6 +73,7 @@ class StudentTrainConfig:
     frame_stride: int = 2
     max_horizon: int = 5  # the longest rollout of autoregressive training
     horizon_ramp: float = 0.5  # fraction of the steps over which k_max grows from 1 to max_horizon
+    horizon_per: str = "window"  # draw k per "window" (every batch mixes horizons) or one per "batch"
     # Per-channel token standardisation (statistics of the training stores). Off by measurement on the shipped
     # teacher (docs/student.md): A5, 300 steps, val AbsRel at 1.0 / 2.0 s 0.313 / 0.340 with, 0.308 / 0.335 without.
     standardise: bool = False
@@ -134,36 +135,50 @@ def lr_at(step: int, cfg: StudentTrainConfig) -> float:
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
 
 
-def horizon_at(step: int, cfg: StudentTrainConfig) -> int:
-    """Rollout horizon k of ``step``: 1 unless the variant trains autoregressively."""
+def horizons_at(step: int, cfg: StudentTrainConfig, n: int | None = None) -> np.ndarray:
+    """Rollout horizon k of each of ``step``'s global batch of windows (all 1 unless the variant trains
+    autoregressively). Drawn per window, so every batch mixes short and long rollouts."""
+    n = cfg.batch if n is None else n
     if not get_variant(cfg.variant).autoregressive or cfg.max_horizon <= 1:
-        return 1
+        return np.ones(n, dtype=np.int64)
+    if cfg.horizon_per not in ("window", "batch"):
+        raise ValueError(f"horizon_per must be 'window' or 'batch', got {cfg.horizon_per!r}")
     ramp = max(1.0, cfg.horizon_ramp * cfg.steps)
     k_max = 1 + int((cfg.max_horizon - 1) * min(1.0, step / ramp))
-    return int(np.random.default_rng([cfg.seed, step, 1]).integers(1, k_max + 1))
+    rng = np.random.default_rng([cfg.seed, step, 1])
+    if cfg.horizon_per == "batch":
+        return np.full(n, rng.integers(1, k_max + 1), dtype=np.int64)
+    return rng.integers(1, k_max + 1, size=n)
 
 
 # --------------------------------------------------------------------------------------------- steps
 
 
-def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k: int,
+def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
                 weights: DistillLossWeights, forward=None) -> tuple[torch.Tensor, dict]:
     """Loss of one batch of windows: roll k - 1 steps without gradients, then predict frame N + k - 1.
 
     Args:
         model: the forecaster (its ``step`` runs the ungraded rollout).
-        pose, spatial: (B, N + k, ...) teacher-space windows.
+        pose, spatial: (B, L, ...) teacher-space windows, L >= N + max(k).
+        k: the rollout horizon, one for the batch (int) or one per window (B,).
         forward: the graded call (a DDP wrapper of ``model``); default ``model``.
     """
     N = model.config.context
+    B = spatial.shape[0]
+    ks = torch.as_tensor(np.broadcast_to(np.asarray(k, dtype=np.int64), (B,)).copy())
     zp, sp = model.normalise(pose, spatial)
     ctx_z, ctx_s = zp[:, :N], sp[:, :N]
-    if k > 1:
+    if int(ks.max()) > 1:
+        ctx_z, ctx_s = ctx_z.clone(), ctx_s.clone()
         with torch.no_grad():
-            for _ in range(k - 1):
-                z, s = model.step(ctx_z, ctx_s)
-                ctx_z, ctx_s = torch.cat([ctx_z[:, 1:], z[:, None]], 1), torch.cat([ctx_s[:, 1:], s[:, None]], 1)
-    tgt_z, tgt_s = zp[:, N + k - 1], sp[:, N + k - 1]
+            for j in range(1, int(ks.max())):
+                act = (ks > j).nonzero().squeeze(1)  # windows that still roll
+                z, s = model.step(ctx_z[act], ctx_s[act])
+                ctx_z[act] = torch.cat([ctx_z[act, 1:], z[:, None]], 1)
+                ctx_s[act] = torch.cat([ctx_s[act, 1:], s[:, None]], 1)
+    rows = torch.arange(B)
+    tgt_z, tgt_s = zp[rows, N + ks - 1], sp[rows, N + ks - 1]
     pred_z, pred_s = (forward or model)(torch.cat([ctx_z, tgt_z[:, None]], 1), torch.cat([ctx_s, tgt_s[:, None]], 1))
     return distill_loss(pred_z if model.config.pose_stream else None, pred_s, tgt_z, tgt_s, weights)
 
@@ -240,8 +255,9 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
 
     def make(step: int):
         idx = batch_indices(len(windows), cfg.batch, cfg.seed, step)[rank::world]
-        k = horizon_at(step, cfg)
-        return k, [windows.read(part, N + k) for part in np.array_split(idx, cfg.accum)]
+        ks = horizons_at(step, cfg)[rank::world]
+        return [(kp, *windows.read(part, N + int(kp.max())))
+                for part, kp in zip(np.array_split(idx, cfg.accum), np.array_split(ks, cfg.accum))]
 
     def write_model(p: Path) -> None:
         save_student(model, p, info)
@@ -254,12 +270,12 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
     acc = RunningMeans()
     prefetch = Prefetcher(make, range(start, cfg.steps), depth=cfg.prefetch)
     try:
-        for step, (k, micro) in prefetch:
+        for step, micro in prefetch:
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg)
             opt.zero_grad(set_to_none=True)
             parts_sum: dict[str, float] = {}
-            for j, (pose, spatial) in enumerate(micro):
+            for j, (k, pose, spatial) in enumerate(micro):
                 pose, spatial = torch.from_numpy(pose).to(device), torch.from_numpy(spatial).to(device)
                 sync = j == len(micro) - 1 or world == 1
                 ctx = forward.no_sync() if (world > 1 and not sync) else contextlib.nullcontext()
@@ -272,7 +288,8 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
                 raise FloatingPointError(f"non-finite student loss at step {step}: {parts_sum}")
             gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
             opt.step()
-            acc.add({**parts_sum, "grad_norm": gn, "horizon": k})
+            k_mean = float(np.mean(np.concatenate([kp for kp, _, _ in micro])))
+            acc.add({**parts_sum, "grad_norm": gn, "horizon": k_mean})
             bar.update(1)
             if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
                 last = acc.pop()
@@ -281,7 +298,7 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
                     metrics.append({"step": step + 1, "lr": f"{lr_at(step, cfg):.3e}", "seconds": f"{elapsed:.1f}",
                                     **{key: f"{v:.6f}" for key, v in last.items()},
                                     "windows_per_s": f"{(step + 1 - start) * cfg.batch / elapsed:.1f}"})
-                bar.set_postfix(loss=f"{last['loss']:.4f}", k=k)
+                bar.set_postfix(loss=f"{last['loss']:.4f}", k=f"{k_mean:.1f}")
                 if (step + 1) % (cfg.log_every * 10) == 0 and rank == 0:
                     log(f"step {step + 1}/{cfg.steps}: " + ", ".join(f"{key} {v:.4f}" for key, v in last.items()))
             if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:

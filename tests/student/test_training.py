@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -102,11 +103,33 @@ def test_autoregressive_windows_use_the_students_own_predictions(stores):
 
 
 def test_horizon_schedule():
-    ar = ts.StudentTrainConfig(variant="A6", steps=100, max_horizon=5, horizon_ramp=0.5)
-    ks = [ts.horizon_at(s, ar) for s in range(100)]
-    assert ks[0] == 1 and max(ks) == 5 and all(1 <= k <= 5 for k in ks)
-    assert all(k <= 1 + int(4 * min(1, s / 50)) for s, k in enumerate(ks))  # never ahead of the ramp
-    assert {ts.horizon_at(s, ts.StudentTrainConfig(variant="A5", steps=100)) for s in range(100)} == {1}
+    ar = ts.StudentTrainConfig(variant="A6", steps=100, batch=8, max_horizon=5, horizon_ramp=0.5)
+    ks = np.stack([ts.horizons_at(s, ar) for s in range(100)])
+    assert ks.shape == (100, 8) and (ks[0] == 1).all() and ks.max() == 5 and ks.min() == 1
+    assert all((row <= 1 + int(4 * min(1, s / 50))).all() for s, row in enumerate(ks))  # never ahead of the ramp
+    assert np.mean([len(set(row)) > 1 for row in ks[50:]]) > 0.9  # batches mix horizons
+    assert np.array_equal(ks, np.stack([ts.horizons_at(s, ar) for s in range(100)]))  # seeded by (seed, step)
+    per_batch = np.stack([ts.horizons_at(s, replace(ar, horizon_per="batch")) for s in range(100)])
+    assert all(len(set(row)) == 1 for row in per_batch) and per_batch.max() == 5
+    assert (np.stack([ts.horizons_at(s, ts.StudentTrainConfig(variant="A5", steps=100)) for s in range(100)]) == 1).all()
+    with pytest.raises(ValueError, match="horizon_per"):
+        ts.horizons_at(60, replace(ar, horizon_per="sample"))
+
+
+def test_per_window_horizons_equal_each_window_on_its_own(stores):
+    cfg = _cfg(stores, "unused")
+    w = TokenWindows(stores, max_length=7)
+    model = ts.build_model(cfg, w, log=lambda *_: None).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    pose, spatial = (torch.from_numpy(a) for a in w.read([0, 2, 5], 7))
+    ks = np.array([3, 1, 2])
+    _, parts = ts.window_loss(model, pose, spatial, ks, DistillLossWeights())
+    alone = [ts.window_loss(model, pose[i:i + 1], spatial[i:i + 1], int(k), DistillLossWeights())[1]["spatial"]
+             for i, k in enumerate(ks)]
+    assert parts["spatial"] == pytest.approx(np.mean(alone), rel=1e-5)
+    assert parts["spatial"] != pytest.approx(ts.window_loss(model, pose, spatial, 1, DistillLossWeights())[1]["spatial"], rel=1e-3)
 
 
 def test_resume_after_kill_equals_uninterrupted(stores, tmp_path, monkeypatch):
