@@ -103,14 +103,17 @@ def error_curves(df, split: str, path: Path) -> Path | None:
     if d.empty:
         return None
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    methods = method_order(d["method"].unique())
+    colour = {m: f"C{i}" for i, m in enumerate(methods)}  # one colour per method in both panels
     for ax, metric, title in ((axes[0], "abs_rel_ss", "depth AbsRel (scale & shift)"), (axes[1], "ate", "ATE")):
-        for m in method_order(d["method"].unique()):
+        for m in methods:
             r = d[(d["method"] == m) & (d["metric"] == metric)].sort_values("steps")
             if len(r):
-                ax.plot(r["steps"], r["value"], "-o", ms=3, label=m, lw=2 if m == FR3D else 1)
+                ax.plot(r["steps"], r["value"], "-o", ms=3, label=m, color=colour[m], lw=2 if m == FR3D else 1)
         ax.set_xlabel("forecast steps")
         ax.set_title(f"{split}: {title}")
-    axes[0].legend(fontsize=7)
+        if ax.lines:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")
