@@ -67,9 +67,8 @@ def depth_errors(
     gt = np.asarray(gt, dtype=np.float64)
     if pred.shape != gt.shape:
         raise ValueError(f"pred {pred.shape} and gt {gt.shape} differ in shape")
-    valid = np.isfinite(gt) & (gt > min_depth) & (gt <= max_depth) & np.isfinite(pred)
-    if mask is not None:
-        valid &= np.asarray(mask, dtype=bool)
+    usable = np.isfinite(gt) & (gt > min_depth) & (gt <= max_depth) & np.isfinite(pred)
+    valid = usable if mask is None else usable & np.asarray(mask, dtype=bool)
     n = int(valid.sum())
     keys = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
     if n == 0:
@@ -77,7 +76,7 @@ def depth_errors(
     if align_mask is None:
         p, s, b = align_depth(pred[valid], gt[valid], align)
     else:
-        fit = np.isfinite(gt) & (gt > min_depth) & (gt <= max_depth) & np.isfinite(pred) & np.asarray(align_mask, bool)
+        fit = usable & np.asarray(align_mask, dtype=bool)
         if not fit.any():
             raise ValueError("align_mask selects no valid pixel")
         _, s, b = align_depth(pred[fit], gt[fit], align)
