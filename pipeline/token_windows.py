@@ -86,11 +86,15 @@ class TokenWindows:
 
     def lazy(self, i: int, length: int) -> tuple[da.Array, da.Array]:
         """Window ``i``'s frames as lazy Dask arrays: pose (L, C_z), spatial (L, h, w, C_s)."""
+        si, o = self.starts[i]
+        sl = self._frames(int(o), length)
+        return self._pose[si][sl], self._spatial[si][sl]
+
+    def _frames(self, start: int, length: int) -> slice:
+        """The store rows of a window of ``length`` frames from ``start``."""
         if length > self.max_length:
             raise ValueError(f"window length {length} > max_length {self.max_length}")
-        si, o = self.starts[i]
-        sl = slice(o, o + (length - 1) * self.stride + 1, self.stride)
-        return self._pose[si][sl], self._spatial[si][sl]
+        return slice(start, start + (length - 1) * self.stride + 1, self.stride)
 
     def read(self, indices, length: int) -> tuple[np.ndarray, np.ndarray]:
         """Windows ``indices`` of ``length`` frames, read in parallel as one Dask task per window:
@@ -99,19 +103,16 @@ class TokenWindows:
         One task per window rather than one per frame chunk: slicing and stacking the lazy arrays cost
         2.2x the read itself in graph overhead (0.39 vs 0.18 s for 16 windows of 9 frames).
         """
-        if length > self.max_length:
-            raise ValueError(f"window length {length} > max_length {self.max_length}")
-        tasks = [dask.delayed(_read_window)(self._zarr[si], int(o), length, self.stride) for si, o in self.starts[np.asarray(indices)]]
+        tasks = [dask.delayed(_read_window)(self._zarr[si], self._frames(int(o), length))
+                 for si, o in self.starts[np.asarray(indices)]]
         parts = dask.compute(*tasks, scheduler="threads")
         return (np.stack([p for p, _ in parts]).astype(np.float32, copy=False),
                 np.stack([s for _, s in parts]).astype(np.float32, copy=False))
 
 
-def _read_window(arrays: tuple[zarr.Array, zarr.Array], start: int, length: int,
-                 stride: int) -> tuple[np.ndarray, np.ndarray]:
+def _read_window(arrays: tuple[zarr.Array, zarr.Array], rows: slice) -> tuple[np.ndarray, np.ndarray]:
     pose, spatial = arrays
-    sl = slice(start, start + (length - 1) * stride + 1, stride)
-    return pose[sl], spatial[sl]
+    return pose[rows], spatial[rows]
 
 
 class Prefetcher:
