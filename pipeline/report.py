@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+from fr3d_core.stats import paired_difference
+
 STUDENT_NAMES = {"A2": "CUT3R-Foresight (A2)", "A3": "A3: A2 + M_z", "A4": "A4: A3 + autoregressive",
                  "A5": "A5: A3 + info share", "A6": "FR3D (A6)"}
 ORDER = ["Oracle", "Copy Last", "CUT3R-Prompt", "Const. velocity", *STUDENT_NAMES.values()]
@@ -69,9 +71,54 @@ def gap_closed(df, metric: str = "abs_rel_ss", method: str = FR3D) -> dict[str, 
     return out
 
 
+PAIRED_COLUMNS = ["dataset", "split", "method", "baseline", "horizon", "metric", "mean", "lo", "hi", "n", "sequences"]
+
+
+def paired_differences(windows, method: str = FR3D, metric: str = "abs_rel_ss", region: str = "all",
+                       level: float = 0.95):
+    """``method`` minus every other method on the same windows, per split and horizon, with the interval of
+    :func:`fr3d_core.stats.paired_difference` over sequences. ``windows`` is the per-window table
+    (``windows.parquet``); returns a DataFrame of :data:`PAIRED_COLUMNS` (empty without ``method``)."""
+    import pandas as pd
+
+    w = windows[(windows["metric"] == metric) & (windows["region"] == region)]
+    rows = []
+    for (dataset, split, horizon), d in w.groupby(["dataset", "split", "horizon"], sort=False):
+        p = d.pivot_table(index=["sequence", "start"], columns="method", values="value", aggfunc="first")
+        if method not in p.columns:
+            continue
+        seqs = p.index.get_level_values("sequence").to_numpy()
+        for base in method_order(p.columns):
+            both = p[method].notna() & p[base].notna()
+            if base == method or not both.any():
+                continue
+            r = paired_difference(p[method].to_numpy(), p[base].to_numpy(), seqs, level=level)
+            rows.append({"dataset": dataset, "split": split, "method": method, "baseline": base, "horizon": horizon,
+                         "metric": metric, "mean": r["mean"], "lo": r["lo"], "hi": r["hi"], "n": r["n"],
+                         "sequences": r["groups"]})
+    return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
+
+
+def paired_table(paired, horizons) -> str:
+    """Rows = baselines, columns = horizons; a cell is ``mean [lo, hi]``, bold where the interval lies below 0."""
+    lines = ["| Method | " + " | ".join(f"@{h}" for h in horizons) + " |", "|---|" + "---|" * len(horizons)]
+    for base in method_order(paired["baseline"].unique()):
+        cells = []
+        for h in horizons:
+            r = paired[(paired["baseline"] == base) & (paired["horizon"] == h)]
+            if r.empty:
+                cells.append("-")
+                continue
+            m, lo, hi = (float(r[k].iloc[0]) for k in ("mean", "lo", "hi"))
+            s = f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}]" if not math.isnan(lo) else f"{m:+.3f}"
+            cells.append(f"**{s}**" if hi < 0 else s)
+        lines.append(f"| {base} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str | None = None,
-                  meta: dict | None = None) -> str:
-    """The whole Markdown report: per split, the paper's tables."""
+                  meta: dict | None = None, paired=None) -> str:
+    """The whole Markdown report: per split, the paper's tables (``paired``: :func:`paired_differences`)."""
     lines = [f"# Rollout evaluation: {cfg.dataset} ({', '.join(cfg.splits)})", ""]
     if command:
         lines += [f"Regenerate with `{command}`.", ""]
@@ -106,6 +153,15 @@ def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str
             gc = gap_closed(d)
             lines += ["### Copy-Last-to-Oracle gap closed by FR3D (AbsRel, scale & shift)", "",
                       "| " + " | ".join(gc) + " |", "|" + "---|" * len(gc), "| " + " | ".join(_fmt(v, 2) for v in gc.values()) + " |", ""]
+        pd_split = paired[paired["split"] == split] if paired is not None else None
+        if pd_split is not None and not pd_split.empty:
+            method = pd_split["method"].iloc[0]
+            n_seq = int(pd_split["sequences"].max())
+            lines += [f"### {method} minus each method: AbsRel (scale & shift) on the same windows, with the 95 % "
+                      f"interval over the {n_seq} sequences", "",
+                      "Negative = lower error than that method. The interval comes from resampling whole sequences "
+                      "(their windows are correlated); **bold** where it lies entirely below 0, i.e. where this split "
+                      "resolves the win.", "", paired_table(pd_split, [h for h in hs if h in set(pd_split["horizon"])]), ""]
         if not d[d["metric"] == "scale_vs_oracle"].empty:
             lines += ["### Scale drift: median depth ratio forecast / oracle", "",
                       table(d[d["method"] != "Oracle"], [("scale_vs_oracle", "scale")], bold_best=False), ""]
@@ -143,7 +199,8 @@ def headline(df, split: str) -> dict:
     return {m: {h: round(_value(d, method=m, horizon=h), 4) for h in _horizons(d)} for m in method_order(d["method"].unique())}
 
 
-__all__ = ["FR3D", "FORESIGHT", "STUDENT_NAMES", "gap_closed", "headline", "method_order", "render_report", "table"]
+__all__ = ["FR3D", "FORESIGHT", "PAIRED_COLUMNS", "STUDENT_NAMES", "gap_closed", "headline", "method_order",
+           "paired_differences", "paired_table", "render_report", "table"]
 
 
 def combine_reports(reports, out=None) -> str:

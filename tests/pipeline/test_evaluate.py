@@ -55,10 +55,38 @@ def test_report_tables_and_pictures_on_a_tiny_run(trained, tmp_path):
     text = open(r["report"]).read()
     for heading in ("Depth, scale & shift", "Camera pose", "Ablation", "static regions", "gap closed", "Runtime"):
         assert heading in text
-    assert "| FR3D (A6) |" in text
+    assert "| FR3D (A6) |" in text and "FR3D (A6) minus each method" in text
+    # paired.csv: FR3D minus each method on the same windows = the difference of the two rows of results
+    paired = pd.read_csv(r["paired"])
+    assert set(paired["baseline"]) == {"Oracle", "Copy Last", "CUT3R-Prompt"}
+    for row in paired.itertuples():
+        sel = d[d["horizon"] == row.horizon].set_index("method")["value"]
+        assert row.mean == pytest.approx(sel["FR3D (A6)"] - sel[row.baseline])
+        assert row.n == 3 and row.sequences == 1 and np.isnan(row.lo)  # one sequence: no interval
     for f in r["figures"]:
         assert f.endswith(".png") and open(f, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     assert {p.split("/")[-1] for p in r["figures"]} == {"val_depth_rows.png", "val_pointcloud.png", "val_errors.png"}
+
+
+def test_paired_differences_pair_windows_by_sequence_and_start():
+    from pipeline.report import paired_differences, paired_table
+
+    rows = []
+    # two sequences x two windows; FR3D is 0.1 below Copy Last everywhere but in one window of s1 (0.3 below)
+    for seq, start, fr3d, cl in (("s0", 0, 0.2, 0.3), ("s0", 4, 0.4, 0.5), ("s1", 0, 0.1, 0.4), ("s1", 4, 0.2, 0.3)):
+        for method, v in (("FR3D (A6)", fr3d), ("Copy Last", cl)):
+            rows.append({"dataset": "synthetic", "split": "val", "sequence": seq, "start": start, "method": method,
+                         "horizon": "1s", "seconds": 1.0, "steps": 5, "region": "all", "metric": "abs_rel_ss",
+                         "value": v})
+    rows.append({**rows[0], "metric": "delta1_ss", "value": 0.9})  # other metrics are not paired
+    rows.append({**rows[0], "method": "Oracle", "sequence": "s9", "value": 0.1})  # no FR3D window to pair with
+    p = paired_differences(pd.DataFrame(rows))
+    assert list(p["baseline"]) == ["Copy Last"]
+    r = p.iloc[0]
+    assert r["mean"] == pytest.approx(-0.15) and (r["n"], r["sequences"]) == (4, 2)
+    # resampling the two sequences: means -0.1 (s0 s0), -0.15, -0.2 (s1 s1)
+    assert r["lo"] == pytest.approx(-0.2) and r["hi"] == pytest.approx(-0.1)
+    assert "| Copy Last | **-0.150 [-0.200, -0.100]** |" in paired_table(p, ["1s"])
 
 
 def test_corrupting_future_images_leaves_forecasts_unchanged(trained, tmp_path):
