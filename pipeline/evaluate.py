@@ -19,7 +19,9 @@ masks; the alignment is the whole frame's, so a region gets no fit of its own); 
 Outputs under ``<out>`` (default ``$FR3D_CACHE/results/rollouts/<tag>``): ``results.parquet`` and
 ``results.csv`` (dataset, split, method, horizon, seconds, steps, region, metric, value, n),
 ``windows.parquet`` (per-window values), ``paired.csv`` (FR3D minus every other method on the same windows,
-with a 95 % interval over sequences: :func:`pipeline.report.paired_differences`), ``report.md`` and PNG pictures.
+with a 95 % interval over sequences: :func:`pipeline.report.paired_differences`), ``claims.csv`` (the paper's
+claims about FR3D checked with the same intervals: :func:`pipeline.report.claim_checks`), ``report.md`` and PNG
+pictures.
 """
 
 from __future__ import annotations
@@ -360,7 +362,7 @@ def aggregate(records: list[dict]):
 def evaluate_rollouts(cfg: EvalConfig, log=print, runtime: bool = False, command: str | None = None) -> dict:
     """Evaluate every split; write the tables, report and pictures. Returns paths and the aggregated table."""
     from pipeline.atomic import atomic_path
-    from pipeline.report import paired_differences, render_report
+    from pipeline.report import claim_checks, paired_differences, render_report
     from pipeline.rollout_figures import write_figures
 
     import pandas as pd
@@ -386,19 +388,19 @@ def evaluate_rollouts(cfg: EvalConfig, log=print, runtime: bool = False, command
             frozen_teacher(attrs["weights_path"]), model, H, W, repeats=3)
     raw = pd.DataFrame.from_records(records)
     table = aggregate(records)
-    paired = paired_differences(raw)
+    paired, claims = paired_differences(raw), claim_checks(raw)
     for name, df in (("windows.parquet", raw), ("results.parquet", table)):
         with atomic_path(out / name) as tmp:
             df.to_parquet(tmp, index=False)
-    for name, df in (("results.csv", table), ("paired.csv", paired)):
+    for name, df in (("results.csv", table), ("paired.csv", paired), ("claims.csv", claims)):
         with atomic_path(out / name) as tmp:
             df.to_csv(tmp, index=False)
     figures = write_figures(table, samples, out) if cfg.pictures else []
     report = render_report(table, cfg, figures=[f.relative_to(out) for f in figures], runtime=profile, command=command,
-                           meta={k: v.get("meta", {}) for k, v in samples.items()}, paired=paired)
+                           meta={k: v.get("meta", {}) for k, v in samples.items()}, paired=paired, claims=claims)
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text(report)
     log(f"evaluate-rollouts: {len(raw)} window values, {len(table)} table rows in {time.perf_counter() - t0:.1f} s -> {out}")
     return {"out": str(out), "report": str(out / "report.md"), "results": str(out / "results.parquet"),
-            "paired": str(out / "paired.csv"),
+            "paired": str(out / "paired.csv"), "claims": str(out / "claims.csv"),
             "figures": [str(f) for f in figures], "table": table, "runtime": profile, "seconds": time.perf_counter() - t0}

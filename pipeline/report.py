@@ -72,6 +72,25 @@ def gap_closed(df, metric: str = "abs_rel_ss", method: str = FR3D) -> dict[str, 
 
 
 PAIRED_COLUMNS = ["dataset", "split", "method", "baseline", "horizon", "metric", "mean", "lo", "hi", "n", "sequences"]
+CLAIM_COLUMNS = ["dataset", "split", "claim", "horizon", "mean", "lo", "hi", "n", "sequences", "holds", "resolved"]
+
+
+def _compare(windows, a: dict, b: dict, level: float = 0.95) -> dict | None:
+    """:func:`fr3d_core.stats.paired_difference` of the rows selected by ``a`` minus those selected by ``b``
+    (column == value filters), paired by window (sequence, start); None where no window has both."""
+    import pandas as pd
+
+    def series(sel):
+        q = windows
+        for k, v in sel.items():
+            q = q[q[k] == v]
+        return q.set_index(["sequence", "start"])["value"]
+
+    j = pd.concat([series(a).rename("a"), series(b).rename("b")], axis=1, join="inner").dropna()
+    if j.empty:
+        return None
+    return paired_difference(j["a"].to_numpy(), j["b"].to_numpy(), j.index.get_level_values("sequence").to_numpy(),
+                             level=level)
 
 
 def paired_differences(windows, method: str = FR3D, metric: str = "abs_rel_ss", region: str = "all",
@@ -84,19 +103,62 @@ def paired_differences(windows, method: str = FR3D, metric: str = "abs_rel_ss", 
     w = windows[(windows["metric"] == metric) & (windows["region"] == region)]
     rows = []
     for (dataset, split, horizon), d in w.groupby(["dataset", "split", "horizon"], sort=False):
-        p = d.pivot_table(index=["sequence", "start"], columns="method", values="value", aggfunc="first")
-        if method not in p.columns:
+        if method not in set(d["method"]):
             continue
-        seqs = p.index.get_level_values("sequence").to_numpy()
-        for base in method_order(p.columns):
-            both = p[method].notna() & p[base].notna()
-            if base == method or not both.any():
-                continue
-            r = paired_difference(p[method].to_numpy(), p[base].to_numpy(), seqs, level=level)
-            rows.append({"dataset": dataset, "split": split, "method": method, "baseline": base, "horizon": horizon,
-                         "metric": metric, "mean": r["mean"], "lo": r["lo"], "hi": r["hi"], "n": r["n"],
-                         "sequences": r["groups"]})
+        for base in method_order(d["method"].unique()):
+            r = None if base == method else _compare(d, {"method": method}, {"method": base}, level)
+            if r is not None:
+                rows.append({"dataset": dataset, "split": split, "method": method, "baseline": base,
+                             "horizon": horizon, "metric": metric, "mean": r["mean"], "lo": r["lo"], "hi": r["hi"],
+                             "n": r["n"], "sequences": r["groups"]})
     return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
+
+
+def claim_checks(windows, method: str = FR3D, level: float = 0.95):
+    """The paper's claims about ``method`` checked per split on the same windows, each with the interval over
+    sequences: it beats Copy Last and CUT3R-Foresight at the two longest horizons (AbsRel, scale & shift), its
+    error grows from each horizon to the next, dynamic pixels are harder than static ones (under the frame's
+    alignment), and its pose ATE beats constant-velocity extrapolation. ``holds``: the point estimate has the
+    claimed sign; ``resolved``: the interval excludes 0. Returns a DataFrame of :data:`CLAIM_COLUMNS`."""
+    import pandas as pd
+
+    depth = {"metric": "abs_rel_ss", "region": "all"}
+    rows = []
+    for (dataset, split), w in windows.groupby(["dataset", "split"], sort=False):
+        if method not in set(w["method"]):
+            continue
+        hs = _horizons(w)
+        checks = []  # (claim, horizon label, a, b, sign of the difference a - b that the claim predicts)
+        for base in ("Copy Last", FORESIGHT):
+            checks += [(f"beats {base} (AbsRel)", h, {"method": method, "horizon": h, **depth},
+                        {"method": base, "horizon": h, **depth}, -1) for h in hs[-2:]]
+        checks += [("error grows with the horizon (AbsRel)", f"{h0} -> {h1}", {"method": method, "horizon": h1, **depth},
+                    {"method": method, "horizon": h0, **depth}, 1) for h0, h1 in zip(hs, hs[1:])]
+        checks += [("dynamic regions harder than static (AbsRel)", h,
+                    {"method": method, "horizon": h, "metric": "abs_rel_ss", "region": "dynamic"},
+                    {"method": method, "horizon": h, "metric": "abs_rel_ss", "region": "static"}, 1) for h in hs[-2:]]
+        checks += [("pose ATE beats Const. velocity", h, {"method": method, "horizon": h, "metric": "ate"},
+                    {"method": "Const. velocity", "horizon": h, "metric": "ate"}, -1) for h in hs[-2:]]
+        for claim, h, a, b, sign in checks:
+            r = _compare(w, a, b, level)
+            if r is None:
+                continue
+            rows.append({"dataset": dataset, "split": split, "claim": f"{method} {claim}", "horizon": h,
+                         "mean": r["mean"], "lo": r["lo"], "hi": r["hi"], "n": r["n"], "sequences": r["groups"],
+                         "holds": bool(sign * r["mean"] > 0), "resolved": bool(r["lo"] > 0 or r["hi"] < 0)})
+    return pd.DataFrame(rows, columns=CLAIM_COLUMNS)
+
+
+def _interval(m: float, lo: float, hi: float) -> str:
+    return f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}]" if not math.isnan(lo) else f"{m:+.3f}"
+
+
+def claims_table(claims) -> str:
+    lines = ["| Claim | Horizon | Difference [95 % interval] | Holds | Resolved by this split |", "|---|---|---|---|---|"]
+    for r in claims.itertuples():
+        lines.append(f"| {r.claim} | {r.horizon} | {_interval(r.mean, r.lo, r.hi)} | {'yes' if r.holds else '**no**'} | "
+                     f"{'yes' if r.resolved else 'no'} |")
+    return "\n".join(lines)
 
 
 def paired_table(paired, horizons) -> str:
@@ -110,15 +172,16 @@ def paired_table(paired, horizons) -> str:
                 cells.append("-")
                 continue
             m, lo, hi = (float(r[k].iloc[0]) for k in ("mean", "lo", "hi"))
-            s = f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}]" if not math.isnan(lo) else f"{m:+.3f}"
+            s = _interval(m, lo, hi)
             cells.append(f"**{s}**" if hi < 0 else s)
         lines.append(f"| {base} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str | None = None,
-                  meta: dict | None = None, paired=None) -> str:
-    """The whole Markdown report: per split, the paper's tables (``paired``: :func:`paired_differences`)."""
+                  meta: dict | None = None, paired=None, claims=None) -> str:
+    """The whole Markdown report: per split, the paper's tables (``paired``: :func:`paired_differences`,
+    ``claims``: :func:`claim_checks`)."""
     lines = [f"# Rollout evaluation: {cfg.dataset} ({', '.join(cfg.splits)})", ""]
     if command:
         lines += [f"Regenerate with `{command}`.", ""]
@@ -162,6 +225,13 @@ def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str
                       "Negative = lower error than that method. The interval comes from resampling whole sequences "
                       "(their windows are correlated); **bold** where it lies entirely below 0, i.e. where this split "
                       "resolves the win.", "", paired_table(pd_split, [h for h in hs if h in set(pd_split["horizon"])]), ""]
+        cl_split = claims[claims["split"] == split] if claims is not None else None
+        if cl_split is not None and not cl_split.empty:
+            lines += ["### The paper's claims checked on this split", "",
+                      "Difference = the claim's left side minus its right side on the same windows (e.g. FR3D minus "
+                      "Copy Last, the error at the later minus the earlier horizon, dynamic minus static), with the "
+                      "95 % interval from resampling whole sequences. Holds: the difference has the claimed sign; "
+                      "resolved: the interval excludes 0.", "", claims_table(cl_split), ""]
         if not d[d["metric"] == "scale_vs_oracle"].empty:
             lines += ["### Scale drift: median depth ratio forecast / oracle", "",
                       table(d[d["method"] != "Oracle"], [("scale_vs_oracle", "scale")], bold_best=False), ""]
@@ -199,8 +269,8 @@ def headline(df, split: str) -> dict:
     return {m: {h: round(_value(d, method=m, horizon=h), 4) for h in _horizons(d)} for m in method_order(d["method"].unique())}
 
 
-__all__ = ["FR3D", "FORESIGHT", "PAIRED_COLUMNS", "STUDENT_NAMES", "gap_closed", "headline", "method_order",
-           "paired_differences", "paired_table", "render_report", "table"]
+__all__ = ["CLAIM_COLUMNS", "FR3D", "FORESIGHT", "PAIRED_COLUMNS", "STUDENT_NAMES", "claim_checks", "claims_table",
+           "gap_closed", "headline", "method_order", "paired_differences", "paired_table", "render_report", "table"]
 
 
 def combine_reports(reports, out=None) -> str:

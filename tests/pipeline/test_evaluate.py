@@ -55,7 +55,9 @@ def test_report_tables_and_pictures_on_a_tiny_run(trained, tmp_path):
     text = open(r["report"]).read()
     for heading in ("Depth, scale & shift", "Camera pose", "Ablation", "static regions", "gap closed", "Runtime"):
         assert heading in text
-    assert "| FR3D (A6) |" in text and "FR3D (A6) minus each method" in text
+    assert "| FR3D (A6) |" in text and "FR3D (A6) minus each method" in text and "claims checked" in text
+    claims = pd.read_csv(r["claims"])
+    assert "FR3D (A6) error grows with the horizon (AbsRel)" in set(claims["claim"])
     # paired.csv: FR3D minus each method on the same windows = the difference of the two rows of results
     paired = pd.read_csv(r["paired"])
     assert set(paired["baseline"]) == {"Oracle", "Copy Last", "CUT3R-Prompt"}
@@ -87,6 +89,45 @@ def test_paired_differences_pair_windows_by_sequence_and_start():
     # resampling the two sequences: means -0.1 (s0 s0), -0.15, -0.2 (s1 s1)
     assert r["lo"] == pytest.approx(-0.2) and r["hi"] == pytest.approx(-0.1)
     assert "| Copy Last | **-0.150 [-0.200, -0.100]** |" in paired_table(p, ["1s"])
+
+
+def test_claim_checks_by_hand():
+    from pipeline.report import claim_checks, claims_table
+
+    rows = []
+
+    def add(seq, start, method, horizon, metric, value, region="all"):
+        steps = {"1s": 5, "2s": 10}[horizon]
+        rows.append({"dataset": "synthetic", "split": "val", "sequence": seq, "start": start, "method": method,
+                     "horizon": horizon, "seconds": steps / 5, "steps": steps, "region": region, "metric": metric,
+                     "value": value})
+
+    for seq, off in (("s0", 0.0), ("s1", 0.1)):  # s1 is harder for every method by 0.1
+        for start in (0, 4):
+            for h, grow in (("1s", 0.0), ("2s", 0.05)):
+                add(seq, start, "FR3D (A6)", h, "abs_rel_ss", 0.20 + off + grow)
+                add(seq, start, "Copy Last", h, "abs_rel_ss", 0.30 + off + grow)  # FR3D 0.1 better everywhere
+                # CUT3R-Foresight: 0.01 better than FR3D on s0, 0.01 worse on s1: a tie
+                add(seq, start, "CUT3R-Foresight (A2)", h, "abs_rel_ss", 0.20 + off + grow + (-0.01 if seq == "s0" else 0.01))
+                add(seq, start, "FR3D (A6)", h, "abs_rel_ss", 0.1 + off, region="static")
+                add(seq, start, "FR3D (A6)", h, "abs_rel_ss", 0.4 + off, region="dynamic")
+                add(seq, start, "FR3D (A6)", h, "ate", 2.0)
+                add(seq, start, "Const. velocity", h, "ate", 1.0)  # constant velocity is 1 m better
+    c = claim_checks(pd.DataFrame(rows)).set_index(["claim", "horizon"])
+    assert len(c) == 2 + 2 + 1 + 2 + 2
+    cl = c.loc[("FR3D (A6) beats Copy Last (AbsRel)", "2s")]
+    assert cl["mean"] == pytest.approx(-0.1) and cl["holds"] and cl["resolved"] and cl["sequences"] == 2
+    tie = c.loc[("FR3D (A6) beats CUT3R-Foresight (A2) (AbsRel)", "1s")]
+    assert tie["mean"] == pytest.approx(0.0, abs=1e-12) and not tie["resolved"]
+    assert (tie["lo"], tie["hi"]) == (pytest.approx(-0.01), pytest.approx(0.01))
+    grow = c.loc[("FR3D (A6) error grows with the horizon (AbsRel)", "1s -> 2s")]
+    assert grow["mean"] == pytest.approx(0.05) and grow["holds"] and grow["resolved"]
+    dyn = c.loc[("FR3D (A6) dynamic regions harder than static (AbsRel)", "1s")]
+    assert dyn["mean"] == pytest.approx(0.3) and dyn["holds"]
+    ate = c.loc[("FR3D (A6) pose ATE beats Const. velocity", "2s")]
+    assert ate["mean"] == pytest.approx(1.0) and not ate["holds"] and ate["resolved"]
+    text = claims_table(claim_checks(pd.DataFrame(rows)))
+    assert "| FR3D (A6) pose ATE beats Const. velocity | 2s | +1.000 [+1.000, +1.000] | **no** | yes |" in text
 
 
 def test_corrupting_future_images_leaves_forecasts_unchanged(trained, tmp_path):
