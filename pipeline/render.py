@@ -26,19 +26,20 @@ import numpy as np
 from tqdm import tqdm
 
 from fr3d_core.synthetic import WorldConfig, make_scenario, render_frame
-from fr3d_core.synthetic.config import default_world, teacher_world, tiny_world
+from fr3d_core.synthetic.config import default_world, teacher_mixed_world, teacher_world, tiny_world
 from pipeline import images, paths
 from pipeline.atomic import atomic_path, read_json, write_json
 
 SPLIT_RECORD = "_split.json"
 META = "meta.json"
-WORLDS = {"default": default_world, "teacher": teacher_world, "tiny": tiny_world}
+WORLDS = {"default": default_world, "teacher": teacher_world, "teacher-mixed": teacher_mixed_world, "tiny": tiny_world}
 
 
 @dataclass
 class RenderConfig:
     """What to render. ``world`` names a preset (``default``: train/val/zs-wide/zs-12hz; ``teacher``:
-    many short sequences for training the small teacher); ``scale`` multiplies its sequence counts."""
+    many short sequences for training the small teacher; ``teacher-mixed``: other cameras and palettes for
+    fine-tuning it); ``scale`` multiplies its sequence counts."""
 
     world: str = "default"
     scale: float = 1.0

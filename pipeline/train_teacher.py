@@ -44,6 +44,7 @@ class TeacherTrainConfig:
 
     preset: str = "cut3r-tiny"
     model_overrides: dict = field(default_factory=dict)  # TeacherConfig fields to change (tests, ablations)
+    init: str | None = None  # fine-tune from these teacher weights (their config replaces preset and overrides)
     data: tuple[str, ...] = ("synthetic/teacher-train", "synthetic/train")  # dataset/split manifests
     steps: int = 1000
     frames_per_step: int = 32
@@ -90,13 +91,19 @@ _FLIP = np.diag([-1.0, 1.0, 1.0, 1.0])
 
 
 def make_batch(seqs: list[dict], cfg: TeacherTrainConfig, step: int) -> dict[str, torch.Tensor]:
-    """The batch of ``step``: B windows of length L, deterministic in (seed, step)."""
+    """The batch of ``step``: B windows of length L, deterministic in (seed, step).
+
+    Sequences of several cameras have several input sizes; a batch holds one: its first window is drawn from
+    all sequences, the others from those of the same size (so each size comes up as often as its share of
+    the sequences)."""
     rng = np.random.default_rng([cfg.seed, step])
     L = int(rng.choice(cfg.window_lengths))
     B = max(1, cfg.frames_per_step // L)
+    first = seqs[rng.integers(len(seqs))]
+    same = [s for s in seqs if s["rgb"].shape[-2:] == first["rgb"].shape[-2:]]
     imgs, depths, Ks, rels = [], [], [], []
-    for _ in range(B):
-        s = seqs[rng.integers(len(seqs))]
+    for i in range(B):
+        s = first if i == 0 else same[rng.integers(len(same))]
         T = len(s["rgb"])
         L_ = min(L, T)
         t0 = int(rng.integers(T - L_ + 1))
@@ -141,8 +148,13 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
     torch.set_flush_denormal(True)
     write_json(run / "config.json", asdict(cfg))
     torch.manual_seed(cfg.seed)
-    mcfg = dataclasses.replace(get_preset(cfg.preset), **cfg.model_overrides)
-    model = Teacher(mcfg)
+    if cfg.init:
+        model = load_teacher(cfg.init, frozen=False)
+        mcfg = model.config
+        log(f"fine-tuning {cfg.init} ({mcfg.name})")
+    else:
+        mcfg = dataclasses.replace(get_preset(cfg.preset), **cfg.model_overrides)
+        model = Teacher(mcfg)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
     start = 0
     if (ck := last_checkpoint(run)) is not None:

@@ -190,6 +190,30 @@ def teacher_world(scale: float = 1.0, seed: int = 1000) -> WorldConfig:
     return WorldConfig(seed=seed, splits=(SplitSpec("teacher-train", max(1, round(240 * scale)), n_frames=16),))
 
 
+def teacher_mixed_world(scale: float = 1.0, seed: int = 2000) -> WorldConfig:
+    """Towns seen through other cameras, palettes and a 12 Hz clock, for fine-tuning the small teacher towards
+    CUT3R's premise: a reconstruction model trained on many cameras. Students still train on the default
+    camera only (``train``), so ``zs-wide`` and ``zs-12hz`` stay zero-shot for them; their towns are never
+    drawn here (splits seed their towns by name)."""
+
+    def n(k: int) -> int:
+        return max(1, round(k * scale))
+
+    wide = CameraSpec(width=320, height=96, hfov_deg=85.0, pitch_deg=0.5)
+    mid = CameraSpec(width=256, height=128, hfov_deg=78.0)
+    narrow = CameraSpec(width=224, height=144, hfov_deg=60.0)
+    return WorldConfig(
+        seed=seed,
+        splits=(
+            SplitSpec("mixed-wide-evening", n(40), n_frames=16, style="evening", camera=wide),
+            SplitSpec("mixed-wide-downtown", n(40), n_frames=16, style="downtown", camera=wide),
+            SplitSpec("mixed-mid-suburb", n(40), n_frames=16, camera=mid),
+            SplitSpec("mixed-evening", n(40), n_frames=16, style="evening"),
+            SplitSpec("mixed-downtown-12hz", n(40), n_frames=16, fps=12.0, style="downtown", camera=narrow),
+        ),
+    )
+
+
 def tiny_world(scale: float = 1.0, seed: int = 7) -> WorldConfig:
     """A few short sequences of every split, for tests and smoke runs (seconds to render)."""
     n = max(1, round(2 * scale))

@@ -43,9 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "poses, agent boxes). Complete, up-to-date sequences are kept; only missing or stale ones are drawn.",
         formatter_class=fmt,
     )
-    p.add_argument("--world", default="default", choices=["default", "teacher", "tiny"],
+    p.add_argument("--world", default="default", choices=["default", "teacher", "teacher-mixed", "tiny"],
                    help="preset: 'default' = train/val/zs-wide/zs-12hz, 'teacher' = many short sequences "
-                   "for training the small teacher, 'tiny' = seconds-long smoke world")
+                   "for training the small teacher, 'teacher-mixed' = other cameras, palettes and 12 Hz for "
+                   "fine-tuning it, 'tiny' = seconds-long smoke world")
     p.add_argument("--scale", type=float, default=1.0, help="multiplies the number of sequences per split")
     p.add_argument("--seed", type=int, default=None, help="world seed (default: the preset's)")
     p.add_argument("--splits", nargs="*", default=None, help="only these splits (default: all of the preset)")

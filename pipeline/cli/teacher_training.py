@@ -11,11 +11,13 @@ def _train(args) -> int:
 
     cfg = TeacherTrainConfig(
         preset=args.preset,
+        init=str(args.init) if args.init else None,
         data=tuple(args.data),
         steps=args.steps,
         frames_per_step=args.frames_per_step,
         window_lengths=tuple(args.window_lengths),
         lr=args.lr,
+        warmup_steps=args.warmup_steps,
         seed=args.seed,
         checkpoint_every=args.checkpoint_every,
         out=str(args.out) if args.out else None,
@@ -47,11 +49,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="cut3r-tiny", help="teacher preset (see `fr3d teacher inspect`)")
     p.add_argument("--data", nargs="+", default=["synthetic/teacher-train", "synthetic/train"],
                    help="ingested dataset/split manifests to train on")
+    p.add_argument("--init", type=Path, default=None,
+                   help="fine-tune these teacher weights (our safetensors; their config replaces --preset)")
     p.add_argument("--steps", type=int, default=1000, help="optimisation steps (the cosine schedule spans them)")
     p.add_argument("--frames-per-step", type=int, default=16, help="frames per step (windows x window length)")
     p.add_argument("--window-lengths", type=int, nargs="+", default=[4, 8, 16],
                    help="window lengths drawn per step (consecutive frames, state carried through)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak AdamW learning rate")
+    p.add_argument("--warmup-steps", type=int, default=100, help="linear warm-up steps before the cosine decay")
     p.add_argument("--seed", type=int, default=0, help="seed of initialisation and batch sampling")
     p.add_argument("--checkpoint-every", type=int, default=100, help="steps between resumable checkpoints")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: $FR3D_CACHE/teacher/<preset>)")

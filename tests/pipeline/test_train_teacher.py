@@ -109,3 +109,36 @@ def test_loss_decreases_on_a_fixed_batch(ingested, tmp_path):
         opt.step()
     assert parts["loss"] < 0.7 * first["loss"]
     assert parts["log_depth"] < first["log_depth"]
+
+
+def test_batches_of_mixed_cameras_hold_one_input_size(tiny_world_copy, roots, tmp_path):
+    ingest_frames("synthetic", splits=["train", "zs-wide"], log=lambda *_: None)
+    cfg = _cfg(tmp_path, data=("synthetic/train", "synthetic/zs-wide"), window_lengths=(2,), frames_per_step=6)
+    seqs = tt.load_training_sequences(cfg.data, 224, log=lambda *_: None)
+    assert {s["rgb"].shape[-2:] for s in seqs} == {(144, 224), (64, 224)}
+    sizes = set()
+    for step in range(12):
+        b = tt.make_batch(seqs, cfg, step)
+        assert b["images"].shape[:2] == (3, 2)
+        sizes.add(tuple(b["images"].shape[-2:]))
+        assert b["depth"].shape[-2:] == b["images"].shape[-2:]
+        assert torch.equal(b["images"], tt.make_batch(seqs, cfg, step)["images"])
+    assert sizes == {(144, 224), (64, 224)}
+
+
+def test_fine_tuning_starts_from_the_given_weights(ingested, tmp_path):
+    from fr3d_core.teacher.checkpoint import weights_sha256
+    from tests.factories import micro_teacher_file
+
+    init = micro_teacher_file(tmp_path / "init.safetensors", seed=5)
+    # zero steps: the saved teacher is the initial one, whatever the preset says
+    same = tt.train_teacher(_cfg(tmp_path / "zero", init=str(init), model_overrides={}, steps=0), progress=False,
+                            log=lambda *_: None)
+    assert weights_sha256(load_teacher(same["weights"])) == weights_sha256(load_teacher(init))
+    # two steps at a tiny learning rate stay next to the initial weights (a fresh model would not)
+    r = tt.train_teacher(_cfg(tmp_path / "two", init=str(init), steps=2, lr=1e-6), progress=False,
+                         log=lambda *_: None)
+    a, b = load_teacher(init).state_dict(), load_teacher(r["weights"]).state_dict()
+    assert a.keys() == b.keys()
+    assert max((a[k] - b[k]).abs().max().item() for k in a) < 1e-3
+    assert any(not torch.equal(a[k], b[k]) for k in a)
