@@ -22,10 +22,15 @@ def _fmt(v, digits=3) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
-def _value(df, **sel):
-    q = df
+def _select(df, **sel):
+    """Rows of ``df`` whose columns equal the given values."""
     for k, v in sel.items():
-        q = q[q[k] == v]
+        df = df[df[k] == v]
+    return df
+
+
+def _value(df, **sel):
+    q = _select(df, **sel)
     return float(q["value"].iloc[0]) if len(q) else float("nan")
 
 
@@ -81,10 +86,7 @@ def _compare(windows, a: dict, b: dict, level: float = 0.95) -> dict | None:
     import pandas as pd
 
     def series(sel):
-        q = windows
-        for k, v in sel.items():
-            q = q[q[k] == v]
-        return q.set_index(["sequence", "start"])["value"]
+        return _select(windows, **sel).set_index(["sequence", "start"])["value"]
 
     j = pd.concat([series(a).rename("a"), series(b).rename("b")], axis=1, join="inner").dropna()
     if j.empty:
