@@ -136,9 +136,9 @@ def claim_checks(windows, method: str = FR3D, level: float = 0.95):
                         {"method": base, "horizon": h, **depth}, -1) for h in hs[-2:]]
         checks += [("error grows with the horizon (AbsRel)", f"{h0} -> {h1}", {"method": method, "horizon": h1, **depth},
                     {"method": method, "horizon": h0, **depth}, 1) for h0, h1 in zip(hs, hs[1:])]
-        checks += [("dynamic regions harder than static (AbsRel)", h,
-                    {"method": method, "horizon": h, "metric": "abs_rel_ss", "region": "dynamic"},
-                    {"method": method, "horizon": h, "metric": "abs_rel_ss", "region": "static"}, 1) for h in hs[-2:]]
+        checks += [("dynamic regions harder than static (AbsRel)", h, {"method": method, "horizon": h, **depth,
+                    "region": "dynamic"}, {"method": method, "horizon": h, **depth, "region": "static"}, 1)
+                   for h in hs[-2:]]
         checks += [("pose ATE beats Const. velocity", h, {"method": method, "horizon": h, "metric": "ate"},
                     {"method": "Const. velocity", "horizon": h, "metric": "ate"}, -1) for h in hs[-2:]]
         for claim, h, a, b, sign in checks:
