@@ -25,7 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fr3d_core.losses.distill import DistillLossWeights  # noqa: E402
 from pipeline.token_windows import TokenWindows, batch_indices  # noqa: E402
-from pipeline.train_student import StudentTrainConfig, build_model, resolve_stores, window_loss  # noqa: E402
+from pipeline.stores import resolve_stores  # noqa: E402
+from pipeline.train_student import StudentTrainConfig, build_model, window_loss  # noqa: E402
 
 
 def matmul_gflops(n: int = 2048, reps: int = 10) -> float:

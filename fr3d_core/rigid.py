@@ -85,3 +85,19 @@ def orthonormality_error(T: np.ndarray) -> float:
     """max |R^T R - I| over a batch of transforms (a cheap sanity check of parsed matrices)."""
     R = np.asarray(T, dtype=np.float64)[..., :3, :3]
     return float(np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max())
+
+def constant_velocity(c2w_context: np.ndarray, steps: int) -> np.ndarray:
+    """Extrapolate camera-to-world poses (N >= 2, 4, 4) by repeating the last relative motion.
+
+    Returns:
+        (steps, 4, 4): pose k = last @ (inv(prev) @ last)^k.
+    """
+    c2w_context = np.asarray(c2w_context, dtype=np.float64)
+    if len(c2w_context) < 2:
+        raise ValueError("constant velocity needs two context poses")
+    step = invert(c2w_context[-2]) @ c2w_context[-1]
+    out, cur = [], c2w_context[-1]
+    for _ in range(steps):
+        cur = cur @ step
+        out.append(cur)
+    return np.stack(out)

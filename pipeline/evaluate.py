@@ -26,7 +26,6 @@ pictures.
 
 from __future__ import annotations
 
-import functools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,16 +38,16 @@ import cache_schema.token_store as TS
 from cache_schema.errors import ValidationError
 from fr3d_core import metrics as M
 from fr3d_core import rigid
-from fr3d_core.forecast import choose_stride, constant_velocity, default_horizons, eval_window_starts, horizon_steps
+from fr3d_core.horizons import choose_stride, default_horizons, eval_window_starts, horizon_steps
 from fr3d_core.geometry import unproject
 from fr3d_core.student.checkpoint import load_student
 from fr3d_core.student.model import Forecaster
-from fr3d_core.teacher.checkpoint import load_checkpoint
 from fr3d_core.teacher.raymap import build_raymap
 from fr3d_core.teacher.tokens import FrameTokens
 from pipeline import paths
 from pipeline.frames import load_sequences, prepare_for_teacher, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest
+from pipeline.stores import frozen_teacher, resolve_stores
 
 ORACLE, COPY_LAST, PROMPT, CONST_VEL = "Oracle", "Copy Last", "CUT3R-Prompt", "Const. velocity"
 BASELINES = (ORACLE, COPY_LAST, PROMPT, CONST_VEL)
@@ -231,25 +230,12 @@ def instance_clouds(f: Forecast, gt: dict, e: int, horizons, min_pixels: int,
 # -------------------------------------------------------------------------------------------- driver
 
 
-def frozen_teacher(weights: str):
-    """The frozen teacher of a token store, loaded once per process (every split and the runtime share it);
-    a rewritten weights file is loaded again."""
-    return _frozen_teacher(weights, Path(weights).stat().st_mtime_ns)
-
-
-@functools.lru_cache(maxsize=2)
-def _frozen_teacher(weights: str, mtime_ns: int):
-    return load_checkpoint(weights).freeze()
-
-
 def load_students(students: dict[str, str]) -> dict[str, tuple[Forecaster, dict]]:
     return {name: load_student(path) for name, path in students.items()}
 
 
 def evaluate_split(cfg: EvalConfig, split: str, teacher=None, students=None, log=print) -> tuple[list[dict], dict]:
     """Per-window metric records of every method on one split, and a sample window for the pictures."""
-    from pipeline.train_student import resolve_stores
-
     store = resolve_stores((f"{cfg.dataset}/{split}",), cfg.teacher_weights)[0]
     attrs = TS.validate_token_store(store)
     g = zarr.open_group(str(store), mode="r")
@@ -315,7 +301,7 @@ def evaluate_split(cfg: EvalConfig, split: str, teacher=None, students=None, log
             methods[name] = token_forecast(teacher, fp if model.config.pose_stream else None, fs, steps,
                                            ctx_pose[:, -1])
         if CONST_VEL in cfg.baselines:
-            methods[CONST_VEL] = [Forecast(c2w=constant_velocity(np.stack([prev_c2w[b], ctx_c2w[b]]), S))
+            methods[CONST_VEL] = [Forecast(c2w=rigid.constant_velocity(np.stack([prev_c2w[b], ctx_c2w[b]]), S))
                                   for b in range(len(starts))]
         if PROMPT in cfg.baselines:
             images = teacher_images(seq.rgb[: max(ends) + 1], crop)
@@ -379,7 +365,6 @@ def evaluate_rollouts(cfg: EvalConfig, log=print, runtime: bool = False, command
     profile = {}
     if runtime and students:
         from pipeline.runtime import runtime_profile
-        from pipeline.train_student import resolve_stores
 
         attrs = TS.validate_token_store(resolve_stores((f"{cfg.dataset}/{cfg.splits[0]}",), cfg.teacher_weights)[0])
         name, (model, _) = next(((n, s) for n, s in students.items() if "A6" in n), next(iter(students.items())))

@@ -31,13 +31,11 @@ from zarr.codecs import BloscCodec, ZstdCodec
 import cache_schema.token_store as TS
 from cache_schema import constants as C
 from cache_schema.errors import ValidationError
-from fr3d_core.teacher.checkpoint import load_checkpoint, read_teacher_header, weights_sha256
-from fr3d_core.teacher.config import TeacherConfig
-from fr3d_core.teacher.preprocess import plan_crop
 from fr3d_core.teacher.tokens import EncodedFrame
 from pipeline import paths
 from pipeline.frames import load_sequences, sequence_ids, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest, manifest_path
+from pipeline.stores import frozen_teacher, input_crop, teacher_identity, weights_path
 
 POSE_STAGING = "_pose_staging"
 ENCODE_BATCH = 16  # frames encoded at once; fixed so reruns reproduce the same numerics
@@ -70,7 +68,7 @@ class ExtractConfig:
     threads: int | None = None  # torch threads per worker (None: torch's default)
 
     def weights_path(self) -> Path:
-        return Path(self.weights) if self.weights else paths.default_teacher_weights()
+        return weights_path(self.weights)
 
 
 @dataclass
@@ -95,17 +93,6 @@ class ExtractSummary:
 # ------------------------------------------------------------------------------------------ planning
 
 
-def _teacher_identity(weights: Path) -> tuple[TeacherConfig, str]:
-    """Config and weights hash of a checkpoint (ours: from the header; official: the 512 preset)."""
-    if weights.suffix == ".safetensors":
-        config, _ = read_teacher_header(weights)
-        model = load_checkpoint(weights)
-    else:
-        model = load_checkpoint(weights)
-        config = model.config
-    return config, weights_sha256(model)
-
-
 def _code_version() -> str:
     import subprocess
 
@@ -120,15 +107,10 @@ def plan_store(cfg: ExtractConfig) -> tuple[Path, dict, list[dict]]:
     """Where the store goes, the attributes it must have, and its sequences (id, offset, manifest rows)."""
     table = load_manifest(cfg.dataset, cfg.split)
     fingerprint = (table.schema.metadata or {}).get(C.META_FINGERPRINT, b"").decode()
-    weights = cfg.weights_path()
-    tcfg, sha = _teacher_identity(weights)
-    long_side = cfg.long_side or tcfg.long_side
+    ident = teacher_identity(cfg.weights)
+    tcfg, sha, weights = ident.config, ident.sha256, ident.weights
     rows = table.to_pylist()
-    sizes = {(r[C.COL_HEIGHT], r[C.COL_WIDTH]) for r in rows}
-    if len(sizes) != 1:
-        raise ValidationError(str(manifest_path(cfg.dataset, cfg.split)),
-                              f"frames of several sizes {sorted(sizes)}; one store needs one input size")
-    crop = plan_crop(sizes.pop(), long_side, tcfg.patch_size)
+    crop = input_crop(cfg.dataset, cfg.split, tcfg, cfg.long_side)
     H, W = crop.out_size
     attrs = {
         "schema_version": TS.TOKEN_STORE_SCHEMA_VERSION,
@@ -158,8 +140,7 @@ def plan_store(cfg: ExtractConfig) -> tuple[Path, dict, list[dict]]:
         seqs.append({"id": sid, "offset": offset, "length": len(idx), "rows": idx,
                      "timestamps": [rows[i][C.COL_TIMESTAMP] for i in idx]})
         offset += len(idx)
-    path = (paths.tokens_dir() / cfg.dataset / cfg.split / f"{tcfg.name}-{sha[:12]}" / f"{H}x{W}.zarr")
-    return path, attrs, seqs
+    return paths.tokens_dir() / cfg.dataset / cfg.split / ident.store_name / f"{H}x{W}.zarr", attrs, seqs
 
 
 def open_or_create_store(path: Path, attrs: dict, seqs: list[dict], overwrite: bool = False) -> zarr.Group:
@@ -213,7 +194,6 @@ def open_or_create_store(path: Path, attrs: dict, seqs: list[dict], overwrite: b
 
 # ----------------------------------------------------------------------------------------- extraction
 
-_TEACHERS: dict[str, torch.nn.Module] = {}
 _MANIFESTS: dict[tuple, object] = {}
 
 
@@ -225,13 +205,6 @@ def _manifest(dataset: str, split: str):
         _MANIFESTS.clear()
         _MANIFESTS[key] = load_manifest(dataset, split)
     return _MANIFESTS[key]
-
-
-def _teacher(weights: str, sha: str):
-    """One frozen teacher per worker process, loaded on first use."""
-    if sha not in _TEACHERS:
-        _TEACHERS[sha] = load_checkpoint(weights).freeze()
-    return _TEACHERS[sha]
 
 
 @torch.no_grad()
@@ -272,7 +245,7 @@ def extract_sequence(store: str, seq_index: int, threads: int | None = None) -> 
     # only this sequence's rows: per-sequence cost must not grow with the size of the split
     seq = load_sequences(table.take(rows), dataset_root_of(table), sequences=[sid], depth=False)[0]
     images = teacher_images(seq.rgb, store_crop(attrs))
-    teacher = _teacher(attrs["weights_path"], attrs["weights_sha256"])
+    teacher = frozen_teacher(attrs["weights_path"])
     pose, spatial = sequence_tokens(teacher, images)
     g[TS.SPATIAL][offset : offset + length] = spatial.astype(np.float16)
     g[POSE_STAGING][offset : offset + length] = pose.astype(np.float16)

@@ -74,7 +74,7 @@ class TokenWindows:
 
     def frame_interval_s(self) -> float:
         """Median frame spacing of the first store's first sequence, seconds."""
-        from fr3d_core.forecast import frame_interval_s
+        from fr3d_core.horizons import frame_interval_s
 
         g = zarr.open_group(str(self.stores[0]), mode="r")
         return frame_interval_s(g[TS.TIMESTAMP][: int(g[TS.SEQ_LENGTH][0])])

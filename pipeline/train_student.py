@@ -39,13 +39,13 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 import cache_schema.token_store as TS
-from cache_schema.errors import ValidationError
 from fr3d_core.losses.distill import DistillLossWeights, distill_loss
 from fr3d_core.student.checkpoint import load_student, save_student
 from fr3d_core.student.config import VARIANTS, for_tokens, get_preset, get_variant
 from fr3d_core.student.model import Forecaster
 from pipeline import paths
 from pipeline.atomic import write_json
+from pipeline.stores import resolve_stores
 from pipeline.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
 from pipeline.training_run import MetricsLog, RunningMeans, last_checkpoint, plot_loss, save_checkpoint
 
@@ -69,7 +69,7 @@ class StudentTrainConfig:
     betas: tuple[float, float] = (0.9, 0.99)
     grad_clip: float = 1.0
     # Frames per forecast step: 2 at 10 Hz is the paper's 0.2 s step (Waymo stride 2). The evaluation picks
-    # each dataset's stride to match the step in seconds (fr3d_core.forecast.choose_stride).
+    # each dataset's stride to match the step in seconds (fr3d_core.horizons.choose_stride).
     frame_stride: int = 2
     max_horizon: int = 5  # the longest rollout of autoregressive training
     horizon_ramp: float = 0.5  # fraction of the steps over which k_max grows from 1 to max_horizon
@@ -89,24 +89,6 @@ class StudentTrainConfig:
 
 
 # ------------------------------------------------------------------------------------------- planning
-
-
-def resolve_stores(specs: tuple[str, ...], teacher_weights: str | None = None) -> list[Path]:
-    """Token store paths for "dataset/split" specs (the store the extract stage made for that teacher)
-    or explicit ``.zarr`` paths. A missing store is a ValidationError naming it."""
-    from pipeline.extract import ExtractConfig, plan_store
-
-    out = []
-    for spec in specs:
-        if spec.rstrip("/").endswith(".zarr"):
-            path = Path(spec)
-        else:
-            dataset, split = spec.split("/", 1)
-            path, _, _ = plan_store(ExtractConfig(dataset=dataset, split=split, weights=teacher_weights))
-        if not (path / "zarr.json").exists():
-            raise ValidationError(str(path), f"no token store for {spec}; run `fr3d extract` first")
-        out.append(path)
-    return out
 
 
 def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import json
 import os
-from pathlib import Path
 
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from fr3d_core.student.config import StudentConfig
 from fr3d_core.student.model import Forecaster
-from fr3d_core.teacher.checkpoint import CheckpointError, read_safetensors_header
+from fr3d_core.weights import CheckpointError, read_safetensors_header, write_safetensors
 
 FORMAT_NAME = "fr3d-student"
 FORMAT_VERSION = "1"
@@ -20,15 +19,7 @@ FORMAT_VERSION = "1"
 
 def save_student(model: Forecaster, path: str | os.PathLike, info: dict | None = None) -> None:
     """Write weights + config (+ ``info``: variant, teacher weights hash, ...) atomically."""
-    path = Path(path)
-    sd = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
-    meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION,
-            "config": json.dumps(model.config.to_dict(), sort_keys=True),
-            "info": json.dumps(info or {}, sort_keys=True)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file(sd, str(tmp), metadata=meta)
-    os.replace(tmp, path)
+    write_safetensors(model, path, FORMAT_NAME, FORMAT_VERSION, info=json.dumps(info or {}, sort_keys=True))
 
 
 def read_student_header(path: str | os.PathLike) -> tuple[StudentConfig, dict]:

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from fr3d_core.student.config import StudentConfig
 from fr3d_core.student.layers import PoseLayer, ShareBlock, SpatialLayer
-from fr3d_core.teacher.blocks import init_weights  # the same trunc-normal(0.02) Linear / unit LayerNorm init
+from fr3d_core.weights import init_weights  # the same trunc-normal(0.02) Linear / unit LayerNorm init
 
 
 class Forecaster(nn.Module):

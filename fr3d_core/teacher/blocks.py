@@ -163,17 +163,3 @@ class ModulatedBlock(nn.Module):
         """x (B, N, dim) spatial tokens, cond (B, dim) pose token, pos (N, 2) -> (B, N, dim)."""
         x = x + self.attn(self.norm1(x, cond), pos)
         return x + self.mlp(self.norm2(x, cond))
-
-
-def init_weights(module: nn.Module) -> None:
-    """Transformer init: trunc-normal(0.02) linear weights, zero biases, unit LayerNorms.
-
-    Convolutions keep PyTorch's default (fan-in scaled) init, which suits the ReLU DPT stacks.
-    """
-    if isinstance(module, nn.Linear):
-        nn.init.trunc_normal_(module.weight, std=0.02)
-        if module.bias is not None:
-            nn.init.zeros_(module.bias)
-    elif isinstance(module, nn.LayerNorm):
-        nn.init.ones_(module.weight)
-        nn.init.zeros_(module.bias)

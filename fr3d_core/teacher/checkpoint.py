@@ -12,7 +12,8 @@ aliases are folded onto ``scratch.layer{1..4}_rn``; any missing, unexpected or m
 :class:`CheckpointError` that names the file and lists the keys.
 
 Our own files are safetensors with the :class:`TeacherConfig` as JSON in the header metadata.
-This is the only module of the package that touches files.
+Together with :mod:`fr3d_core.weights` (the header I/O both models share), the only module of the teacher
+package that touches files.
 """
 
 from __future__ import annotations
@@ -27,26 +28,18 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import torch
-from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError
+from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from fr3d_core.teacher.config import CUT3R_512_DPT, TeacherConfig
 from fr3d_core.teacher.model import Teacher
+from fr3d_core.weights import CheckpointError, read_safetensors_header, write_safetensors
 
 FORMAT_NAME = "fr3d-teacher"
 FORMAT_VERSION = "1"
 _ALIAS = re.compile(r"^(downstream_head\.dpt_(?:self|cross|rgb)\.scratch)\.layer_rn\.([0-3])\.weight$")
 _LIST_LIMIT = 12  # keys listed per kind of problem in an error message
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be loaded; the message reads ``<file>: <what is wrong>``."""
-
-    def __init__(self, where: str | os.PathLike, rule: str):
-        self.where = str(where)
-        self.rule = rule
-        super().__init__(f"{self.where}: {rule}")
 
 
 class OpaqueObject:
@@ -217,35 +210,7 @@ def load_official(
 
 def save_teacher(model: Teacher, path: str | os.PathLike) -> str:
     """Write weights + config to a safetensors file atomically; returns :func:`weights_sha256`."""
-    path = Path(path)
-    sd = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
-    metadata = {
-        "format": FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
-        "config": json.dumps(model.config.to_dict(), sort_keys=True),
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file(sd, str(tmp), metadata=metadata)
-    os.replace(tmp, path)
-    return weights_sha256(sd)
-
-
-def read_safetensors_header(path: str | os.PathLike, format_name: str) -> tuple[dict, dict[str, tuple[int, ...]]]:
-    """Metadata and tensor shapes of one of our safetensors files (``format`` = ``format_name``, with a
-    ``config``), without reading the tensors. Any problem is a CheckpointError naming the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(path, "no such file")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 (not iterable)
-    except (SafetensorError, OSError) as e:
-        raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from e
-    if meta.get("format") != format_name or "config" not in meta:
-        raise CheckpointError(path, f"no {format_name} config in the safetensors metadata")
-    return meta, shapes
+    return weights_sha256(write_safetensors(model, path, FORMAT_NAME, FORMAT_VERSION))
 
 
 def read_teacher_header(path: str | os.PathLike) -> tuple[TeacherConfig, dict[str, tuple[int, ...]]]:

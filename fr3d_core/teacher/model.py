@@ -17,7 +17,8 @@ import functools
 import torch
 from torch import Tensor, nn
 
-from fr3d_core.teacher.blocks import DecoderBlock, init_weights
+from fr3d_core.teacher.blocks import DecoderBlock
+from fr3d_core.weights import init_weights
 from fr3d_core.teacher.config import TeacherConfig
 from fr3d_core.teacher.decoder import run_decoders, state_positions
 from fr3d_core.teacher.encoder import PatchEmbed, build_encoder_blocks, run_encoder

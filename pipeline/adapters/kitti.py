@@ -36,7 +36,8 @@ import numpy as np
 
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import FrameRecord
-from fr3d_core import lidar, oriented_box, oxts, rigid
+from fr3d_core import rigid
+from fr3d_core.sensors import lidar, oriented_box, oxts
 from pipeline.adapters import kitti_files as kf
 from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, register_adapter
 from pipeline.adapters.common import (

@@ -14,7 +14,7 @@ import numpy as np
 
 from cache_schema.errors import ValidationError
 from fr3d_core import rigid
-from fr3d_core.oxts import OXTS_FIELDS
+from fr3d_core.sensors.oxts import OXTS_FIELDS
 from pipeline.adapters.common import as_matrix, check_rigid
 
 CAM_TO_CAM = "calib_cam_to_cam.txt"

@@ -38,7 +38,8 @@ import numpy as np
 
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import FrameRecord
-from fr3d_core import lidar, oriented_box, quaternion, rigid
+from fr3d_core import rigid
+from fr3d_core.sensors import lidar, oriented_box, quaternion
 from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, register_adapter
 from pipeline.adapters.common import (
     DEFAULT_SPEED_THRESHOLD_MPS,

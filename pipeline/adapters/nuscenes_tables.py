@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from cache_schema.errors import ValidationError
-from fr3d_core import quaternion, rigid
+from fr3d_core import rigid
+from fr3d_core.sensors import quaternion
 from pipeline.adapters.common import as_matrix, load_json
 
 # table -> fields every record must have

@@ -43,8 +43,9 @@ import pyarrow as pa
 
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import FrameRecord
-from fr3d_core import lidar, oriented_box, range_image, rigid
-from fr3d_core.distortion import RadialTangential, undistort
+from fr3d_core import rigid
+from fr3d_core.sensors import lidar, oriented_box, range_image
+from fr3d_core.sensors.distortion import RadialTangential, undistort
 from pipeline.adapters import waymo_parquet as wp
 from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, register_adapter
 from pipeline.adapters.common import (

@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from fr3d_core import lidar, oriented_box, quaternion, range_image, rigid
-from fr3d_core.distortion import RadialTangential, distort, undistort
+from fr3d_core import rigid
+from fr3d_core.sensors import lidar, oriented_box, quaternion, range_image
+from fr3d_core.sensors.distortion import RadialTangential, distort, undistort
 from pipeline.adapters.common import encode_depth_png, image_size, jpeg_size, read_depth_png
 
 

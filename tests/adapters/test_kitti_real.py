@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from fr3d_core import oxts
+from fr3d_core.sensors import oxts
 from pipeline.adapters import kitti_files as kf
 from pipeline.adapters.kitti_eigen_split import eigen_test_drives, eigen_test_frames
 

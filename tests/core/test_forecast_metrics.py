@@ -10,7 +10,6 @@ from fr3d_core import metrics
 from fr3d_core.metrics import (
     chamfer_distance,
     depth_scale_ratio,
-    evo_pose_errors,
     icp,
     log_depth_change,
     pose_errors,
@@ -221,6 +220,51 @@ def _noisy_sim3_prediction(gt: np.ndarray, seed: int = 1) -> np.ndarray:
     return out
 
 
+# ---------------------------------------------------------------------------------------------------------
+# Cross-check with the evo package (the test extra installs it).
+
+
+def evo_pose_errors(pred_c2w: np.ndarray, gt_c2w: np.ndarray) -> dict:
+    """``pose_errors`` computed by the ``evo`` package itself (the reference these tests hold ours to).
+
+    The prediction is Sim(3)-aligned once (``PoseTrajectory3D.align(gt, correct_scale=True)``, Umeyama on
+    the camera centres), then on that aligned copy: APE (translation part, RMSE) and RPE with delta = 1
+    frame over all pairs (translation part RMSE; rotation angle RMSE in degrees). Unlike ``pose_errors``
+    there is no fallback for degenerate centres: evo raises ``evo.core.geometry.GeometryException`` when
+    their covariance has rank < 2 (N = 2, a static or an exactly straight-line ground truth), where
+    ``pose_errors`` still returns values.
+
+    Args:
+        pred_c2w, gt_c2w: (N, 4, 4) camera-to-world SE(3) trajectories, N >= 2, same frames.
+
+    Returns:
+        dict with ate, rpe_t, rpe_r (floats).
+    """
+    from evo.core import metrics as evo_metrics
+    from evo.core.trajectory import PoseTrajectory3D
+
+    pred_c2w = np.asarray(pred_c2w, dtype=np.float64)
+    gt_c2w = np.asarray(gt_c2w, dtype=np.float64)
+    if pred_c2w.shape != gt_c2w.shape or pred_c2w.ndim != 3 or pred_c2w.shape[0] < 2:
+        raise ValueError(f"need two (N>=2, 4, 4) trajectories, got {pred_c2w.shape} and {gt_c2w.shape}")
+    stamps = np.arange(len(gt_c2w), dtype=np.float64)
+    ref = PoseTrajectory3D(poses_se3=list(gt_c2w), timestamps=stamps)
+    est = PoseTrajectory3D(poses_se3=list(pred_c2w), timestamps=stamps)  # a fresh copy, aligned in place
+    est.align(ref, correct_scale=True)
+    rmse = evo_metrics.StatisticsType.rmse
+    ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    out = {"ate": float(ape.get_statistic(rmse))}
+    for key, relation in (
+        ("rpe_t", evo_metrics.PoseRelation.translation_part),
+        ("rpe_r", evo_metrics.PoseRelation.rotation_angle_deg),
+    ):
+        rpe = evo_metrics.RPE(relation, delta=1, delta_unit=evo_metrics.Unit.frames, all_pairs=True)
+        rpe.process_data((ref, est))
+        out[key] = float(rpe.get_statistic(rmse))
+    return out
+
+
 def test_evo_pose_errors_match_pose_errors():
     pytest.importorskip("evo")
     gt = _smooth_traj()
@@ -231,18 +275,3 @@ def test_evo_pose_errors_match_pose_errors():
     assert ours["ate"] > 0.01 and ours["rpe_t"] > 0.01 and ours["rpe_r"] > 0.1  # non-trivial errors
     for k in ("ate", "rpe_t", "rpe_r"):
         assert theirs[k] == pytest.approx(ours[k], rel=1e-6), k
-
-
-def test_evo_pose_errors_without_evo(monkeypatch):
-    import builtins
-
-    real_import = builtins.__import__
-
-    def no_evo(name, *args, **kwargs):
-        if name == "evo" or name.startswith("evo."):
-            raise ImportError("no evo")
-        return real_import(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", no_evo)
-    gt = _smooth_traj(5)
-    assert evo_pose_errors(gt, gt) is None

@@ -8,7 +8,7 @@ import pytest
 
 from fr3d_core import metrics as M
 from fr3d_core import rigid
-from fr3d_core.forecast import horizon_steps
+from fr3d_core.horizons import horizon_steps
 from pipeline import images
 from pipeline.evaluate import EvalConfig, Forecast, evaluate_rollouts, score_window
 from pipeline.extract import ExtractConfig, extract_tokens

@@ -102,7 +102,7 @@ def pixel_rays(
 
     Args:
         undistort_fn: optional ``(xd, yd) -> (x, y)`` mapping distorted normalised coordinates to
-            undistorted ones (see :func:`fr3d_core.distortion.undistort`).
+            undistorted ones (see :func:`fr3d_core.sensors.distortion.undistort`).
     """
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
     x = (u - cx) / fx

@@ -1,4 +1,4 @@
-"""Pure pieces of forecasting evaluation: horizons in seconds -> rollout steps, and pose baselines.
+"""The rollout protocol's clock: horizons in seconds -> rollout steps, frames per step, evaluation window starts.
 
 Horizons are given in seconds and mapped to frames by each sequence's own timestamps, so one spec serves
 10 Hz and 12 Hz data; indoor data without meaningful timing uses frame counts (``"frames:1,3,5"``).
@@ -9,8 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from fr3d_core import rigid
 
 # The paper's horizons: 10 Hz driving (Waymo / KITTI), 12 Hz (nuScenes-style), indoor frames.
 HORIZONS_10HZ = (0.2, 0.6, 1.0, 2.0)
@@ -79,22 +77,6 @@ def default_horizons(timestamps_ns: np.ndarray):
     hz = 1.0 / frame_interval_s(timestamps_ns)
     return HORIZONS_12HZ if abs(hz - 12.0) < 1.5 else HORIZONS_10HZ
 
-
-def constant_velocity(c2w_context: np.ndarray, steps: int) -> np.ndarray:
-    """Extrapolate camera-to-world poses (N >= 2, 4, 4) by repeating the last relative motion.
-
-    Returns:
-        (steps, 4, 4): pose k = last @ (inv(prev) @ last)^k.
-    """
-    c2w_context = np.asarray(c2w_context, dtype=np.float64)
-    if len(c2w_context) < 2:
-        raise ValueError("constant velocity needs two context poses")
-    step = rigid.invert(c2w_context[-2]) @ c2w_context[-1]
-    out, cur = [], c2w_context[-1]
-    for _ in range(steps):
-        cur = cur @ step
-        out.append(cur)
-    return np.stack(out)
 
 
 def eval_window_starts(length: int, context: int, max_steps: int, every: int, stride: int = 1) -> list[int]:

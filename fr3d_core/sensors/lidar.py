@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fr3d_core.distortion import RadialTangential, distort
+from fr3d_core.sensors.distortion import RadialTangential, distort
 
 # Points closer than this are dropped: the nuScenes devkit's default, and below any real camera's
 # near range (LiDAR returns from the ego vehicle itself sit there).

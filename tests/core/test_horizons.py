@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from fr3d_core import rigid
-from fr3d_core.forecast import constant_velocity, default_horizons, eval_window_starts, horizon_steps
+from fr3d_core.horizons import default_horizons, eval_window_starts, horizon_steps
+from fr3d_core.rigid import constant_velocity
 
 
 def _ts(hz, n=50):
@@ -41,7 +42,7 @@ def test_window_starts_fit_context_and_longest_horizon():
 
 
 def test_stride_matches_the_trained_step_like_the_paper():
-    from fr3d_core.forecast import choose_stride
+    from fr3d_core.horizons import choose_stride
 
     assert choose_stride(0.2, _ts(10)) == 2  # Waymo / KITTI at 10 Hz: stride 2
     assert choose_stride(0.2, _ts(12)) == 3  # nuScenes-like 12 Hz: 0.25 s, so 0.75 / 1.25 / 2.5 s are 3 / 5 / 10 steps
