@@ -10,6 +10,7 @@ import importlib
 import sys
 
 from cache_schema.errors import ValidationError
+from pipeline.interrupts import Interrupted, sigterm_as_interrupt
 
 COMMAND_MODULES = [
     "pipeline.cli.data",
@@ -34,13 +35,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> int:
-    """Parse and dispatch; bad input becomes a one-line error naming the file and rule (exit 2)."""
+    """Parse and dispatch; bad input becomes a one-line error naming the file and rule, and ctrl-C or SIGTERM
+    a one-line note of what was kept (exit 2 for both)."""
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with sigterm_as_interrupt():
+            return int(args.func(args) or 0)
     except ValidationError as e:
         # Bad input: the message names the file and the rule; no traceback needed.
         print(f"fr3d {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except Interrupted as e:  # a resumable stage kept its work and says how to go on
+        print(f"fr3d {args.command}: interrupted: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:  # stopped outside a resumable stage's loop: whatever was written is whole
+        print(f"fr3d {args.command}: interrupted; finished work is kept, rerun the same command to go on",
+              file=sys.stderr)
         return 2
 
 
