@@ -1,7 +1,7 @@
 """Token extraction: pipeline frames/s vs the bare teacher forward on the same frames, and store size.
 
-Run: ``make bench`` or ``.venv/bin/python bench/extract.py [--split val] [--sequences 4]`` after
-``make demo`` has ingested the synthetic world. Prints measured figures only: extraction throughput and
+Run: ``make bench`` or ``.venv/bin/python bench/extract.py [--split val] [--sequences 4] [--device cuda]``
+after ``make demo`` has ingested the synthetic world. Prints measured figures only: extraction throughput and
 its ratio to the bare forward (the pipeline's overhead), bytes per frame and compression ratio for every
 codec on the same real teacher tokens, with write and read speeds.
 """
@@ -22,11 +22,14 @@ import pyarrow.parquet as pq
 import torch
 import zarr
 
-from fr3d_core.teacher.checkpoint import load_checkpoint
+import cache_schema.token_store as TS
+from cache_schema import constants as C
 from pipeline import paths
+from pipeline.devices import resolve_device
 from pipeline.extract import CODECS, ExtractConfig, extract_tokens, sequence_tokens
 from pipeline.frames import load_sequences, sequence_ids
 from pipeline.ingest import dataset_root_of, load_manifest
+from pipeline.stores import frozen_teacher
 
 
 def main() -> None:
@@ -35,12 +38,14 @@ def main() -> None:
     ap.add_argument("--split", default="val")
     ap.add_argument("--sequences", type=int, default=4, help="sequences to time")
     ap.add_argument("--weights", default=None, help="teacher (default: the shipped small teacher)")
+    ap.add_argument("--device", default=ExtractConfig.device, help="where the teacher runs (both timings)")
     args = ap.parse_args()
+    device = str(resolve_device(args.device))
     weights = Path(args.weights) if args.weights else paths.default_teacher_weights()
 
     table = load_manifest(args.dataset, args.split)
     ids = sequence_ids(table)[: args.sequences]
-    teacher = load_checkpoint(weights).freeze()
+    teacher = frozen_teacher(weights, device)
     seqs = load_sequences(table, dataset_root_of(table), sequences=ids, depth=False)
     frames = sum(len(s) for s in seqs)
 
@@ -58,12 +63,13 @@ def main() -> None:
         os.environ["FR3D_CACHE"] = tmp
         dst = paths.manifest_split_dir(args.dataset, args.split)
         dst.mkdir(parents=True)
-        sub = table.filter(pc.is_in(table.column("sequence_id"), value_set=pa.array(ids)))
+        sub = table.filter(pc.is_in(table.column(C.COL_SEQUENCE), value_set=pa.array(ids)))
         pq.write_table(sub, dst / "part-0.parquet")
-        s = extract_tokens(ExtractConfig(dataset=args.dataset, split=args.split, weights=str(weights)),
-                           progress=False, log=lambda *_: None)
+        s = extract_tokens(ExtractConfig(dataset=args.dataset, split=args.split, weights=str(weights),
+                                         device=device), progress=False, log=lambda *_: None)
     print(f"teacher {teacher.config.name}, {frames} frames of {args.dataset}/{args.split} "
-          f"({seqs[0].rgb.shape[2]}x{seqs[0].rgb.shape[1]}), torch threads {torch.get_num_threads()}")
+          f"({seqs[0].rgb.shape[2]}x{seqs[0].rgb.shape[1]}) on {device}, "
+          f"torch threads {torch.get_num_threads()}")
     print(f"bare teacher forward (encode + step, tokens in memory): {bare:.1f} frames/s")
     print(f"extract stage (decode PNG, forward, write Zarr, finalize): {s.frames_per_s:.1f} frames/s")
     print(f"pipeline / bare ratio: {s.frames_per_s / bare:.3f}")
@@ -76,13 +82,13 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             comp = CODECS[name]()
             g = zarr.open_group(f"{tmp}/c.zarr", mode="w")
-            a = g.create_array("spatial", shape=spatial.shape, chunks=(1, *spatial.shape[1:]), dtype="float16",
-                               compressors=comp)
+            a = g.create_array(TS.SPATIAL, shape=spatial.shape, chunks=(1, *spatial.shape[1:]),
+                               dtype="float16", compressors=comp)
             t0 = time.perf_counter()
             for i in range(len(spatial)):
                 a[i] = spatial[i]
             tw = time.perf_counter() - t0
-            size = sum(p.stat().st_size for p in Path(tmp, "c.zarr", "spatial").rglob("*") if p.is_file())
+            size = sum(p.stat().st_size for p in Path(tmp, "c.zarr", TS.SPATIAL).rglob("*") if p.is_file())
             t0 = time.perf_counter()
             for i in range(len(spatial)):
                 _ = a[i]

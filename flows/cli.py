@@ -27,9 +27,8 @@ def _demo(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = stage_cli.build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+def register(sub: argparse._SubParsersAction) -> None:
+    """The flow-level ``demo`` command, beside the stage commands."""
     p = sub.add_parser(
         "demo",
         help="run the main job on the embedded default (render -> ingest -> extract -> train -> evaluate -> report)",
@@ -39,7 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, default=1.0, help="multiplies the number of sequences per split")
     p.add_argument("--workers", type=int, default=2, help="parallel render processes")
     p.set_defaults(func=_demo)
-    return parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The stage commands (``pipeline.cli.COMMAND_MODULES``) and ``demo``."""
+    return stage_cli.build_parser(extra=(register,))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,43 +1,47 @@
-"""Flows ``render-world`` and ``ingest-frames``: thin wrappers over ``pipeline.render`` / ``pipeline.ingest``."""
+"""Flows ``render-world`` and ``ingest-frames``: thin wrappers over ``pipeline.render`` / ``pipeline.ingest``.
+
+Their parameters are the fields of :class:`pipeline.render.RenderConfig` and
+:class:`pipeline.ingest.IngestConfig` with the same defaults (tests/test_stage_settings.py walks them);
+tuples arrive as JSON lists."""
 
 from __future__ import annotations
 
 from dataclasses import asdict
-from pathlib import Path
+from typing import Any
 
 from prefect import flow, get_run_logger
 
-from pipeline.ingest import ingest_frames
+from flows.params import config_of
+from pipeline.ingest import IngestConfig, ingest_frames
 from pipeline.render import RenderConfig, render_world
 
 
 @flow(name="render-world")
 def render_world_flow(
-    world: str = "default",
-    scale: float = 1.0,
-    seed: int | None = None,
-    splits: list[str] | None = None,
-    workers: int = 2,
-    out: str | None = None,
+    world: str = RenderConfig.world,
+    scale: float = RenderConfig.scale,
+    seed: int | None = RenderConfig.seed,
+    splits: list[str] | None = RenderConfig.splits,
+    workers: int = RenderConfig.workers,
+    out: str | None = RenderConfig.out,
 ) -> dict:
     """Render the embedded synthetic world (skips complete, up-to-date sequences)."""
-    cfg = RenderConfig(world=world, scale=scale, seed=seed, splits=tuple(splits) if splits else None,
-                       workers=workers, out=Path(out) if out else None)
+    cfg = config_of(RenderConfig, locals())
     return asdict(render_world(cfg, log=get_run_logger().info))
 
 
 @flow(name="ingest-frames")
 def ingest_frames_flow(
-    dataset: str = "synthetic",
-    root: str | None = None,
-    splits: list[str] | None = None,
-    options: dict | None = None,
-    force: bool = False,
+    dataset: str = IngestConfig.dataset,
+    root: str | None = IngestConfig.root,
+    splits: list[str] | None = IngestConfig.splits,
+    options: dict[str, Any] | None = IngestConfig.options,
+    force: bool = IngestConfig.force,
 ) -> dict:
     """Dataset adapter -> validated Parquet manifest under $FR3D_CACHE/manifests (no work if unchanged)."""
+    cfg = config_of(IngestConfig, locals())
     logger = get_run_logger()
-    summary = ingest_frames(dataset, root=Path(root) if root else None, splits=splits, options=options,
-                            force=force, log=logger.info)
+    summary = ingest_frames(cfg, log=logger.info)
     for line in summary.lines():
         logger.info(line)
     return asdict(summary)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from prefect import flow, get_run_logger, task
 
-from pipeline.train_student import expand_variants, train_variants
+from pipeline.train_student import StudentTrainConfig, expand_variants, train_variants
 
 
 @task(name="train-variant")
@@ -29,8 +29,9 @@ def train_student_flow(
     teacher_weights: str | None = None,
     nproc: int = 1,
     frame_stride: int | None = None,
+    device: str = StudentTrainConfig.device,
 ) -> list[dict]:
-    fields = {"preset": preset, "seed": seed, "teacher_weights": teacher_weights,
+    fields = {"preset": preset, "seed": seed, "teacher_weights": teacher_weights, "device": device,
               **{k: v for k, v in (("steps", steps), ("batch", batch), ("lr", lr),
                                                 ("frame_stride", frame_stride)) if v is not None}}
     if train:

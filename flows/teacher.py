@@ -19,9 +19,11 @@ def train_teacher_flow(
     seed: int = 0,
     out: str | None = None,
     evaluate: bool = True,
+    device: str = TeacherTrainConfig.device,
 ) -> dict:
     logger = get_run_logger()
-    kw = {"preset": preset, "steps": steps, "frames_per_step": frames_per_step, "seed": seed, "out": out}
+    kw = {"preset": preset, "steps": steps, "frames_per_step": frames_per_step, "seed": seed, "out": out,
+          "device": device}
     if data:
         kw["data"] = tuple(data)
     cfg = TeacherTrainConfig(**{k: v for k, v in kw.items() if k in {f.name for f in fields(TeacherTrainConfig)}})

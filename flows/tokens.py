@@ -1,69 +1,74 @@
 """Flow ``extract-tokens``: teacher tokens into a Zarr store, sequences in parallel on Dask.
 
-The task runner is a ``DaskTaskRunner`` over a LocalCluster (``workers`` processes, one thread each) or,
-when ``scheduler`` is given, an existing Dask scheduler, which is how a user spreads extraction over many
-machines or GPUs. Tasks receive the store path and a sequence index, never tensors.
+The flow runs the stage's own three steps (``pipeline.extract``: plan, one task per sequence, finalise), so
+it makes the same store and returns the same summary as ``fr3d extract``. Its parameters are the fields of
+``ExtractConfig`` with the same defaults. The task runner is a ``DaskTaskRunner`` over a LocalCluster
+(``workers`` processes, one thread each) or, when ``scheduler`` is given, an existing Dask scheduler, which
+is how a user spreads extraction over many machines or GPUs. Tasks receive the store path and a sequence
+index, never tensors.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict
 
-from prefect import flow, get_run_logger, task
+from prefect import flow, get_run_logger, task, unmapped
 from prefect_dask import DaskTaskRunner
 
-from pipeline.extract import ExtractConfig, extract_sequence, finalize_store, open_or_create_store, plan_store, \
-    store_bytes
+from pipeline.extract import ExtractConfig, extract_sequence, finalize_extraction, local_cluster_kwargs, \
+    plan_extraction, sequence_line
 
 
 @task(name="extract-sequence", retries=1, retry_delay_seconds=5)
-def extract_sequence_task(store: str, seq_index: int, threads: int = 1) -> dict:
-    r = extract_sequence(store, seq_index, threads)
-    get_run_logger().info("%s: %d frames in %.1f s%s", r["sequence"], r["frames"], r["seconds"],
-                          " (already complete)" if r["skipped"] else "")
+def extract_sequence_task(store: str, seq_index: int, threads: int | None, device: str, label: str) -> dict:
+    r = extract_sequence(store, seq_index, threads, device)
+    get_run_logger().info(sequence_line(label, r))
     return r
 
 
-def _runner(workers: int, scheduler: str | None) -> DaskTaskRunner:
-    if scheduler:
-        return DaskTaskRunner(address=scheduler)
+def _runner(cfg: ExtractConfig) -> DaskTaskRunner:
+    if cfg.scheduler:
+        return DaskTaskRunner(address=cfg.scheduler)
     return DaskTaskRunner(cluster_class="distributed.LocalCluster",
-                          cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True,
-                                          "dashboard_address": None})
+                          cluster_kwargs=local_cluster_kwargs(cfg.workers))
 
 
 @flow(name="extract-tokens")
 def extract_tokens_flow(
-    dataset: str = "synthetic",
-    split: str = "val",
-    weights: str | None = None,
-    long_side: int | None = None,
-    codec: str | None = None,
-    overwrite: bool = False,
-    workers: int = 2,
-    scheduler: str | None = None,
+    dataset: str = ExtractConfig.dataset,
+    split: str = ExtractConfig.split,
+    weights: str | None = ExtractConfig.weights,
+    long_side: int | None = ExtractConfig.long_side,
+    codec: str = ExtractConfig.codec,
+    overwrite: bool = ExtractConfig.overwrite,
+    threads: int | None = ExtractConfig.threads,
+    device: str = ExtractConfig.device,
+    workers: int = ExtractConfig.workers,
+    scheduler: str | None = ExtractConfig.scheduler,
 ) -> dict:
-    """Extract one split; the Dask cluster is made per run from ``workers`` / ``scheduler``."""
+    """Extract one split; the Dask cluster is made per run from ``workers`` / ``scheduler`` (even for one
+    worker: the tasks run in worker processes). Returns ``ExtractSummary``'s fields and the config."""
     logger = get_run_logger()
-    cfg = ExtractConfig(dataset=dataset, split=split, weights=weights, long_side=long_side, overwrite=overwrite,
-                        **({"codec": codec} if codec else {}))
-    path, attrs, seqs = plan_store(cfg)
-    g = open_or_create_store(path, attrs, seqs, overwrite=overwrite)
-    todo = [i for i, c in enumerate(g["seq_complete"][:]) if not c]
-    logger.info("extract %s/%s -> %s: %d of %d sequences to do", dataset, split, path, len(todo), len(seqs))
+    cfg = ExtractConfig(dataset=dataset, split=split, weights=weights, long_side=long_side, codec=codec,
+                        overwrite=overwrite, threads=threads, device=device, workers=workers,
+                        scheduler=scheduler)
+    plan = plan_extraction(cfg)
+    logger.info(plan.line())
+    t0 = time.perf_counter()
     results = []
-    if todo:
-        runner_flow = _extract_parallel.with_options(task_runner=_runner(workers, scheduler))
-        results = runner_flow(str(path), todo)
-    finalize_store(str(path))
-    frames = sum(r["frames"] for r in results)
-    size = store_bytes(path)
-    logger.info("extract %s/%s: %d frames, store %.1f MB", dataset, split, frames, size / 1e6)
-    return {"store": str(path), "sequences": len(seqs), "extracted": len(todo), "frames": frames, "bytes": size,
-            "config": asdict(cfg)}
+    if plan.todo:
+        parallel = _extract_parallel.with_options(task_runner=_runner(cfg))
+        results = parallel(str(plan.store), plan.todo, plan.worker_threads(on_dask=True), plan.device,
+                           plan.label)
+    summary = finalize_extraction(plan, results, time.perf_counter() - t0)
+    logger.info(summary.line())
+    return {**asdict(summary), "config": asdict(cfg)}
 
 
 @flow(name="extract-tokens-parallel")
-def _extract_parallel(store: str, todo: list[int]) -> list[dict]:
-    futures = extract_sequence_task.map(store, todo)
+def _extract_parallel(store: str, todo: list[int], threads: int | None, device: str,
+                      label: str) -> list[dict]:
+    futures = extract_sequence_task.map(unmapped(store), todo, unmapped(threads), unmapped(device),
+                                        unmapped(label))
     return [f.result() for f in futures]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -13,77 +14,113 @@ from fr3d_core.metrics import depth_errors, pose_errors
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline import images, paths
 from pipeline.atomic import write_json
+from pipeline.devices import resolve_device
 from pipeline.frames import load_sequences, prepare_for_teacher, sequence_ids
 from pipeline.ingest import dataset_root_of, load_manifest
 
 DEPTH_ALIGNMENTS = ("scale_shift", "median", "none")
 
 
+@dataclass
+class EvalTeacherConfig:
+    """Settings of one teacher scoring; ``fr3d eval-teacher``'s arguments are these fields (same names, same
+    defaults; tests/test_stage_settings.py walks them)."""
+
+    weights: str | Path  # teacher weights (our safetensors)
+    dataset: str = "synthetic"  # dataset of the manifests
+    splits: tuple[str, ...] = ("val", "zs-wide", "zs-12hz")  # splits to score
+    max_sequences: int | None = None  # only the first N sequences of each split (None: all)
+    max_depth: float = 80.0  # metres: pixels with ground truth beyond it are not scored
+    device: str = "cpu"  # where the teacher runs: cpu, cuda or cuda:N (fp32 on both)
+    # results JSON, with a PNG per split beside it (None: $FR3D_CACHE/results/teacher/<weights stem>.json)
+    out: str | None = None
+
+    def out_path(self) -> Path:
+        default = paths.results_dir() / "teacher" / f"{Path(self.weights).stem}.json"
+        return Path(self.out) if self.out else default
+
+
+@dataclass
+class _Scores:
+    """Per-frame depth errors (by alignment) and per-sequence pose errors of one split, before averaging."""
+
+    depth: dict[str, dict[str, list[float]]] = field(
+        default_factory=lambda: {a: {"abs_rel": [], "delta1": []} for a in DEPTH_ALIGNMENTS})
+    pose: dict[str, list[float]] = field(default_factory=lambda: {"ate": [], "rpe_t": [], "rpe_r": []})
+    frames: int = 0
+
+    def add(self, depth: np.ndarray, s: dict, camera_pose: np.ndarray, max_depth: float) -> None:
+        """Score one sequence's predicted depth (T, H, W) and poses against its ground truth ``s``."""
+        for t in range(len(depth)):
+            for a in DEPTH_ALIGNMENTS:
+                e = depth_errors(depth[t], s["depth"][t], align=a, max_depth=max_depth)
+                if e["n"]:  # frames with no valid ground-truth pixel do not count
+                    self.depth[a]["abs_rel"].append(e["abs_rel"])
+                    self.depth[a]["delta1"].append(e["delta1"])
+        p = pose_errors(camera_pose.astype(np.float64), relative_to_first(s["c2w"]))
+        for k in self.pose:
+            self.pose[k].append(p[k])
+        self.frames += len(depth)
+
+    def means(self) -> dict:
+        return {"depth": {a: {k: float(np.mean(v)) for k, v in m.items()} for a, m in self.depth.items()},
+                "pose": {k: float(np.mean(v)) for k, v in self.pose.items()}, "frames": self.frames}
+
+
+def _panel(s: dict, depth: np.ndarray) -> list[list[np.ndarray]]:
+    """Quick-look figure of a sequence: rows RGB, GT depth, predicted depth at four frames."""
+    ts = np.linspace(0, len(depth) - 1, 4).astype(int)
+    rgb = s["rgb"].transpose(0, 2, 3, 1)
+    return [[rgb[t] for t in ts], [images.colourise_depth(s["depth"][t]) for t in ts],
+            [images.colourise_depth(depth[t]) for t in ts]]
+
+
+def _score_split(model, cfg: EvalTeacherConfig, split: str, device: torch.device) -> tuple[dict, list]:
+    """One split's scores (the teacher run over each whole sequence, state carried) and its picture."""
+    table = load_manifest(cfg.dataset, split)
+    ids = sequence_ids(table)[: cfg.max_sequences or None]
+    scores, panel = _Scores(), None
+    for seq in load_sequences(table, dataset_root_of(table), sequences=ids):
+        s = prepare_for_teacher(seq, model.config.long_side)
+        x = torch.from_numpy(s["rgb"]).float()[None].to(device) / 127.5 - 1.0  # (1, T, 3, H, W)
+        pred = model(x)
+        depth = pred["depth"][0].cpu().numpy()
+        scores.add(depth, s, pred["camera_pose"][0].cpu().numpy(), cfg.max_depth)
+        if panel is None:
+            panel = _panel(s, depth)
+    return {**scores.means(), "sequences": len(ids), "input_size": list(s["rgb"].shape[-2:])}, panel
+
+
 @torch.no_grad()
-def evaluate_teacher(
-    weights: Path,
-    dataset: str = "synthetic",
-    splits: tuple[str, ...] = ("val", "zs-wide", "zs-12hz"),
-    max_sequences: int | None = None,
-    max_depth: float = 80.0,
-    out: Path | None = None,
-    log=print,
-) -> dict:
+def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, **settings) -> dict:
     """Run the teacher over whole sequences (state carried) and score depth and poses.
 
+    ``cfg`` is an :class:`EvalTeacherConfig`, or the weights with the other fields as keywords
+    (``evaluate_teacher(weights, splits=("val",))``).
+
     Returns ``{split: {"depth": {align: {abs_rel, delta1}}, "pose": {ate, rpe_t, rpe_r}, "frames", ...}}``
-    (means over frames for depth, over sequences for pose), also written as JSON to ``out``
-    (default ``$FR3D_CACHE/results/teacher/<weights stem>.json``), with a PNG per split beside it
-    (rows: RGB, GT depth, predicted depth for four frames of the first sequence).
+    (means over frames for depth, over sequences for pose), also written as JSON to ``cfg.out_path()``, with a
+    PNG per split beside it (rows: RGB, GT depth, predicted depth for four frames of the first sequence).
     """
-    model = load_teacher(weights).freeze()
-    long_side = model.config.long_side
+    if not isinstance(cfg, EvalTeacherConfig):
+        cfg = EvalTeacherConfig(weights=cfg, **settings)
+    elif settings:
+        raise TypeError(f"evaluate_teacher: settings {sorted(settings)} given beside a config")
+    device = resolve_device(cfg.device)
+    model = load_teacher(cfg.weights).freeze().to(device)
+    target = cfg.out_path()
     results = {}
-    for split in splits:
+    for split in cfg.splits:
         t0 = time.perf_counter()
-        table = load_manifest(dataset, split)
-        ids = sequence_ids(table)[: max_sequences or None]
-        per_align = {a: {"abs_rel": [], "delta1": []} for a in DEPTH_ALIGNMENTS}
-        poses = {"ate": [], "rpe_t": [], "rpe_r": []}
-        frames = 0
-        panel = None
-        for seq in load_sequences(table, dataset_root_of(table), sequences=ids):
-            s = prepare_for_teacher(seq, long_side)
-            x = torch.from_numpy(s["rgb"]).float()[None] / 127.5 - 1.0  # (1, T, 3, H, W)
-            pred = model(x)
-            depth = pred["depth"][0].numpy()
-            for t in range(len(depth)):
-                for a in DEPTH_ALIGNMENTS:
-                    e = depth_errors(depth[t], s["depth"][t], align=a, max_depth=max_depth)
-                    if e["n"]:
-                        per_align[a]["abs_rel"].append(e["abs_rel"])
-                        per_align[a]["delta1"].append(e["delta1"])
-            p = pose_errors(pred["camera_pose"][0].numpy().astype(np.float64), relative_to_first(s["c2w"]))
-            for k in poses:
-                poses[k].append(p[k])
-            frames += len(depth)
-            if panel is None:  # quick-look figure of the first sequence: RGB, GT depth, predicted depth
-                ts = np.linspace(0, len(depth) - 1, 4).astype(int)
-                rgb = s["rgb"].transpose(0, 2, 3, 1)
-                panel = [[rgb[t] for t in ts], [images.colourise_depth(s["depth"][t]) for t in ts],
-                         [images.colourise_depth(depth[t]) for t in ts]]
-        results[split] = {
-            "depth": {a: {k: float(np.mean(v)) for k, v in m.items()} for a, m in per_align.items()},
-            "pose": {k: float(np.mean(v)) for k, v in poses.items()},
-            "frames": frames,
-            "sequences": len(ids),
-            "input_size": list(s["rgb"].shape[-2:]),
-        }
-        stem = Path(out).stem if out else Path(weights).stem
-        fig_dir = Path(out).parent if out else paths.results_dir() / "teacher"
-        images.write_panel(fig_dir / f"{stem}_{split}.png", panel)
+        results[split], panel = _score_split(model, cfg, split, device)
+        images.write_panel(target.parent / f"{target.stem}_{split}.png", panel)
         r = results[split]
-        log(f"teacher on {dataset}/{split}: AbsRel {r['depth']['scale_shift']['abs_rel']:.3f} / "
+        log(f"teacher on {cfg.dataset}/{split}: AbsRel {r['depth']['scale_shift']['abs_rel']:.3f} / "
             f"d1 {r['depth']['scale_shift']['delta1']:.3f} (scale+shift), metric AbsRel "
             f"{r['depth']['none']['abs_rel']:.3f}, ATE {r['pose']['ate']:.3f} m "
-            f"({frames} frames, {time.perf_counter() - t0:.1f} s)")
-    target = out or paths.results_dir() / "teacher" / f"{Path(weights).stem}.json"
-    write_json(target, {"weights": str(weights), "dataset": dataset, "max_depth": max_depth, "splits": results})
+            f"({r['frames']} frames, {time.perf_counter() - t0:.1f} s)")
+    write_json(target, {"weights": str(cfg.weights), "dataset": cfg.dataset, "max_depth": cfg.max_depth,
+                        "splits": results})
     return results
 
 

@@ -1,20 +1,28 @@
 """The ``extract-tokens`` stage: run the frozen teacher over a manifest split into a Zarr token store.
 
 Store: ``$FR3D_CACHE/tokens/<dataset>/<split>/<teacher preset>-<weights sha[:12]>/<H>x<W>.zarr`` (layout
-in ``cache_schema.token_store``). One call of :func:`extract_sequence` handles one sequence: the
-teacher steps through its frames (state and pose memory carried), the spatial tokens go to their
-one-frame chunks, the pose tokens to a staging array with one-frame chunks (so concurrent writers of
-different sequences never share a chunk), and the sequence's ``seq_complete`` flag is written last.
-:func:`finalize_store` (one writer, once every sequence is complete) copies the poses into their
-1024-frame chunks and consolidates the metadata.
+in ``cache_schema.token_store``). One orchestration in three steps, which the ``fr3d extract`` command
+(:func:`extract_tokens`) and the Prefect flow (``flows/tokens.py``) both call:
+
+* :func:`plan_extraction`: the store's path and attributes, the split's sequences, the store opened for
+  resuming or created, and the sequences still to do;
+* :func:`extract_sequence`: a worker's unit of work. The teacher steps through one sequence's frames (state
+  and pose memory carried), the spatial tokens go to their one-frame chunks, the pose tokens to a staging
+  array with one-frame chunks (so concurrent writers of different sequences never share a chunk), and the
+  sequence's completion flag is written last;
+* :func:`finalize_extraction`: once every sequence is complete, :func:`finalize_store` (one writer) copies
+  the poses into their 1024-frame chunks and consolidates the metadata; then the summary with sizes and
+  the compression ratio.
 
 A rerun skips complete sequences; a killed run resumes and ends with the same store. A store built with
-another teacher, weights, resolution, manifest or codec is refused (or rebuilt with ``overwrite``).
+another teacher, weights, resolution, manifest or codec is refused (or rebuilt with ``overwrite``). The
+``device`` the teacher runs on is not part of the store's key: both devices compute in full fp32.
 Workers receive paths and sequence ids, never tensors.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import shutil
@@ -22,6 +30,7 @@ import time
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -33,9 +42,10 @@ from cache_schema import constants as C
 from cache_schema.errors import ValidationError
 from fr3d_core.teacher.tokens import EncodedFrame
 from pipeline import paths
+from pipeline.devices import resolve_device
 from pipeline.frames import load_sequences, sequence_ids, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest, manifest_path
-from pipeline.stores import frozen_teacher, input_crop, teacher_identity, weights_path
+from pipeline.stores import TeacherIdentity, frozen_teacher, input_crop, teacher_identity, weights_path
 
 POSE_STAGING = "_pose_staging"
 ENCODE_BATCH = 16  # frames encoded at once; fixed so reruns reproduce the same numerics
@@ -59,13 +69,18 @@ class StaleStoreError(ValidationError):
 
 @dataclass
 class ExtractConfig:
+    """Every setting of the stage; the command's options and the flow's parameters default to these."""
+
     dataset: str = "synthetic"
     split: str = "val"
     weights: str | None = None  # default: the shipped small teacher
     long_side: int | None = None  # None: the teacher's own preprocessing size
     codec: str = DEFAULT_CODEC
     overwrite: bool = False
-    threads: int | None = None  # torch threads per worker (None: torch's default)
+    threads: int | None = None  # torch threads per worker (None: torch's default in process, 1 on Dask)
+    device: str = "cpu"  # "cpu", "cuda" or "cuda:N"; not part of the store's key
+    workers: int = 1  # > 1: sequences in parallel on a local Dask cluster of that many processes
+    scheduler: str | None = None  # address of an existing Dask scheduler (many machines / GPUs)
 
     def weights_path(self) -> Path:
         return weights_path(self.weights)
@@ -82,12 +97,56 @@ class ExtractSummary:
     bytes: int
     raw_bytes: int
     compression_ratio: float
-    skipped: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)  # handed to a worker but found complete already
 
     def line(self) -> str:
         return (f"{self.store}: {self.extracted}/{self.sequences} sequences extracted, {self.frames} frames in "
                 f"{self.seconds:.1f} s ({self.frames_per_s:.1f} frames/s), {self.bytes / 1e6:.1f} MB on disk, "
                 f"compression ratio {self.compression_ratio:.3f}")
+
+
+@dataclass
+class ExtractionPlan:
+    """What one run of the stage does: the store (opened or created) and the sequences still to do."""
+
+    config: ExtractConfig
+    store: Path
+    attrs: dict
+    sequences: list[dict]  # id, offset, length, manifest rows, timestamps
+    todo: list[int]  # indices of the sequences not complete yet
+    device: str  # checked by resolve_device: present on this machine
+
+    @property
+    def label(self) -> str:
+        return f"{self.config.dataset}/{self.config.split}"
+
+    @property
+    def on_dask(self) -> bool:
+        return bool(self.config.scheduler) or self.config.workers > 1
+
+    def frames_todo(self) -> int:
+        return sum(self.sequences[i]["length"] for i in self.todo)
+
+    def worker_threads(self, on_dask: bool) -> int | None:
+        # Dask workers are separate processes side by side: one torch thread each unless told, so that
+        # N of them do not oversubscribe the cores.
+        return (self.config.threads or 1) if on_dask else self.config.threads
+
+    def line(self) -> str:
+        todo = f"{len(self.todo)} of {len(self.sequences)} sequences to do"
+        return f"extract {self.label} -> {self.store}: {todo}"
+
+
+def sequence_line(label: str, result: dict) -> str:
+    """The log line of one :func:`extract_sequence` result (``label``: "dataset/split")."""
+    done = " (already complete)" if result["skipped"] else ""
+    return (f"extract {label}/{result['sequence']}: {result['frames']} frames in "
+            f"{result['seconds']:.1f} s{done}")
+
+
+def local_cluster_kwargs(workers: int) -> dict:
+    """A local Dask cluster for extraction: processes (the teacher holds the GIL), one thread each."""
+    return {"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None}
 
 
 # ------------------------------------------------------------------------------------------ planning
@@ -103,93 +162,139 @@ def _code_version() -> str:
         return "unknown"
 
 
-def plan_store(cfg: ExtractConfig) -> tuple[Path, dict, list[dict]]:
-    """Where the store goes, the attributes it must have, and its sequences (id, offset, manifest rows)."""
-    table = load_manifest(cfg.dataset, cfg.split)
-    fingerprint = (table.schema.metadata or {}).get(C.META_FINGERPRINT, b"").decode()
-    ident = teacher_identity(cfg.weights)
-    tcfg, sha, weights = ident.config, ident.sha256, ident.weights
-    rows = table.to_pylist()
+def _store_attrs(cfg: ExtractConfig, ident: TeacherIdentity, table) -> dict:
+    """The attributes a store of these settings has (``TS.STORE_KEY_ATTRS`` among them), as stored."""
+    tcfg = ident.config
     crop = input_crop(cfg.dataset, cfg.split, tcfg, cfg.long_side)
-    H, W = crop.out_size
     attrs = {
         "schema_version": TS.TOKEN_STORE_SCHEMA_VERSION,
         "dataset": cfg.dataset,
         "split": cfg.split,
         "teacher_preset": tcfg.name,
         "teacher_config": tcfg.to_dict(),
-        "weights_sha256": sha,
-        "weights_path": str(weights),
-        "input_size": [H, W],
+        "weights_sha256": ident.sha256,
+        "weights_path": str(ident.weights),
+        "input_size": list(crop.out_size),
         "crop": asdict(crop),
         "normalisation": "rgb / 127.5 - 1 (CUT3R: mean 0.5, std 0.5)",
-        "manifest_fingerprint": fingerprint,
+        "manifest_fingerprint": (table.schema.metadata or {}).get(C.META_FINGERPRINT, b"").decode(),
         "codec": cfg.codec,
         "channel_groups": {"encoder": [0, tcfg.enc_dim],
                            **{f"decoder_block_{b}": [tcfg.enc_dim + i * tcfg.dec_dim,
                                                      tcfg.enc_dim + (i + 1) * tcfg.dec_dim]
                               for i, b in enumerate(tcfg.hooks[1:])}},
     }
-    attrs = json.loads(json.dumps(attrs))  # as stored: tuples become lists, so comparisons are like for like
-    seqs, offset = [], 0
+    return json.loads(json.dumps(attrs))  # as stored: tuples become lists, so comparisons are like for like
+
+
+def _sequences(table) -> list[dict]:
+    """The split's sequences in store order: id, first frame, length, manifest rows, timestamps."""
+    rows = table.to_pylist()
     by_seq: dict[str, list[int]] = {}
     for i, r in enumerate(rows):
         by_seq.setdefault(r[C.COL_SEQUENCE], []).append(i)
+    seqs, offset = [], 0
     for sid in sequence_ids(table):
         idx = sorted(by_seq[sid], key=lambda i: rows[i][C.COL_FRAME])
         seqs.append({"id": sid, "offset": offset, "length": len(idx), "rows": idx,
                      "timestamps": [rows[i][C.COL_TIMESTAMP] for i in idx]})
         offset += len(idx)
-    return paths.tokens_dir() / cfg.dataset / cfg.split / ident.store_name / f"{H}x{W}.zarr", attrs, seqs
+    return seqs
 
 
-def open_or_create_store(path: Path, attrs: dict, seqs: list[dict], overwrite: bool = False) -> zarr.Group:
-    """Open a matching store for resuming, or create it; refuse a stale one unless ``overwrite``."""
-    if (path / "zarr.json").exists():
-        existing = dict(zarr.open_group(str(path), mode="r").attrs)
-        diff = TS.store_mismatch(existing, attrs)
-        if not diff:
-            return zarr.open_group(str(path), mode="r+")
-        if not overwrite:
-            raise StaleStoreError(str(path), f"existing token store was made with other {', '.join(diff)}; "
-                                             "rerun with --overwrite to rebuild it")
-        shutil.rmtree(path)
+def plan_store(cfg: ExtractConfig) -> tuple[Path, dict, list[dict]]:
+    """Where the store goes, the attributes it must have, and its sequences (id, offset, manifest rows).
+
+    The teacher is identified by its memoised identity, so planning builds no teacher for known weights."""
+    table = load_manifest(cfg.dataset, cfg.split)
+    ident = teacher_identity(cfg.weights)
+    attrs = _store_attrs(cfg, ident, table)
+    H, W = attrs["input_size"]
+    path = paths.tokens_dir() / cfg.dataset / cfg.split / ident.store_name / f"{H}x{W}.zarr"
+    return path, attrs, _sequences(table)
+
+
+def _reusable(path: Path, attrs: dict, overwrite: bool) -> bool:
+    """Whether the existing store at ``path`` has the wanted key attributes; a stale one is refused unless
+    ``overwrite`` (then it is not reusable and gets rebuilt)."""
+    diff = TS.store_mismatch(dict(zarr.open_group(str(path), mode="r").attrs), attrs)
+    if diff and not overwrite:
+        raise StaleStoreError(str(path), f"existing token store was made with other {', '.join(diff)}; "
+                                         "rerun with --overwrite to rebuild it")
+    return not diff
+
+
+def _create_token_arrays(g: zarr.Group, attrs: dict, n: int) -> None:
+    """The float16 token arrays of ``n`` frames, empty: spatial, pose, and the pose staging array."""
     tc = attrs["teacher_config"]
     H, W = attrs["input_size"]
     h, w = H // tc["patch_size"], W // tc["patch_size"]
-    n = sum(s["length"] for s in seqs)
-    n_seq = len(seqs)
+    D, Cs = tc["dec_dim"], tc["enc_dim"] + 3 * tc["dec_dim"]
     comp = CODECS[attrs["codec"]]()
     kw = {"compressors": comp} if comp is not None else {"compressors": None}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    g = zarr.open_group(str(path), mode="w")
-    D, Cs = tc["dec_dim"], tc["enc_dim"] + 3 * tc["dec_dim"]
     g.create_array(TS.SPATIAL, shape=(n, h, w, Cs), chunks=(1, h, w, Cs), dtype="float16",
                    dimension_names=TS.DIMS[TS.SPATIAL], fill_value=0, **kw)
     g.create_array(TS.POSE, shape=(n, D), chunks=(min(TS.POSE_CHUNK, max(n, 1)), D), dtype="float16",
                    dimension_names=TS.DIMS[TS.POSE], fill_value=0, **kw)
     g.create_array(POSE_STAGING, shape=(n, D), chunks=(1, D), dtype="float16", dimension_names=TS.DIMS[TS.POSE],
                    fill_value=0)
+
+
+def _write_index(g: zarr.Group, name: str, data: np.ndarray, text: bool = False) -> None:
+    """A one-chunk index array (``text``: variable-length strings)."""
+    a = g.create_array(name, shape=data.shape, chunks=(max(len(data), 1),), dtype=str if text else data.dtype,
+                       dimension_names=TS.DIMS[name])
+    a[:] = data
+
+
+def _write_frame_index(g: zarr.Group, seqs: list[dict]) -> None:
+    """Per frame: its sequence, index within it, timestamp and manifest row."""
     frame_seq = np.concatenate([[s["id"]] * s["length"] for s in seqs]) if seqs else np.array([], str)
-    fi = np.concatenate([np.arange(s["length"]) for s in seqs]).astype(np.int32)
-    ts = np.concatenate([s["timestamps"] for s in seqs]).astype(np.int64)
-    rows = np.concatenate([s["rows"] for s in seqs]).astype(np.int64)
-    for name, data in ((TS.SEQUENCE_ID, frame_seq.astype(str)), (TS.FRAME_INDEX, fi), (TS.TIMESTAMP, ts),
-                       (TS.MANIFEST_ROW, rows)):
-        a = g.create_array(name, shape=data.shape, chunks=(max(len(data), 1),), dtype=data.dtype if name != TS.SEQUENCE_ID else str,
-                           dimension_names=TS.DIMS[name])
-        a[:] = data
-    for name, data in ((TS.SEQ_ID, np.array([s["id"] for s in seqs]).astype(str)),
-                       (TS.SEQ_OFFSET, np.array([s["offset"] for s in seqs], np.int64)),
-                       (TS.SEQ_LENGTH, np.array([s["length"] for s in seqs], np.int32))):
-        a = g.create_array(name, shape=data.shape, chunks=(max(n_seq, 1),), dtype=data.dtype if name != TS.SEQ_ID else str,
-                           dimension_names=TS.DIMS[name])
-        a[:] = data
-    g.create_array(TS.SEQ_COMPLETE, shape=(n_seq,), chunks=(1,), dtype="uint8", fill_value=0,
+    _write_index(g, TS.SEQUENCE_ID, frame_seq.astype(str), text=True)
+    _write_index(g, TS.FRAME_INDEX, np.concatenate([np.arange(s["length"]) for s in seqs]).astype(np.int32))
+    _write_index(g, TS.TIMESTAMP, np.concatenate([s["timestamps"] for s in seqs]).astype(np.int64))
+    _write_index(g, TS.MANIFEST_ROW, np.concatenate([s["rows"] for s in seqs]).astype(np.int64))
+
+
+def _write_sequence_index(g: zarr.Group, seqs: list[dict]) -> None:
+    """Per sequence: id, first frame, length, and the completion flags (one chunk each, all 0)."""
+    _write_index(g, TS.SEQ_ID, np.array([s["id"] for s in seqs]).astype(str), text=True)
+    _write_index(g, TS.SEQ_OFFSET, np.array([s["offset"] for s in seqs], np.int64))
+    _write_index(g, TS.SEQ_LENGTH, np.array([s["length"] for s in seqs], np.int32))
+    g.create_array(TS.SEQ_COMPLETE, shape=(len(seqs),), chunks=(1,), dtype="uint8", fill_value=0,
                    dimension_names=TS.DIMS[TS.SEQ_COMPLETE])
-    g.attrs.update({**attrs, "created": dt.datetime.now(dt.timezone.utc).isoformat(), "code_version": _code_version(),
-                    "complete": False})
+
+
+def create_store(path: Path, attrs: dict, seqs: list[dict]) -> zarr.Group:
+    """A new, empty store: token arrays, frame and sequence index, attributes with ``complete`` False."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    g = zarr.open_group(str(path), mode="w")
+    _create_token_arrays(g, attrs, sum(s["length"] for s in seqs))
+    _write_frame_index(g, seqs)
+    _write_sequence_index(g, seqs)
+    g.attrs.update({**attrs, "created": dt.datetime.now(dt.timezone.utc).isoformat(),
+                    "code_version": _code_version(), "complete": False})
     return g
+
+
+def open_or_create_store(path: Path, attrs: dict, seqs: list[dict], overwrite: bool = False) -> zarr.Group:
+    """Open a matching store for resuming, or create it; refuse a stale one unless ``overwrite``."""
+    if (path / "zarr.json").exists():
+        if _reusable(path, attrs, overwrite):
+            return zarr.open_group(str(path), mode="r+")
+        shutil.rmtree(path)
+    return create_store(path, attrs, seqs)
+
+
+def plan_extraction(cfg: ExtractConfig) -> ExtractionPlan:
+    """Step 1: check the settings, open (or create) the store, and find the sequences still to do."""
+    device = str(resolve_device(cfg.device))  # first: an absent GPU is an error before any work
+    if cfg.codec not in CODECS:
+        raise ValidationError(f"codec {cfg.codec}", f"unknown codec; use one of {', '.join(sorted(CODECS))}")
+    path, attrs, seqs = plan_store(cfg)
+    g = open_or_create_store(path, attrs, seqs, overwrite=cfg.overwrite)
+    todo = [i for i, done in enumerate(g[TS.SEQ_COMPLETE][:]) if not done]
+    return ExtractionPlan(config=cfg, store=path, attrs=attrs, sequences=seqs, todo=todo, device=device)
 
 
 # ----------------------------------------------------------------------------------------- extraction
@@ -207,33 +312,56 @@ def _manifest(dataset: str, split: str):
     return _MANIFESTS[key]
 
 
+@contextlib.contextmanager
+def _ieee_fp32(device: torch.device):
+    """Full fp32 matmuls and convolutions on CUDA (cuDNN convolutions default to TF32 there), so that a
+    store's tokens differ between devices by no more than fp32 rounding; a no-op on CPU."""
+    if device.type != "cuda":
+        yield
+        return
+    backends = (torch.backends.cuda.matmul, torch.backends.cudnn.conv)
+    before = [b.fp32_precision for b in backends]
+    for b in backends:
+        b.fp32_precision = "ieee"
+    try:
+        yield
+    finally:
+        for b, p in zip(backends, before):
+            b.fp32_precision = p
+
+
 @torch.no_grad()
 def sequence_tokens(teacher, images: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """Teacher tokens of one sequence: pose (T, D), spatial (T, h, w, C), float32 numpy.
+    """Teacher tokens of one sequence: pose (T, D), spatial (T, h, w, C), float32 numpy on the CPU.
 
     Args:
-        images: (T, 3, H, W) in [-1, 1].
+        images: (T, 3, H, W) in [-1, 1], on any device (moved to the teacher's).
     """
+    device = next(teacher.parameters()).device
+    images = images.to(device)
     enc_tokens, enc = [], None
-    for i in range(0, len(images), ENCODE_BATCH):
-        enc = teacher.encode(images[i : i + ENCODE_BATCH])
-        enc_tokens.append(enc.tokens)
-    tokens_all = torch.cat(enc_tokens)
-    state, memory = teacher.init_state(1)
-    poses, spatial = [], []
-    for t in range(len(images)):
-        frame = EncodedFrame(tokens=tokens_all[t : t + 1], pos=enc.pos, grid=enc.grid)
-        tok, state, memory = teacher.step(state, memory, frame)
-        poses.append(tok.pose[0])
-        spatial.append(tok.spatial[0])
-    return torch.stack(poses).numpy(), torch.stack(spatial).numpy()
+    with _ieee_fp32(device):
+        for i in range(0, len(images), ENCODE_BATCH):
+            enc = teacher.encode(images[i : i + ENCODE_BATCH])
+            enc_tokens.append(enc.tokens)
+        tokens_all = torch.cat(enc_tokens)
+        state, memory = teacher.init_state(1)
+        poses, spatial = [], []
+        for t in range(len(images)):
+            frame = EncodedFrame(tokens=tokens_all[t : t + 1], pos=enc.pos, grid=enc.grid)
+            tok, state, memory = teacher.step(state, memory, frame)
+            poses.append(tok.pose[0])
+            spatial.append(tok.spatial[0])
+    return torch.stack(poses).cpu().numpy(), torch.stack(spatial).cpu().numpy()
 
 
-def extract_sequence(store: str, seq_index: int, threads: int | None = None) -> dict:
-    """Extract one sequence into the store (a worker's unit of work: paths and ids in, a small dict out)."""
+def extract_sequence(store: str, seq_index: int, threads: int | None = None, device: str = "cpu") -> dict:
+    """Step 2: extract one sequence into the store (a worker's unit of work: paths and ids in, a small dict
+    out); a sequence already complete is skipped."""
     t0 = time.perf_counter()
     if threads:
         torch.set_num_threads(threads)
+    target = resolve_device(device)  # again here: a worker may run on a machine without the planner's GPU
     g = zarr.open_group(store, mode="r+")
     attrs = dict(g.attrs)
     sid = str(g[TS.SEQ_ID][seq_index])
@@ -244,9 +372,8 @@ def extract_sequence(store: str, seq_index: int, threads: int | None = None) -> 
     rows = g[TS.MANIFEST_ROW][offset : offset + length]
     # only this sequence's rows: per-sequence cost must not grow with the size of the split
     seq = load_sequences(table.take(rows), dataset_root_of(table), sequences=[sid], depth=False)[0]
-    images = teacher_images(seq.rgb, store_crop(attrs))
-    teacher = frozen_teacher(attrs["weights_path"])
-    pose, spatial = sequence_tokens(teacher, images)
+    images = teacher_images(seq.rgb, store_crop(attrs))  # on the CPU: the same crop numerics on every device
+    pose, spatial = sequence_tokens(frozen_teacher(attrs["weights_path"], str(target)), images)
     g[TS.SPATIAL][offset : offset + length] = spatial.astype(np.float16)
     g[POSE_STAGING][offset : offset + length] = pose.astype(np.float16)
     g[TS.SEQ_COMPLETE][seq_index] = 1  # last: the sequence is complete only once everything is written
@@ -274,52 +401,67 @@ def store_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
 
 
-def extract_tokens(cfg: ExtractConfig, workers: int = 1, scheduler: str | None = None, progress: bool = True,
-                   log=print) -> ExtractSummary:
-    """Extract (or complete) the token store of one split; returns the summary.
+def finalize_extraction(plan: ExtractionPlan, results: list[dict], seconds: float) -> ExtractSummary:
+    """Step 3: finalise the store if this run extracted anything (or an earlier run stopped before
+    finalising), then the summary: frames, speed, sizes and compression ratio."""
+    store = str(plan.store)
+    if plan.todo or not zarr.open_group(store, mode="r").attrs.get("complete"):
+        finalize_store(store)
+    g = zarr.open_group(store, mode="r")
+    raw = int(g[TS.SPATIAL].nbytes + g[TS.POSE].nbytes)
+    size = store_bytes(plan.store)
+    frames = sum(r["frames"] for r in results)
+    skipped = [r["sequence"] for r in results if r["skipped"]]
+    return ExtractSummary(store=store, sequences=len(plan.sequences), extracted=len(results) - len(skipped),
+                          frames=frames, seconds=round(seconds, 3),
+                          frames_per_s=round(frames / seconds, 3) if frames else 0.0, bytes=size,
+                          raw_bytes=raw, compression_ratio=round(raw / max(size, 1), 4), skipped=skipped)
 
-    Args:
-        workers: >1 runs sequences in parallel on a local Dask cluster of that many processes.
-        scheduler: address of an existing Dask scheduler (many machines / GPUs); overrides ``workers``.
-    """
-    from tqdm import tqdm
 
-    path, attrs, seqs = plan_store(cfg)
-    g = open_or_create_store(path, attrs, seqs, overwrite=cfg.overwrite)
-    todo = [i for i, c in enumerate(g[TS.SEQ_COMPLETE][:]) if not c]
-    t0 = time.perf_counter()
-    frames = 0
-    bar = tqdm(total=sum(seqs[i]["length"] for i in todo), desc=f"extract {cfg.dataset}/{cfg.split}", unit="frame",
-               disable=not progress)
-    if todo and (scheduler or workers > 1):
-        from distributed import Client, LocalCluster, as_completed
+# ---------------------------------------------------------------------------------- the command's runner
 
-        cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                                      dashboard_address=None)
-        with Client(scheduler or cluster) as client:
-            futs = [client.submit(extract_sequence, str(path), i, cfg.threads or 1, pure=False) for i in todo]
+
+def _extract_in_process(plan: ExtractionPlan, done: Callable[[dict], None]) -> None:
+    for i in plan.todo:
+        done(extract_sequence(str(plan.store), i, plan.worker_threads(on_dask=False), plan.device))
+
+
+def _extract_on_dask(plan: ExtractionPlan, done: Callable[[dict], None]) -> None:
+    """On a local cluster of ``workers`` processes, or on the scheduler at ``scheduler``."""
+    from distributed import Client, LocalCluster, as_completed
+
+    cfg = plan.config
+    cluster = None if cfg.scheduler else LocalCluster(**local_cluster_kwargs(cfg.workers))
+    try:
+        with Client(cfg.scheduler or cluster) as client:
+            futs = [client.submit(extract_sequence, str(plan.store), i, plan.worker_threads(on_dask=True),
+                                  plan.device, pure=False) for i in plan.todo]
             for fut in as_completed(futs):
-                r = fut.result()
-                frames += r["frames"]
-                bar.update(r["frames"])
-                log(f"extract {cfg.dataset}/{cfg.split}/{r['sequence']}: {r['frames']} frames in {r['seconds']:.1f} s")
+                done(fut.result())
+    finally:
         if cluster is not None:
             cluster.close()
-    else:
-        for i in todo:
-            r = extract_sequence(str(path), i, cfg.threads)
-            frames += r["frames"]
-            bar.update(r["frames"])
-            log(f"extract {cfg.dataset}/{cfg.split}/{r['sequence']}: {r['frames']} frames in {r['seconds']:.1f} s")
+
+
+def extract_tokens(cfg: ExtractConfig, progress: bool = True, log=print) -> ExtractSummary:
+    """Extract (or complete) the token store of one split with the three steps; returns the summary.
+
+    Sequences run in this process, or on Dask when ``cfg.workers`` > 1 or ``cfg.scheduler`` is set."""
+    from tqdm import tqdm
+
+    plan = plan_extraction(cfg)
+    if not plan.todo:
+        log(f"extract {plan.label}: every sequence is complete, nothing to extract")
+    results: list[dict] = []
+    bar = tqdm(total=plan.frames_todo(), desc=f"extract {plan.label}", unit="frame", disable=not progress)
+
+    def done(r: dict) -> None:
+        results.append(r)
+        bar.update(r["frames"])
+        log(sequence_line(plan.label, r))
+
+    t0 = time.perf_counter()
+    if plan.todo:
+        (_extract_on_dask if plan.on_dask else _extract_in_process)(plan, done)
     bar.close()
-    seconds = time.perf_counter() - t0
-    if todo or not dict(zarr.open_group(str(path), mode="r").attrs).get("complete"):
-        finalize_store(str(path))
-    else:
-        log(f"extract {cfg.dataset}/{cfg.split}: store complete, nothing to do")
-    g = zarr.open_group(str(path), mode="r")
-    raw = g[TS.SPATIAL].nbytes + g[TS.POSE].nbytes
-    size = store_bytes(path)
-    return ExtractSummary(store=str(path), sequences=len(seqs), extracted=len(todo), frames=frames,
-                          seconds=round(seconds, 3), frames_per_s=round(frames / seconds, 3) if frames else 0.0,
-                          bytes=size, raw_bytes=int(raw), compression_ratio=round(raw / max(size, 1), 4))
+    return finalize_extraction(plan, results, time.perf_counter() - t0)

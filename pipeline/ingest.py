@@ -16,6 +16,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -25,10 +26,29 @@ from cache_schema import constants as C
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import MANIFEST_SCHEMA_VERSION, records_to_table, validate_manifest, validate_records
 from pipeline import paths
-from pipeline.adapters.base import get_adapter
+from pipeline.adapters.base import DatasetAdapter, get_adapter
 from pipeline.atomic import atomic_path, read_json, write_json
 
 PART_FILE = "part-0.parquet"
+
+
+@dataclass
+class IngestConfig:
+    """Settings of the stage; ``fr3d ingest``'s flags and the ``ingest-frames`` flow's parameters are these
+    fields (same names, same defaults; tests/test_stage_settings.py walks them). The cache root is not a
+    setting: the later stages read manifests from $FR3D_CACHE, so only tests point a run elsewhere
+    (``ingest_frames``'s ``cache``)."""
+
+    dataset: str = "synthetic"  # dataset adapter
+    root: str | None = None  # dataset root (None: $FR3D_DATA/<dataset>)
+    splits: tuple[str, ...] | None = None  # only these splits (None: every split the adapter finds)
+    # adapter options, e.g. {"camera": "FRONT"}; they enter the input fingerprint, so changing one rebuilds
+    options: dict[str, Any] | None = None
+    force: bool = False  # rebuild even when the inputs are unchanged
+
+    def root_dir(self) -> Path:
+        # "" (an empty form field) means the default too
+        return Path(self.root) if self.root else paths.data_root() / self.dataset
 
 
 @dataclass
@@ -96,71 +116,92 @@ def _split_stats(table: pa.Table) -> tuple[int, float, float]:
     return n_seq, duration, fps
 
 
-def ingest_frames(
-    dataset: str,
-    root: Path | None = None,
-    splits: list[str] | None = None,
-    cache: Path | None = None,
-    options: dict | None = None,
-    force: bool = False,
-    log=print,
-) -> IngestSummary:
-    """Build (or confirm up to date) the manifests of ``dataset`` under ``root``.
+@dataclass
+class _Target:
+    """What a run ingests: the checked root, the adapter over it and where its outputs go."""
 
-    Args:
-        dataset: adapter name (``synthetic``, ``kitti``, ...).
-        root: dataset root; default ``$FR3D_DATA/<dataset>``.
-        splits: splits to ingest; default all the adapter finds.
-        cache: cache root; default ``$FR3D_CACHE``.
-        options: adapter options (enter the fingerprint).
-        force: rebuild even if the fingerprint matches.
-    """
-    root = Path(root) if root is not None else paths.data_root() / dataset
+    root: Path
+    derived: Path  # where the adapter writes what it derives (projected LiDAR depth, motion masks)
+    adapter: DatasetAdapter
+    splits: list[str]
+    record_path: Path  # the dataset's _ingest.json
+
+
+def _open_target(cfg: IngestConfig, cache_dir: Path) -> _Target:
+    """Check the root, make the adapter and settle the splits (all the adapter finds unless named)."""
+    root = cfg.root_dir()
     if not root.is_dir():
-        raise ValidationError(str(root), f"dataset root for {dataset!r} does not exist")
-    cache_dir = Path(cache) if cache is not None else paths.cache_root()
-    derived = cache_dir / C.DERIVED_DIR / dataset
-    adapter = get_adapter(dataset, root, derived_root=derived, **(options or {}))
-    splits = list(splits) if splits else adapter.splits()
+        raise ValidationError(str(root), f"dataset root for {cfg.dataset!r} does not exist")
+    derived = cache_dir / C.DERIVED_DIR / cfg.dataset
+    adapter = get_adapter(cfg.dataset, root, derived_root=derived, **(cfg.options or {}))
+    splits = list(cfg.splits) if cfg.splits else adapter.splits()
     if not splits:
-        raise ValidationError(str(root), f"no splits found for dataset {dataset!r}")
-    record_path = paths.manifest_dataset_dir(dataset, cache_dir) / C.INGEST_RECORD
-    record = read_json(record_path) if record_path.is_file() else {"dataset": dataset, "splits": {}}
-    summary = IngestSummary(dataset=dataset, root=str(root))
-    for split in splits:
+        raise ValidationError(str(root), f"no splits found for dataset {cfg.dataset!r}")
+    record = paths.manifest_dataset_dir(cfg.dataset, cache_dir) / C.INGEST_RECORD
+    return _Target(root, derived, adapter, splits, record)
+
+
+def _build_split(target: _Target, split: str, fp: str, out: Path) -> SplitIngest:
+    """Scan and validate one split (raising before anything is written), then write its manifest
+    atomically."""
+    result = target.adapter.scan(split)
+    validate_records(result.records, target.root, check_files=True, derived_root=target.derived)
+    table = records_to_table(result.records)
+    meta = dict(table.schema.metadata or {})
+    meta[C.META_DATASET_ROOT] = str(target.root).encode()
+    meta[C.META_FINGERPRINT] = fp.encode()
+    table = table.replace_schema_metadata(meta)
+    with atomic_path(out) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    n_seq, duration, fps = _split_stats(table)
+    return SplitIngest(
+        split=split,
+        status="built",
+        sequences=n_seq,
+        frames=table.num_rows,
+        duration_s=round(duration, 3),
+        fps=round(fps, 3),
+        skipped=[asdict(k) for k in result.skipped],
+        fingerprint=fp,
+        path=str(out),
+    )
+
+
+def ingest_frames(
+    cfg: IngestConfig | str = IngestConfig.dataset,
+    *,
+    cache: Path | None = None,
+    log=print,
+    **settings,
+) -> IngestSummary:
+    """Build (or confirm up to date) the manifests of a dataset.
+
+    ``cfg`` is an :class:`IngestConfig`, or the dataset name with the other fields as keywords
+    (``ingest_frames("synthetic", splits=["val"])``). ``cache``: cache root, default ``$FR3D_CACHE``.
+    """
+    if not isinstance(cfg, IngestConfig):
+        cfg = IngestConfig(dataset=cfg, **settings)
+    elif settings:
+        raise TypeError(f"ingest_frames: settings {sorted(settings)} given beside a config")
+    cache_dir = Path(cache) if cache is not None else paths.cache_root()
+    target = _open_target(cfg, cache_dir)
+    dataset = cfg.dataset
+    record = read_json(target.record_path) if target.record_path.is_file() else {"dataset": dataset, "splits": {}}
+    summary = IngestSummary(dataset=dataset, root=str(target.root))
+    for split in target.splits:
         t0 = time.perf_counter()
-        fp = input_fingerprint(adapter, split)
+        fp = input_fingerprint(target.adapter, split)
         out = manifest_path(dataset, split, cache_dir)
         prev = record["splits"].get(split)
-        if not force and prev and prev.get("fingerprint") == fp and out.is_file():
+        if not cfg.force and prev and prev.get("fingerprint") == fp and out.is_file():
             s = SplitIngest(**{**prev, "status": "up to date"})
             log(f"ingest {dataset}/{split}: up to date, no work ({s.frames} frames)")
             summary.splits.append(s)
             continue
-        result = adapter.scan(split)
-        validate_records(result.records, root, check_files=True, derived_root=derived)
-        table = records_to_table(result.records)
-        meta = dict(table.schema.metadata or {})
-        meta[C.META_DATASET_ROOT] = str(root).encode()
-        meta[C.META_FINGERPRINT] = fp.encode()
-        table = table.replace_schema_metadata(meta)
-        with atomic_path(out) as tmp:
-            pq.write_table(table, tmp, compression="zstd")
-        n_seq, duration, fps = _split_stats(table)
-        s = SplitIngest(
-            split=split,
-            status="built",
-            sequences=n_seq,
-            frames=table.num_rows,
-            duration_s=round(duration, 3),
-            fps=round(fps, 3),
-            skipped=[asdict(k) for k in result.skipped],
-            fingerprint=fp,
-            path=str(out),
-        )
+        s = _build_split(target, split, fp, out)
         record["splits"][split] = asdict(s)
         # Record each finished split at once, so a crash later does not redo it.
-        write_json(record_path, record)
+        write_json(target.record_path, record)
         log(f"ingest {dataset}/{split}: {s.frames} frames in {s.sequences} sequences "
             f"({time.perf_counter() - t0:.1f} s)")
         summary.splits.append(s)

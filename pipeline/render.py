@@ -37,16 +37,18 @@ WORLDS = {"default": default_world, "teacher": teacher_world, "teacher-mixed": t
 
 @dataclass
 class RenderConfig:
-    """What to render. ``world`` names a preset (``default``: train/val/zs-wide/zs-12hz; ``teacher``:
-    many short sequences for training the small teacher; ``teacher-mixed``: other cameras and palettes for
-    fine-tuning it); ``scale`` multiplies its sequence counts."""
+    """Settings of the stage; ``fr3d render``'s flags and the ``render-world`` flow's parameters are these
+    fields (same names, same defaults; tests/test_stage_settings.py walks them)."""
 
+    # world preset: 'default' = train/val/zs-wide/zs-12hz, 'teacher' = many short sequences for training the
+    # small teacher, 'teacher-mixed' = other cameras, palettes and 12 Hz for fine-tuning it, 'tiny' = a
+    # seconds-long smoke world
     world: str = "default"
-    scale: float = 1.0
-    seed: int | None = None  # None: the preset's seed
-    splits: tuple[str, ...] | None = None  # None: all splits of the preset
-    workers: int = 2
-    out: Path | None = None  # None: $FR3D_DATA/synthetic
+    scale: float = 1.0  # multiplies the number of sequences per split
+    seed: int | None = None  # world seed (None: the preset's)
+    splits: tuple[str, ...] | None = None  # only these splits (None: every split of the preset)
+    workers: int = 2  # parallel render processes
+    out: str | None = None  # output folder (None: $FR3D_DATA/synthetic)
 
     def world_config(self) -> WorldConfig:
         if self.world not in WORLDS:
@@ -55,7 +57,8 @@ class RenderConfig:
         return WORLDS[self.world](**kwargs)
 
     def out_dir(self) -> Path:
-        return Path(self.out) if self.out is not None else paths.data_root() / "synthetic"
+        # "" (an empty form field) means the default too
+        return Path(self.out) if self.out else paths.data_root() / "synthetic"
 
 
 @dataclass

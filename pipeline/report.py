@@ -1,21 +1,47 @@
-"""Markdown tables laid out like the paper's, from the aggregated rollout results table."""
+"""Markdown tables laid out like the paper's, from the aggregated rollout results table.
+
+Rows are selected by method id and role (``fr3d``: the FR3D under test, ``foresight``: the CUT3R-Foresight it
+is compared with; :mod:`fr3d_core.rollout.methods`); the ``label`` column is only printed.
+"""
 
 from __future__ import annotations
 
 import math
 
+from fr3d_core.rollout.methods import BASELINE_IDS, COPY_LAST, CONST_VEL, FORESIGHT, FR3D, ORACLE
 from fr3d_core.stats import paired_difference
 
-STUDENT_NAMES = {"A2": "CUT3R-Foresight (A2)", "A3": "A3: A2 + M_z", "A4": "A4: A3 + autoregressive",
-                 "A5": "A5: A3 + info share", "A6": "FR3D (A6)"}
-ORDER = ["Oracle", "Copy Last", "CUT3R-Prompt", "Const. velocity", *STUDENT_NAMES.values()]
-FR3D = STUDENT_NAMES["A6"]
-FORESIGHT = STUDENT_NAMES["A2"]
+# Display labels of the students trained by variant (their ids are the variant names).
+STUDENT_LABELS = {"A2": "CUT3R-Foresight (A2)", "A3": "A3: A2 + M_z", "A4": "A4: A3 + autoregressive",
+                  "A5": "A5: A3 + info share", "A6": "FR3D (A6)"}
+ROLE_NAMES = {FR3D: "FR3D", FORESIGHT: "CUT3R-Foresight"}
 
 
-def method_order(methods) -> list[str]:
-    known = [m for m in ORDER if m in set(methods)]
-    return known + sorted(set(methods) - set(known))
+def student_label(sid: str) -> str:
+    """A student's display label: the variant's paper name for ids A2..A6, else the id itself."""
+    return STUDENT_LABELS.get(sid, sid)
+
+
+def method_order(ids) -> list[str]:
+    """Baselines in the paper's order, then the variants A2..A6, then any other student by name."""
+    ids = set(ids)
+    known = [m for m in (*BASELINE_IDS, *STUDENT_LABELS) if m in ids]
+    return known + sorted(ids - set(known))
+
+
+def labels_of(df) -> dict[str, str]:
+    """Method id -> display label, from a results table (ids without a label column are their own label)."""
+    if "label" not in df.columns:
+        return {m: m for m in df["method"].unique()}
+    return dict(zip(df["method"], df["label"]))
+
+
+def role_id(df, role: str) -> str | None:
+    """The id of the method that has ``role`` in a results table, or None."""
+    if "role" not in df.columns:
+        return None
+    ids = df.loc[df["role"] == role, "method"]
+    return str(ids.iloc[0]) if len(ids) else None
 
 
 def _fmt(v, digits=3) -> str:
@@ -44,6 +70,7 @@ def table(df, metrics: list[tuple[str, str]], region: str = "all", methods=None,
     """Rows = methods, column groups = horizons, columns = (metric, label). Lower is better except delta."""
     horizons = horizons or _horizons(df)
     methods = methods or method_order(df["method"].unique())
+    label = labels_of(df)
     head = "| Method | " + " | ".join(f"{label} @{h}" for h in horizons for _, label in metrics) + " |"
     sep = "|---|" + "---|" * (len(horizons) * len(metrics))
     vals = {(m, h, k): _value(df, method=m, horizon=h, metric=k, region=region)
@@ -51,7 +78,7 @@ def table(df, metrics: list[tuple[str, str]], region: str = "all", methods=None,
     best = {}
     for h in horizons:
         for k, _ in metrics:
-            col = [(vals[(m, h, k)], m) for m in methods if m != "Oracle" and not math.isnan(vals[(m, h, k)])]
+            col = [(vals[(m, h, k)], m) for m in methods if m != ORACLE and not math.isnan(vals[(m, h, k)])]
             if col:
                 best[(h, k)] = (max if k.startswith("delta") else min)(col)[1]
     lines = [head, sep]
@@ -63,21 +90,23 @@ def table(df, metrics: list[tuple[str, str]], region: str = "all", methods=None,
             for k, _ in metrics:
                 s = _fmt(vals[(m, h, k)])
                 cells.append(f"**{s}**" if bold_best and best.get((h, k)) == m and s != "-" else s)
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        lines.append(f"| {label.get(m, m)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def gap_closed(df, metric: str = "abs_rel_ss", method: str = FR3D) -> dict[str, float]:
-    """Fraction of the Copy-Last-to-Oracle gap a method closes per horizon: (CL - m) / (CL - Oracle)."""
+def gap_closed(df, metric: str = "abs_rel_ss", method: str | None = None) -> dict[str, float]:
+    """Fraction of the Copy-Last-to-Oracle gap a method (default: the FR3D under test) closes per horizon:
+    (CL - m) / (CL - Oracle)."""
+    method = method or role_id(df, FR3D)
     out = {}
     for h in _horizons(df):
-        cl, orc, m = (_value(df, method=x, horizon=h, metric=metric, region="all") for x in ("Copy Last", "Oracle", method))
+        cl, orc, m = (_value(df, method=x, horizon=h, metric=metric, region="all") for x in (COPY_LAST, ORACLE, method))
         out[h] = (cl - m) / (cl - orc) if abs(cl - orc) > 1e-9 else float("nan")
     return out
 
 
 PAIRED_COLUMNS = ["dataset", "split", "method", "baseline", "horizon", "metric", "mean", "lo", "hi", "n", "sequences"]
-CLAIM_COLUMNS = ["dataset", "split", "claim", "horizon", "mean", "lo", "hi", "n", "sequences", "holds", "resolved"]
+CLAIM_COLUMNS = ["dataset", "split", "method", "claim", "horizon", "mean", "lo", "hi", "n", "sequences", "holds", "resolved"]
 
 
 def _compare(windows, a: dict, b: dict, level: float = 0.95) -> dict | None:
@@ -95,13 +124,17 @@ def _compare(windows, a: dict, b: dict, level: float = 0.95) -> dict | None:
                              level=level)
 
 
-def paired_differences(windows, method: str = FR3D, metric: str = "abs_rel_ss", region: str = "all",
+def paired_differences(windows, method: str | None = None, metric: str = "abs_rel_ss", region: str = "all",
                        level: float = 0.95):
-    """``method`` minus every other method on the same windows, per split and horizon, with the interval of
-    :func:`fr3d_core.stats.paired_difference` over sequences. ``windows`` is the per-window table
-    (``windows.parquet``); returns a DataFrame of :data:`PAIRED_COLUMNS` (empty without ``method``)."""
+    """``method`` (default: the FR3D under test) minus every other method on the same windows, per split and
+    horizon, with the interval of :func:`fr3d_core.stats.paired_difference` over sequences. ``windows`` is the
+    per-window table (``windows.parquet``); returns a DataFrame of :data:`PAIRED_COLUMNS` with method ids
+    (empty without ``method``)."""
     import pandas as pd
 
+    if windows.empty:
+        return pd.DataFrame(columns=PAIRED_COLUMNS)
+    method = method or role_id(windows, FR3D)
     w = windows[(windows["metric"] == metric) & (windows["region"] == region)]
     rows = []
     for (dataset, split, horizon), d in w.groupby(["dataset", "split", "horizon"], sort=False):
@@ -116,14 +149,17 @@ def paired_differences(windows, method: str = FR3D, metric: str = "abs_rel_ss", 
     return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
 
 
-def claim_checks(windows, method: str = FR3D, level: float = 0.95):
-    """The paper's claims about ``method`` checked per split on the same windows, each with the interval over
+def claim_checks(windows, level: float = 0.95):
+    """The paper's claims about the FR3D under test (role ``fr3d``) checked per split on the same windows, each with the interval over
     sequences: it beats Copy Last and CUT3R-Foresight at the two longest horizons (AbsRel, scale & shift), its
     error grows from each horizon to the next, dynamic pixels are harder than static ones (under the frame's
     alignment), and its pose ATE beats constant-velocity extrapolation. ``holds``: the point estimate has the
     claimed sign; ``resolved``: the interval excludes 0. Returns a DataFrame of :data:`CLAIM_COLUMNS`."""
     import pandas as pd
 
+    if windows.empty:
+        return pd.DataFrame(columns=CLAIM_COLUMNS)
+    method, foresight = role_id(windows, FR3D), role_id(windows, FORESIGHT)
     depth = {"metric": "abs_rel_ss", "region": "all"}
     rows = []
     for (dataset, split), w in windows.groupby(["dataset", "split"], sort=False):
@@ -131,21 +167,21 @@ def claim_checks(windows, method: str = FR3D, level: float = 0.95):
             continue
         hs = _horizons(w)
         checks = []  # (claim, horizon label, a, b, sign of the difference a - b that the claim predicts)
-        for base in ("Copy Last", FORESIGHT):
-            checks += [(f"beats {base} (AbsRel)", h, {"method": method, "horizon": h, **depth},
-                        {"method": base, "horizon": h, **depth}, -1) for h in hs[-2:]]
+        for base, name in ((COPY_LAST, "Copy Last"), (foresight, ROLE_NAMES[FORESIGHT])):
+            checks += [(f"beats {name} (AbsRel)", h, {"method": method, "horizon": h, **depth},
+                        {"method": base, "horizon": h, **depth}, -1) for h in hs[-2:] if base is not None]
         checks += [("error grows with the horizon (AbsRel)", f"{h0} -> {h1}", {"method": method, "horizon": h1, **depth},
                     {"method": method, "horizon": h0, **depth}, 1) for h0, h1 in zip(hs, hs[1:])]
         checks += [("dynamic regions harder than static (AbsRel)", h, {"method": method, "horizon": h, **depth,
                     "region": "dynamic"}, {"method": method, "horizon": h, **depth, "region": "static"}, 1)
                    for h in hs[-2:]]
         checks += [("pose ATE beats Const. velocity", h, {"method": method, "horizon": h, "metric": "ate"},
-                    {"method": "Const. velocity", "horizon": h, "metric": "ate"}, -1) for h in hs[-2:]]
+                    {"method": CONST_VEL, "horizon": h, "metric": "ate"}, -1) for h in hs[-2:]]
         for claim, h, a, b, sign in checks:
             r = _compare(w, a, b, level)
             if r is None:
                 continue
-            rows.append({"dataset": dataset, "split": split, "claim": f"{method} {claim}", "horizon": h,
+            rows.append({"dataset": dataset, "split": split, "method": method, "claim": f"FR3D {claim}", "horizon": h,
                          "mean": r["mean"], "lo": r["lo"], "hi": r["hi"], "n": r["n"], "sequences": r["groups"],
                          "holds": bool(sign * r["mean"] > 0), "resolved": bool(r["lo"] > 0 or r["hi"] < 0)})
     return pd.DataFrame(rows, columns=CLAIM_COLUMNS)
@@ -163,7 +199,7 @@ def claims_table(claims) -> str:
     return "\n".join(lines)
 
 
-def paired_table(paired, horizons) -> str:
+def paired_table(paired, horizons, labels: dict[str, str]) -> str:
     """Rows = baselines, columns = horizons; a cell is ``mean [lo, hi]``, bold where the interval lies below 0."""
     lines = ["| Method | " + " | ".join(f"@{h}" for h in horizons) + " |", "|---|" + "---|" * len(horizons)]
     for base in method_order(paired["baseline"].unique()):
@@ -176,7 +212,7 @@ def paired_table(paired, horizons) -> str:
             m, lo, hi = (float(r[k].iloc[0]) for k in ("mean", "lo", "hi"))
             s = _interval(m, lo, hi)
             cells.append(f"**{s}**" if hi < 0 else s)
-        lines.append(f"| {base} | " + " | ".join(cells) + " |")
+        lines.append(f"| {labels.get(base, base)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -195,84 +231,122 @@ def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str
         d = df[df["split"] == split]
         if d.empty:
             continue
-        hs = _horizons(d)
-        nwin = int(d[(d["method"] == "Oracle") & (d["metric"] == "abs_rel_ss") & (d["region"] == "all")]["n"].max()
-                   if len(d[d["method"] == "Oracle"]) else 0)
-        m = (meta or {}).get(split) or {}
-        step = (f"; {'/'.join(map(str, m['frame_strides']))} frames per forecast step"
-                + (f" (students trained at {m['step_s']:.2f} s per step)" if m.get("step_s") else "")
-                if m.get("frame_strides") else "")
-        lines += [f"## {cfg.dataset} / {split} ({nwin} windows, horizons {', '.join(hs)}{step})", ""]
-        lines += ["### Depth, scale & shift", "", table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1")]), ""]
-        lines += ["### Depth, GT median scaling", "", table(d, [("abs_rel_med", "AbsRel"), ("delta1_med", "δ1")]), ""]
-        lines += ["### Camera pose", "", table(d, [("ate", "ATE"), ("rpe_t", "RPE_t"), ("rpe_r", "RPE_R")],
-                                                horizons=[h for h in hs if not d[(d["horizon"] == h) & (d["metric"] == "ate")].empty]), ""]
-        abl = [m for m in method_order(d["method"].unique()) if m in ("Oracle", "Copy Last", *STUDENT_NAMES.values())]
-        lines += ["### Ablation (paper Table 3 layout)", "",
-                  table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1"), ("ate", "ATE"), ("rpe_t", "RPE_t"),
-                            ("rpe_r", "RPE_R")], methods=abl, horizons=hs[-2:]), ""]
-        for region in ("static", "dynamic"):
-            lines += [f"### Depth on {region} regions, scale & shift (the frame's alignment)", "",
-                      table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1")], region=region), ""]
-        if FR3D in set(d["method"]):
-            gc = gap_closed(d)
-            lines += ["### Copy-Last-to-Oracle gap closed by FR3D (AbsRel, scale & shift)", "",
-                      "| " + " | ".join(gc) + " |", "|" + "---|" * len(gc), "| " + " | ".join(_fmt(v, 2) for v in gc.values()) + " |", ""]
-        pd_split = paired[paired["split"] == split] if paired is not None else None
-        if pd_split is not None and not pd_split.empty:
-            method = pd_split["method"].iloc[0]
-            n_seq = int(pd_split["sequences"].max())
-            lines += [f"### {method} minus each method: AbsRel (scale & shift) on the same windows, with the 95 % "
-                      f"interval over the {n_seq} sequences", "",
-                      "Negative = lower error than that method. The interval comes from resampling whole sequences "
-                      "(their windows are correlated); **bold** where it lies entirely below 0, i.e. where this split "
-                      "resolves the win.", "", paired_table(pd_split, [h for h in hs if h in set(pd_split["horizon"])]), ""]
-        cl_split = claims[claims["split"] == split] if claims is not None else None
-        if cl_split is not None and not cl_split.empty:
-            lines += ["### The paper's claims checked on this split", "",
-                      "Difference = the claim's left side minus its right side on the same windows (e.g. FR3D minus "
-                      "Copy Last, the error at the later minus the earlier horizon, dynamic minus static), with the "
-                      "95 % interval from resampling whole sequences. Holds: the difference has the claimed sign; "
-                      "resolved: the interval excludes 0.", "", claims_table(cl_split), ""]
-        if not d[d["metric"] == "scale_vs_oracle"].empty:
-            lines += ["### Scale drift: median depth ratio forecast / oracle", "",
-                      table(d[d["method"] != "Oracle"], [("scale_vs_oracle", "scale")], bold_best=False), ""]
-        dis = d[d["metric"].str.startswith("logdepth_change")]
-        if not dis.empty:
-            lines += [f"### Fixed-camera disentanglement (static-camera sequences): mean |log depth ratio| (%) vs the "
-                      f"{hs[0]} forecast", ""]
-            for region in ("static", "dynamic"):
-                lines += [f"{region} regions:", "",
-                          table(dis, [("logdepth_change_pct", "raw"), ("logdepth_change_pct_aligned", "scale-aligned")],
-                                region=region, horizons=[h for h in hs[1:]], bold_best=False), ""]
-        sh = d[d["metric"] == "shape_chamfer"]
-        if not sh.empty:
-            lines += ["### Shape stability of dynamic instances: Chamfer between consecutive horizons (m)", "",
-                      "| Method | Chamfer | instances |", "|---|---|---|"]
-            for m in method_order(sh["method"].unique()):
-                r = sh[sh["method"] == m]
-                lines.append(f"| {m} | {_fmt(float(r['value'].iloc[0]), 4)} | {int(r['n'].iloc[0])} |")
-            lines.append("")
-    if runtime:
-        lines += ["## Runtime (4 context + 10 forecast frames)", "", "| preset | device | context step (ms) | "
-                  "forecast step (ms) | head decode (ms) | total (s) | peak memory (MB) |", "|---|---|---|---|---|---|---|"]
-        for name, r in runtime.items():
-            lines.append(f"| {name} | {r['device']} | {r['context_step_ms']:.1f} | {r['forecast_step_ms']:.1f} | "
-                         f"{r['decode_ms']:.1f} | {r['total_s']:.2f} | {r['peak_mb']:.0f} |")
-        lines.append("")
+        lines += _split_heading(d, cfg.dataset, split, (meta or {}).get(split) or {})
+        lines += _method_tables(d)
+        lines += _comparisons(d, _of_split(paired, split), _of_split(claims, split))
+        lines += _stability_tables(d)
+    lines += _runtime_table(runtime or {})
     if figures:
         lines += ["## Pictures", ""] + [f"![{f.stem}]({f.as_posix()})" for f in figures] + [""]
     return "\n".join(lines)
 
 
+def _of_split(df, split: str):
+    return df[df["split"] == split] if df is not None and not df.empty else None
+
+
+def _split_heading(d, dataset: str, split: str, m: dict) -> list[str]:
+    orc = d[(d["method"] == ORACLE) & (d["metric"] == "abs_rel_ss") & (d["region"] == "all")]
+    nwin = int(orc["n"].max()) if len(orc) else 0
+    step = (f"; {'/'.join(map(str, m['frame_strides']))} frames per forecast step"
+            + (f" (students trained at {m['step_s']:.2f} s per step)" if m.get("step_s") else "")
+            if m.get("frame_strides") else "")
+    return [f"## {dataset} / {split} ({nwin} windows, horizons {', '.join(_horizons(d))}{step})", ""]
+
+
+def _method_tables(d) -> list[str]:
+    """Depth under both alignments, pose, the ablation layout, and depth per region."""
+    hs = _horizons(d)
+    pose_hs = [h for h in hs if not d[(d["horizon"] == h) & (d["metric"] == "ate")].empty]
+    abl = [m for m in method_order(d["method"].unique()) if m in (ORACLE, COPY_LAST) or m not in BASELINE_IDS]
+    lines = ["### Depth, scale & shift", "", table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1")]), ""]
+    lines += ["### Depth, GT median scaling", "", table(d, [("abs_rel_med", "AbsRel"), ("delta1_med", "δ1")]), ""]
+    lines += ["### Camera pose", "", table(d, [("ate", "ATE"), ("rpe_t", "RPE_t"), ("rpe_r", "RPE_R")],
+                                            horizons=pose_hs), ""]
+    lines += ["### Ablation (paper Table 3 layout)", "",
+              table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1"), ("ate", "ATE"), ("rpe_t", "RPE_t"),
+                        ("rpe_r", "RPE_R")], methods=abl, horizons=hs[-2:]), ""]
+    for region in ("static", "dynamic"):
+        lines += [f"### Depth on {region} regions, scale & shift (the frame's alignment)", "",
+                  table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1")], region=region), ""]
+    return lines
+
+
+def _comparisons(d, paired, claims) -> list[str]:
+    """The gap the FR3D under test closes, its paired differences and the claims checked."""
+    lines, labels, fr3d = [], labels_of(d), role_id(d, FR3D)
+    if fr3d is not None:
+        gc = gap_closed(d, method=fr3d)
+        lines += [f"### Copy-Last-to-Oracle gap closed by {labels[fr3d]} (AbsRel, scale & shift)", "",
+                  "| " + " | ".join(gc) + " |", "|" + "---|" * len(gc),
+                  "| " + " | ".join(_fmt(v, 2) for v in gc.values()) + " |", ""]
+    if paired is not None and not paired.empty:
+        method = paired["method"].iloc[0]
+        n_seq = int(paired["sequences"].max())
+        hs = [h for h in _horizons(d) if h in set(paired["horizon"])]
+        lines += [f"### {labels.get(method, method)} minus each method: AbsRel (scale & shift) on the same windows, "
+                  f"with the 95 % interval over the {n_seq} sequences", "",
+                  "Negative = lower error than that method. The interval comes from resampling whole sequences "
+                  "(their windows are correlated); **bold** where it lies entirely below 0, i.e. where this split "
+                  "resolves the win.", "", paired_table(paired, hs, labels), ""]
+    if claims is not None and not claims.empty:
+        method = claims["method"].iloc[0]
+        lines += [f"### The paper's claims checked on this split (FR3D = {labels.get(method, method)})", "",
+                  "Difference = the claim's left side minus its right side on the same windows (e.g. FR3D minus "
+                  "Copy Last, the error at the later minus the earlier horizon, dynamic minus static), with the "
+                  "95 % interval from resampling whole sequences. Holds: the difference has the claimed sign; "
+                  "resolved: the interval excludes 0.", "", claims_table(claims), ""]
+    return lines
+
+
+def _stability_tables(d) -> list[str]:
+    """Scale drift, fixed-camera disentanglement and the shape stability of moving instances."""
+    lines, hs = [], _horizons(d)
+    if not d[d["metric"] == "scale_vs_oracle"].empty:
+        lines += ["### Scale drift: median depth ratio forecast / oracle", "",
+                  table(d[d["method"] != ORACLE], [("scale_vs_oracle", "scale")], bold_best=False), ""]
+    dis = d[d["metric"].str.startswith("logdepth_change")]
+    if not dis.empty:
+        lines += [f"### Fixed-camera disentanglement (static-camera sequences): mean |log depth ratio| (%) vs the "
+                  f"{hs[0]} forecast", ""]
+        for region in ("static", "dynamic"):
+            lines += [f"{region} regions:", "",
+                      table(dis, [("logdepth_change_pct", "raw"), ("logdepth_change_pct_aligned", "scale-aligned")],
+                            region=region, horizons=list(hs[1:]), bold_best=False), ""]
+    sh = d[d["metric"] == "shape_chamfer"]
+    if not sh.empty:
+        labels = labels_of(d)
+        lines += ["### Shape stability of dynamic instances: Chamfer between consecutive horizons (m)", "",
+                  "| Method | Chamfer | instances |", "|---|---|---|"]
+        for m in method_order(sh["method"].unique()):
+            r = sh[sh["method"] == m]
+            lines.append(f"| {labels.get(m, m)} | {_fmt(float(r['value'].iloc[0]), 4)} | {int(r['n'].iloc[0])} |")
+        lines.append("")
+    return lines
+
+
+def _runtime_table(runtime: dict) -> list[str]:
+    if not runtime:
+        return []
+    lines = ["## Runtime (4 context + 10 forecast frames)", "", "| preset | device | context step (ms) | "
+             "forecast step (ms) | head decode (ms) | total (s) | peak memory (MB) |", "|---|---|---|---|---|---|---|"]
+    for name, r in runtime.items():
+        lines.append(f"| {name} | {r['device']} | {r['context_step_ms']:.1f} | {r['forecast_step_ms']:.1f} | "
+                     f"{r['decode_ms']:.1f} | {r['total_s']:.2f} | {r['peak_mb']:.0f} |")
+    return lines + [""]
+
+
 def headline(df, split: str) -> dict:
-    """A few numbers for logs and closing notes: AbsRel (ss) per method at each horizon of a split."""
+    """A few numbers for logs and closing notes: AbsRel (ss) per method label at each horizon of a split."""
     d = df[(df["split"] == split) & (df["metric"] == "abs_rel_ss") & (df["region"] == "all")]
-    return {m: {h: round(_value(d, method=m, horizon=h), 4) for h in _horizons(d)} for m in method_order(d["method"].unique())}
+    labels = labels_of(d) if len(d) else {}
+    return {labels.get(m, m): {h: round(_value(d, method=m, horizon=h), 4) for h in _horizons(d)}
+            for m in method_order(d["method"].unique())}
 
 
-__all__ = ["CLAIM_COLUMNS", "FR3D", "FORESIGHT", "PAIRED_COLUMNS", "STUDENT_NAMES", "claim_checks", "claims_table",
-           "gap_closed", "headline", "method_order", "paired_differences", "paired_table", "render_report", "table"]
+__all__ = ["CLAIM_COLUMNS", "PAIRED_COLUMNS", "STUDENT_LABELS", "claim_checks", "claims_table", "gap_closed",
+           "headline", "labels_of", "method_order", "paired_differences", "paired_table", "render_report",
+           "role_id", "student_label", "table"]
 
 
 def combine_reports(reports, out=None) -> str:

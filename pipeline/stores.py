@@ -64,10 +64,8 @@ def teacher_identity(weights: str | os.PathLike | None = None) -> TeacherIdentit
     if key in _IDENTITIES:
         return _IDENTITIES[key]
     memo_file = paths.cache_root() / IDENTITY_FILE
-    memo = _read_memo(memo_file)
-    if key in memo:
-        ident = TeacherIdentity(TeacherConfig.from_dict(memo[key]["config"]), memo[key]["sha256"], path)
-    else:
+    ident = _remembered(_read_memo(memo_file).get(key), path)
+    if ident is None:
         model = frozen_teacher(path)
         config = read_teacher_header(path)[0] if path.suffix == ".safetensors" else model.config
         ident = TeacherIdentity(config, weights_sha256(model), path)
@@ -79,9 +77,18 @@ def teacher_identity(weights: str | os.PathLike | None = None) -> TeacherIdentit
 
 def _read_memo(path: Path) -> dict:
     try:
-        return json.loads(path.read_text())
+        memo = json.loads(path.read_text())
     except (OSError, ValueError):
         return {}  # absent or unreadable: it is only a memo, hashing again is always right
+    return memo if isinstance(memo, dict) else {}
+
+
+def _remembered(entry, path: Path) -> TeacherIdentity | None:
+    """The identity a memo entry holds; None where there is none or it is malformed (then hash again)."""
+    try:
+        return TeacherIdentity(TeacherConfig.from_dict(entry["config"]), str(entry["sha256"]), path)
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def input_crop(dataset: str, split: str, config: TeacherConfig, long_side: int | None = None) -> CropRecord:

@@ -5,7 +5,7 @@ config and of the token stores' identities, so another config or another teacher
 
     config.json         the resolved StudentTrainConfig, the stores and their identities
     loss.csv, loss.png  step, lr, horizon, loss parts (training_run layout)
-    checkpoints/        resumable: model.safetensors + training_state.pt (optimiser, step, RNG)
+    checkpoints/        resumable: model.safetensors + training_state.pt (optimiser, step, RNG, running means)
     student.safetensors the final weights (config, variant and teacher hash in the metadata)
 
 Every step draws its global batch of windows from a generator seeded by (seed, step) and its horizon
@@ -17,26 +17,25 @@ Autoregressive variants (A4, A6) train on windows of context + k frames, k drawn
 student first rolls k - 1 steps from the teacher's context without gradients, so the context of the
 graded step holds k - 1 of its own predictions, as at test time.
 
-Multi-process: ``torchrun --nproc_per_node N -m pipeline.train_student --config run.json`` (gloo on CPU,
-nccl on GPU).
+The loop (schedule, accumulation, logging, checkpoints, ctrl-C / SIGTERM) is ``pipeline.training_run``'s;
+``device`` ("cpu", "cuda", "cuda:N") is not part of the key. Multi-process: ``torchrun --nproc_per_node N -m
+pipeline.train_student --config run.json`` (gloo on CPU; nccl on CUDA, one GPU per rank).
 """
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
-import math
 import os
 import sys
-import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
+from torch.nn.parallel import DistributedDataParallel
 
 import cache_schema.token_store as TS
 from fr3d_core.losses.distill import DistillLossWeights, distill_loss
@@ -45,9 +44,12 @@ from fr3d_core.student.config import VARIANTS, for_tokens, get_preset, get_varia
 from fr3d_core.student.model import Forecaster
 from pipeline import paths
 from pipeline.atomic import write_json
+from pipeline.devices import resolve_device
+from pipeline.schedules import Schedule
 from pipeline.stores import resolve_stores
-from pipeline.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
-from pipeline.training_run import MetricsLog, RunningMeans, last_checkpoint, plot_loss, save_checkpoint
+from pipeline.token_windows import TokenWindows, batch_indices, token_statistics
+from pipeline.training_run import (MetricsLog, MetricsSpec, TrainingLoop, configure_torch, last_checkpoint,
+                                   resume_checkpoint)
 
 
 @dataclass
@@ -85,6 +87,7 @@ class StudentTrainConfig:
     keep_checkpoints: int = 2
     prefetch: int = 2
     threads: int | None = None
+    device: str = "cpu"  # cpu, cuda or cuda:N (under torchrun each rank takes GPU LOCAL_RANK)
     out: str | None = None
 
 
@@ -94,8 +97,8 @@ class StudentTrainConfig:
 def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
     """Hash of everything that decides the result: the config (minus logging/placement) and the stores."""
     d = asdict(cfg)
-    for k in ("out", "log_every", "checkpoint_every", "keep_checkpoints", "prefetch", "threads", "train",
-              "teacher_weights"):
+    for k in ("out", "log_every", "checkpoint_every", "keep_checkpoints", "prefetch", "threads", "device",
+              "train", "teacher_weights"):
         d.pop(k)
     d["stores"] = [{k: a.get(k) for k in ("dataset", "split", "weights_sha256", "input_size",
                                           "manifest_fingerprint")} for a in store_attrs]
@@ -107,14 +110,6 @@ def run_dir(cfg: StudentTrainConfig, store_attrs: list[dict]) -> Path:
         return Path(cfg.out)
     v = get_variant(cfg.variant)
     return paths.cache_root() / "students" / v.name / f"{cfg.preset}-{run_key(cfg, store_attrs)}"
-
-
-def lr_at(step: int, cfg: StudentTrainConfig) -> float:
-    """Linear warmup, then cosine decay to ``min_lr_ratio * lr`` at the last step."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    p = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
-    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
 
 
 def horizons_at(step: int, cfg: StudentTrainConfig, n: int | None = None) -> np.ndarray:
@@ -148,7 +143,7 @@ def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
     """
     N = model.config.context
     B = spatial.shape[0]
-    ks = torch.as_tensor(np.broadcast_to(np.asarray(k, dtype=np.int64), (B,)).copy())
+    ks = torch.as_tensor(np.broadcast_to(np.asarray(k, dtype=np.int64), (B,)).copy(), device=spatial.device)
     zp, sp = model.normalise(pose, spatial)
     ctx_z, ctx_s = zp[:, :N], sp[:, :N]
     if int(ks.max()) > 1:
@@ -159,22 +154,23 @@ def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
                 z, s = model.step(ctx_z[act], ctx_s[act])
                 ctx_z[act] = torch.cat([ctx_z[act, 1:], z[:, None]], 1)
                 ctx_s[act] = torch.cat([ctx_s[act, 1:], s[:, None]], 1)
-    rows = torch.arange(B)
+    rows = torch.arange(B, device=spatial.device)
     tgt_z, tgt_s = zp[rows, N + ks - 1], sp[rows, N + ks - 1]
     pred_z, pred_s = (forward or model)(torch.cat([ctx_z, tgt_z[:, None]], 1), torch.cat([ctx_s, tgt_s[:, None]], 1))
     return distill_loss(pred_z if model.config.pose_stream else None, pred_s, tgt_z, tgt_s, weights)
 
 
-def _setup_distributed() -> tuple[int, int, torch.device]:
+def _setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
+    """(rank, world size, device) of this process. Data-parallel ranks (torchrun sets WORLD_SIZE > 1) on
+    CUDA each take GPU LOCAL_RANK and talk over nccl; on CPU over gloo."""
+    device = resolve_device(device_name)
     world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
     if world > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
-    rank = dist.get_rank() if dist.is_initialized() else 0
-    if torch.cuda.is_available():
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        torch.cuda.set_device(local)
-        return rank, world, torch.device("cuda", local)
-    return rank, world, torch.device("cpu")
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return (dist.get_rank() if dist.is_initialized() else 0), world, device
 
 
 def build_model(cfg: StudentTrainConfig, windows: TokenWindows, log=print) -> Forecaster:
@@ -196,131 +192,122 @@ def build_model(cfg: StudentTrainConfig, windows: TokenWindows, log=print) -> Fo
     return model
 
 
+def _rng_state(device: torch.device) -> dict:
+    """The RNG states dropout draws from, for a checkpoint."""
+    state = {"torch_rng": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda_rng"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _restore_rng(state: dict, device: torch.device) -> None:
+    torch.set_rng_state(state["torch_rng"])
+    if device.type == "cuda" and "cuda_rng" in state:
+        torch.cuda.set_rng_state(state["cuda_rng"], device)
+
+
+def _context(cfg: StudentTrainConfig) -> int:
+    """Context frames N of the configured student."""
+    return cfg.model_overrides.get("context", get_preset(cfg.preset).context)
+
+
+def _micro_batches(windows: TokenWindows, cfg: StudentTrainConfig, rank: int, world: int, step: int) -> list:
+    """This rank's share of ``step``'s global batch as ``accum`` micro-batches of (k (b,), pose (b, L, C_z),
+    spatial (b, L, h, w, C_s)) numpy arrays, L = context + the micro-batch's longest horizon."""
+    N = _context(cfg)
+    idx = batch_indices(len(windows), cfg.batch, cfg.seed, step)[rank::world]
+    ks = horizons_at(step, cfg)[rank::world]
+    return [(kp, *windows.read(part, N + int(kp.max())))
+            for part, kp in zip(np.array_split(idx, cfg.accum), np.array_split(ks, cfg.accum))]
+
+
+def _mean_horizon(micro: list) -> dict[str, float]:
+    return {"horizon": float(np.mean(np.concatenate([k for k, _, _ in micro])))}
+
+
+def _metrics(cfg: StudentTrainConfig) -> MetricsSpec:
+    v = get_variant(cfg.variant)
+    return MetricsSpec(desc=f"train-student {v.name}", title=f"student {v.name} ({v.label})",
+                       columns=("horizon", "loss", "spatial", "pose", "grad_norm"),
+                       plot=("loss", "spatial", "pose"), bar=(("loss", "loss"), ("k", "horizon")),
+                       rate=("windows_per_s", cfg.batch))
+
+
+def _write_config(run: Path, cfg: StudentTrainConfig, windows: TokenWindows, model: Forecaster) -> None:
+    run.mkdir(parents=True, exist_ok=True)
+    write_json(run / "config.json", {"config": asdict(cfg), "stores": [str(s) for s in windows.stores],
+                                     "variant": asdict(get_variant(cfg.variant)),
+                                     "model": model.config.to_dict(), "key": run_key(cfg, windows.attrs)})
+
+
+def _weights_info(cfg: StudentTrainConfig, windows: TokenWindows) -> dict:
+    """The metadata the weights files carry."""
+    variant = get_variant(cfg.variant)
+    return {"variant": variant.name, "label": variant.label,
+            "teacher_weights_sha256": windows.token_attrs["weights_sha256"],
+            "train": [str(s) for s in windows.stores], "steps": cfg.steps, "frame_stride": cfg.frame_stride,
+            "step_s": cfg.frame_stride * windows.frame_interval_s()}
+
+
 def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> dict:
-    """Train (or resume) one student; returns the run folder, final weights and the last logged losses."""
-    rank, world, device = _setup_distributed()
+    """Train (or resume) one student; returns the run folder, final weights and the last logged losses.
+
+    Raises:
+        Interrupted: on ctrl-C / SIGTERM, with a checkpoint of the last completed step kept.
+    """
+    rank, world, device = _setup_distributed(cfg.device)
     if cfg.batch % (world * cfg.accum):
         raise ValueError(f"batch {cfg.batch} must be divisible by ranks x accum = {world} x {cfg.accum}")
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    torch.set_flush_denormal(True)  # denormals late in training are very slow on x86 CPUs
-    stores = resolve_stores(cfg.train, cfg.teacher_weights)
-    variant = get_variant(cfg.variant)
-    N = cfg.model_overrides.get("context", get_preset(cfg.preset).context)
+    configure_torch(cfg.threads)
     # One window set for every variant (long enough for the longest rollout), so ablations see the same data.
-    windows = TokenWindows(stores, max_length=N + cfg.max_horizon, stride=cfg.frame_stride)
+    stores = resolve_stores(cfg.train, cfg.teacher_weights)
+    windows = TokenWindows(stores, max_length=_context(cfg) + cfg.max_horizon, stride=cfg.frame_stride)
     run = run_dir(cfg, windows.attrs)
     model = build_model(cfg, windows, log).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
-    start = 0
-    if (ck := last_checkpoint(run)) is not None:
-        folder, state = ck
-        model.load_state_dict(load_student(folder / "model.safetensors")[0].state_dict())
-        opt.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
-        start = int(state["step"])
-        log(f"resuming from step {start}")
+    state = resume_checkpoint(run, lambda p: model.load_state_dict(load_student(p)[0].state_dict()), opt, log)
+    if state:
+        _restore_rng(state, device)
     if rank == 0:
-        run.mkdir(parents=True, exist_ok=True)
-        write_json(run / "config.json", {"config": asdict(cfg), "stores": [str(s) for s in stores],
-                                         "variant": asdict(variant), "model": model.config.to_dict(),
-                                         "key": run_key(cfg, windows.attrs)})
-    info = {"variant": variant.name, "label": variant.label, "teacher_weights_sha256":
-            windows.token_attrs["weights_sha256"], "train": [str(s) for s in stores], "steps": cfg.steps,
-            "frame_stride": cfg.frame_stride, "step_s": cfg.frame_stride * windows.frame_interval_s()}
+        _write_config(run, cfg, windows, model)
+    info = _weights_info(cfg, windows)
     forward = model
     if world > 1:
-        forward = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        forward = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
 
-    fields = ["step", "lr", "seconds", "horizon", "loss", "spatial", "pose", "grad_norm", "windows_per_s"]
-    metrics = MetricsLog(run / "loss.csv", fields, start) if rank == 0 else None
+    def micro_loss(micro) -> tuple[torch.Tensor, dict]:
+        k, pose, spatial = micro
+        return window_loss(model, torch.from_numpy(pose).to(device), torch.from_numpy(spatial).to(device), k,
+                           cfg.loss, forward)
 
-    def make(step: int):
-        idx = batch_indices(len(windows), cfg.batch, cfg.seed, step)[rank::world]
-        ks = horizons_at(step, cfg)[rank::world]
-        return [(kp, *windows.read(part, N + int(kp.max())))
-                for part, kp in zip(np.array_split(idx, cfg.accum), np.array_split(ks, cfg.accum))]
-
-    def write_model(p: Path) -> None:
-        save_student(model, p, info)
-
-    model.train()
-    bar = tqdm(total=cfg.steps, initial=start, desc=f"train-student {variant.name}", unit="step",
-               disable=not progress or rank != 0)
-    t_start = time.perf_counter()
-    last: dict = {}
-    acc = RunningMeans()
-    prefetch = Prefetcher(make, range(start, cfg.steps), depth=cfg.prefetch)
-    try:
-        for step, micro in prefetch:
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step, cfg)
-            opt.zero_grad(set_to_none=True)
-            parts_sum: dict[str, float] = {}
-            for j, (k, pose, spatial) in enumerate(micro):
-                pose, spatial = torch.from_numpy(pose).to(device), torch.from_numpy(spatial).to(device)
-                sync = j == len(micro) - 1 or world == 1
-                ctx = forward.no_sync() if (world > 1 and not sync) else contextlib.nullcontext()
-                with ctx:
-                    loss, parts = window_loss(model, pose, spatial, k, cfg.loss, forward)
-                    (loss / cfg.accum).backward()
-                for key, v in parts.items():
-                    parts_sum[key] = parts_sum.get(key, 0.0) + v / cfg.accum
-            if not math.isfinite(parts_sum["loss"]):
-                raise FloatingPointError(f"non-finite student loss at step {step}: {parts_sum}")
-            gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
-            opt.step()
-            k_mean = float(np.mean(np.concatenate([kp for kp, _, _ in micro])))
-            acc.add({**parts_sum, "grad_norm": gn, "horizon": k_mean})
-            bar.update(1)
-            if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-                last = acc.pop()
-                elapsed = time.perf_counter() - t_start
-                if metrics is not None:
-                    metrics.append({"step": step + 1, "lr": f"{lr_at(step, cfg):.3e}", "seconds": f"{elapsed:.1f}",
-                                    **{key: f"{v:.6f}" for key, v in last.items()},
-                                    "windows_per_s": f"{(step + 1 - start) * cfg.batch / elapsed:.1f}"})
-                bar.set_postfix(loss=f"{last['loss']:.4f}", k=f"{k_mean:.1f}")
-                if (step + 1) % (cfg.log_every * 10) == 0 and rank == 0:
-                    log(f"step {step + 1}/{cfg.steps}: " + ", ".join(f"{key} {v:.4f}" for key, v in last.items()))
-            if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
-                if rank == 0:
-                    save_checkpoint(run, step + 1, write_model,
-                                    {"optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state()},
-                                    cfg.keep_checkpoints)
-                if world > 1:
-                    dist.barrier()
-    finally:
-        prefetch.close()
-        bar.close()
-    final = run / "student.safetensors"
-    if rank == 0:
-        save_student(model, final, info)
-        plot_loss(run / "loss.csv", run / "loss.png", ("loss", "spatial", "pose"), f"student {variant.name} ({variant.label})")
-    return {"run": str(run), "weights": str(final), "variant": variant.name, "steps": cfg.steps, "last": last,
-            "seconds": time.perf_counter() - t_start, "rank": rank, "world": world}
+    loop = TrainingLoop(cfg, run, model, opt, partial(_micro_batches, windows, cfg, rank, world), micro_loss,
+                        lambda p: save_student(model, p, info), _metrics(cfg),
+                        extra_state=partial(_rng_state, device), batch_stats=_mean_horizon,
+                        prefetch=cfg.prefetch, ddp=forward if world > 1 else None, rank=rank)
+    r = loop.train(state, run / "student.safetensors", progress, log)
+    return {**r, "variant": get_variant(cfg.variant).name, "rank": rank, "world": world}
 
 
 # Named recipes. "demo" is what `make demo` / `make train` run on the synthetic caches; the paper's two
 # stages are here so a GPU user gets them by name.
-SCHEDULES: dict[str, dict] = {
-    "demo": {"about": "minutes per variant on 2 CPU cores (make demo / make train)",
-             "steps": 400, "batch": 16, "lr": 1e-3, "warmup_steps": 20, "min_lr_ratio": 0.02},
-    "long": {"about": "about 10x the demo (make train-long)",
-             "steps": 3000, "batch": 16, "lr": 5e-4, "warmup_steps": 100, "min_lr_ratio": 0.02},
-    "paper-pretrain": {"about": "paper pretraining: lr 1e-4, cosine, effective batch 32",
-                       "steps": 100_000, "batch": 32, "lr": 1e-4, "warmup_steps": 1000},
-    "paper-finetune": {"about": "paper finetuning at a second resolution: lr 5e-5 (pass --init)",
-                       "steps": 20_000, "batch": 32, "lr": 5e-5, "warmup_steps": 500},
-}
+SCHEDULES: dict[str, Schedule] = {s.name: s for s in (
+    Schedule("demo", "minutes per variant on 2 CPU cores (make demo / make train)",
+             steps=400, batch=16, lr=1e-3, warmup_steps=20, min_lr_ratio=0.02),
+    Schedule("long", "about 10x the demo (make train-long)",
+             steps=3000, batch=16, lr=5e-4, warmup_steps=100, min_lr_ratio=0.02),
+    Schedule("paper-pretrain", "paper pretraining: lr 1e-4, cosine, effective batch 32",
+             steps=100_000, batch=32, lr=1e-4, warmup_steps=1000),
+    Schedule("paper-finetune", "paper finetuning at a second resolution: lr 5e-5 (pass --init)",
+             steps=20_000, batch=32, lr=5e-5, warmup_steps=500),
+)}
 
 
 def schedule_config(variant: str, schedule: str = "demo", **overrides) -> StudentTrainConfig:
     """The StudentTrainConfig of ``variant`` trained with a named schedule (fields overridable)."""
     if schedule not in SCHEDULES:
         raise ValueError(f"unknown schedule {schedule!r}; known: {', '.join(SCHEDULES)}")
-    fields = {k: v for k, v in SCHEDULES[schedule].items() if k != "about"}
-    return StudentTrainConfig(variant=get_variant(variant).name, **{**fields, **overrides})
+    fields = {**SCHEDULES[schedule].fields(), **overrides}
+    return StudentTrainConfig(variant=get_variant(variant).name, **fields)
 
 
 def expand_variants(names) -> list[str]:
@@ -346,6 +333,7 @@ def launch_torchrun(cfg: StudentTrainConfig, nproc: int, log=print) -> dict:
     import subprocess
     import tempfile
 
+    resolve_device(cfg.device)  # an absent GPU is one line here, not a traceback from every rank
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
         json.dump({"config": asdict(cfg)}, f)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",

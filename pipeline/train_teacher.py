@@ -11,20 +11,18 @@ Run layout under ``<out>`` (default ``$FR3D_CACHE/teacher/<preset>``)::
 
 Windows of consecutive frames (lengths drawn from ``window_lengths``, ``frames_per_step`` frames per
 step) are drawn from a generator seeded by (seed, step), so a resumed run sees exactly the batches an
-uninterrupted one would.
+uninterrupted one would. The loop (schedule, logging, checkpoints, ctrl-C) is ``pipeline.training_run``'s.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from fr3d_core import rigid
 from fr3d_core.losses.teacher import TeacherLossWeights, teacher_loss
@@ -33,9 +31,10 @@ from fr3d_core.teacher.config import get_preset
 from fr3d_core.teacher.model import Teacher
 from pipeline import paths
 from pipeline.atomic import write_json
+from pipeline.devices import autocast, resolve_device
 from pipeline.frames import load_sequences, prepare_for_teacher
 from pipeline.ingest import dataset_root_of, load_manifest
-from pipeline.training_run import MetricsLog, RunningMeans, last_checkpoint, plot_loss, save_checkpoint
+from pipeline.training_run import MetricsSpec, TrainingLoop, configure_torch, resume_checkpoint
 
 
 @dataclass
@@ -54,7 +53,9 @@ class TeacherTrainConfig:
     warmup_steps: int = 100
     weight_decay: float = 0.05
     grad_clip: float = 1.0
-    bf16: bool = False  # bf16 autocast gave no real gain here (1.7 vs 1.8 s per step quiet; far slower under load)
+    # Reduced precision: bf16 autocast of the forward on CUDA. CPU always trains in fp32: bf16 autocast gave
+    # no real gain on this CPU class (1.7 vs 1.8 s per step quiet; far slower under load).
+    bf16: bool = False
     flip: bool = True
     brightness_jitter: float = 0.2  # images scaled by a gain in [1 - j, 1 + j] per window
     seed: int = 0
@@ -62,6 +63,7 @@ class TeacherTrainConfig:
     checkpoint_every: int = 250
     keep_checkpoints: int = 2
     threads: int | None = None
+    device: str = "cpu"  # cpu, cuda or cuda:N
     out: str | None = None
     loss: TeacherLossWeights = field(default_factory=TeacherLossWeights)
 
@@ -130,85 +132,56 @@ def make_batch(seqs: list[dict], cfg: TeacherTrainConfig, step: int) -> dict[str
     }
 
 
-def lr_at(step: int, cfg: TeacherTrainConfig) -> float:
-    """Linear warmup, then cosine decay to min_lr_ratio * lr."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    p = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
-    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+def build_teacher(cfg: TeacherTrainConfig, log=print) -> Teacher:
+    """The teacher to train: the preset (with ``model_overrides``) initialised from ``cfg.seed``, or the
+    ``init`` weights, unfrozen."""
+    torch.manual_seed(cfg.seed)
+    if not cfg.init:
+        return Teacher(dataclasses.replace(get_preset(cfg.preset), **cfg.model_overrides))
+    model = load_teacher(cfg.init, frozen=False)
+    log(f"fine-tuning {cfg.init} ({model.config.name})")
+    return model
+
+
+def batch_loss(model: Teacher, batch: dict[str, torch.Tensor], cfg: TeacherTrainConfig,
+               device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
+    """The loss of one :func:`make_batch` batch on ``device``: the forward in reduced precision where
+    ``cfg.bf16`` asks for it (CUDA only), the loss in fp32."""
+    batch = {k: v.to(device) for k, v in batch.items()}
+    with autocast(device, cfg.bf16):
+        out = model(batch["images"])
+    return teacher_loss({k: v.float() for k, v in out.items()}, batch, cfg.loss)
+
+
+METRICS = MetricsSpec(
+    desc="train-teacher", title="teacher training", digits=5,
+    columns=("loss", "conf_self", "conf_world", "err_self", "err_world", "log_depth", "pose_t", "pose_q",
+             "rgb"),
+    plot=("loss", "err_self", "err_world", "log_depth", "pose_t", "pose_q"),
+    bar=(("loss", "loss"), ("depth", "log_depth")),
+)
 
 
 def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> dict:
-    """Train (or resume) the teacher; returns the run folder, final weights and last losses."""
+    """Train (or resume) the teacher; returns the run folder, final weights and last losses.
+
+    Raises:
+        Interrupted: on ctrl-C / SIGTERM, with a checkpoint of the last completed step kept.
+    """
+    device = resolve_device(cfg.device)
     run = cfg.out_dir()
     run.mkdir(parents=True, exist_ok=True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    # Denormal floats (tiny activations and gradients late in training) are very slow on x86 CPUs.
-    torch.set_flush_denormal(True)
+    configure_torch(cfg.threads)
     write_json(run / "config.json", asdict(cfg))
-    torch.manual_seed(cfg.seed)
-    if cfg.init:
-        model = load_teacher(cfg.init, frozen=False)
-        mcfg = model.config
-        log(f"fine-tuning {cfg.init} ({mcfg.name})")
-    else:
-        mcfg = dataclasses.replace(get_preset(cfg.preset), **cfg.model_overrides)
-        model = Teacher(mcfg)
+    model = build_teacher(cfg, log).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
-    start = 0
-    if (ck := last_checkpoint(run)) is not None:
-        folder, state = ck
-        model.load_state_dict(load_teacher(folder / "model.safetensors").state_dict())
-        opt.load_state_dict(state["optimizer"])
-        start = int(state["step"])
-    if start:
-        log(f"resuming from step {start}")
-    if start >= cfg.steps:
+    state = resume_checkpoint(run, lambda p: model.load_state_dict(load_teacher(p).state_dict()), opt, log)
+    if state.get("step", 0) >= cfg.steps:
         log("already trained")
-    seqs = load_training_sequences(cfg.data, mcfg.long_side, log) if start < cfg.steps else []
-
-    csv_path = run / "loss.csv"
-    fields = ["step", "lr", "seconds", "loss", "conf_self", "conf_world", "err_self", "err_world", "log_depth",
-              "pose_t", "pose_q", "rgb"]
-    metrics = MetricsLog(csv_path, fields, start)
-
-    model.train()
-    bar = tqdm(total=cfg.steps, initial=start, desc="train-teacher", unit="step", disable=not progress)
-    t_start = time.perf_counter()
-    last = {}
-    acc = RunningMeans()
-    for step in range(start, cfg.steps):
-        for g in opt.param_groups:
-            g["lr"] = lr_at(step, cfg)
-        batch = make_batch(seqs, cfg, step)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            out = model(batch["images"])
-        out = {k: v.float() for k, v in out.items()}
-        loss, parts = teacher_loss(out, batch, cfg.loss)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"non-finite teacher loss at step {step}: {parts}")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
-        acc.add(parts)
-        bar.update(1)
-        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-            last = acc.pop()
-            metrics.append({"step": step + 1, "lr": f"{lr_at(step, cfg):.3e}",
-                            "seconds": f"{time.perf_counter() - t_start:.1f}",
-                            **{k: f"{last[k]:.5f}" for k in fields[3:]}})
-            bar.set_postfix(loss=f"{last['loss']:.3f}", depth=f"{last['log_depth']:.3f}")
-            if (step + 1) % (cfg.log_every * 10) == 0:
-                log(f"step {step + 1}/{cfg.steps}: " + ", ".join(f"{k} {v:.4f}" for k, v in last.items()))
-        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
-            save_checkpoint(run, step + 1, lambda p: save_teacher(model, p), {"optimizer": opt.state_dict()},
-                            cfg.keep_checkpoints)
-    bar.close()
-    final = run / "teacher.safetensors"
-    save_teacher(model, final)
-    plot_loss(csv_path, run / "loss.png", ("loss", "err_self", "err_world", "log_depth", "pose_t", "pose_q"),
-              "teacher training")
-    return {"run": str(run), "weights": str(final), "steps": cfg.steps, "last": last,
-            "seconds": time.perf_counter() - t_start}
+        seqs = []
+    else:
+        seqs = load_training_sequences(cfg.data, model.config.long_side, log)
+    loop = TrainingLoop(cfg, run, model, opt, make_batch=lambda step: [make_batch(seqs, cfg, step)],
+                        micro_loss=lambda batch: batch_loss(model, batch, cfg, device),
+                        write_model=lambda p: save_teacher(model, p), metrics=METRICS)
+    return loop.train(state, run / "teacher.safetensors", progress, log)

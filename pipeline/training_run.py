@@ -1,24 +1,46 @@
-"""The on-disk layout every training stage shares: resumable checkpoints, a CSV metrics log, a loss plot.
+"""What every training stage shares: the training loop, resumable checkpoints, a CSV metrics log, a loss plot.
 
     <run>/checkpoints/000500/{model.safetensors, training_state.pt}
     <run>/checkpoints/last -> 000500      relative symlink, switched atomically once a checkpoint is whole
     <run>/loss.csv, <run>/loss.png
 
-``training_state.pt`` holds only tensors and plain containers and is read with
+``training_state.pt`` holds only tensors and plain containers (optimiser, step, the running means of the
+metrics since the last logged row, and what the trainer adds, e.g. RNG states) and is read with
 ``torch.load(weights_only=True)``.
+
+A trainer builds its data, model and optimiser, then hands the loop callables::
+
+    state = resume_checkpoint(run, load_model, optimizer)          # {} for a fresh run
+    TrainingLoop(cfg, run, model, optimizer, make_batch, micro_loss, write_model, metrics).train(state, final)
+
+The loop sets the learning rate (:class:`pipeline.schedules.LRSchedule`), accumulates gradients over the
+step's micro-batches, clips, steps AdamW, logs, checkpoints, and on ctrl-C / SIGTERM keeps a checkpoint of
+the last completed step and raises :class:`pipeline.interrupts.Interrupted`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import math
 import os
 import shutil
-from collections.abc import Callable, Sequence
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Protocol
 
 import torch
+import torch.distributed as dist
+from tqdm import tqdm
 
 from pipeline.atomic import atomic_path
+from pipeline.interrupts import Interrupted
+from pipeline.schedules import LRSchedule
+from pipeline.token_windows import Prefetcher
 
 
 def save_checkpoint(run: Path, step: int, write_model: Callable[[Path], None], state: dict, keep: int) -> Path:
@@ -65,6 +87,17 @@ class RunningMeans:
         out = {k: v / max(self._n, 1) for k, v in self._sum.items()}
         self._sum, self._n = {}, 0
         return out
+
+    def state(self) -> dict:
+        """The sums so far, for a checkpoint (a resumed run then logs the rows an uninterrupted one would)."""
+        return {"sum": dict(self._sum), "n": self._n}
+
+    @classmethod
+    def from_state(cls, state: dict | None) -> RunningMeans:
+        means = cls()
+        if state:
+            means._sum, means._n = dict(state["sum"]), int(state["n"])
+        return means
 
 
 class MetricsLog:
@@ -114,3 +147,235 @@ def plot_loss(csv_path: Path, png_path: Path, keys: Sequence[str], title: str, l
     with atomic_path(png_path) as tmp:
         fig.savefig(tmp, dpi=100, format="png")
     plt.close(fig)
+
+
+# --------------------------------------------------------------------------------------------- the loop
+
+
+class LoopConfig(Protocol):
+    """The fields of a training config the loop reads (both trainers' configs have them)."""
+
+    steps: int
+    lr: float
+    warmup_steps: int
+    min_lr_ratio: float
+    grad_clip: float
+    log_every: int
+    checkpoint_every: int
+    keep_checkpoints: int
+
+
+@dataclass(frozen=True)
+class MetricsSpec:
+    """What a run shows and logs.
+
+    ``columns`` are the ``loss.csv`` columns after step, lr and seconds (loss parts, ``grad_norm``, or what
+    the trainer's ``batch_stats`` adds), written with ``digits`` decimals; ``rate`` (name, items per step)
+    adds a throughput column; ``bar`` pairs progress-bar labels with metrics; ``plot`` lists loss.png's
+    curves.
+    """
+
+    desc: str  # progress bar and messages, e.g. "train-teacher"
+    title: str  # of the loss plot
+    columns: tuple[str, ...]
+    plot: tuple[str, ...]
+    bar: tuple[tuple[str, str], ...] = (("loss", "loss"),)
+    digits: int = 6
+    rate: tuple[str, int] | None = None
+
+    def fields(self) -> list[str]:
+        return ["step", "lr", "seconds", *self.columns, *([self.rate[0]] if self.rate else [])]
+
+
+def configure_torch(threads: int | None) -> None:
+    """Process-wide torch settings of a training run."""
+    if threads:
+        torch.set_num_threads(threads)
+    # Denormal floats (tiny activations and gradients late in training) are very slow on x86 CPUs.
+    torch.set_flush_denormal(True)
+
+
+def resume_checkpoint(run: Path, load_model: Callable[[Path], None], optimizer: torch.optim.Optimizer,
+                      log=print) -> dict:
+    """Load the newest checkpoint of ``run`` into the model (``load_model(weights_path)``) and the optimiser;
+    returns its training state, {} when there is none."""
+    ck = last_checkpoint(run)
+    if ck is None:
+        return {}
+    folder, state = ck
+    load_model(folder / "model.safetensors")
+    optimizer.load_state_dict(state["optimizer"])
+    log(f"resuming from step {int(state['step'])}")
+    return state
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """Within the block a ctrl-C (or a SIGTERM turned into one) waits for the block's end, so an optimiser
+    update, the record of its step or a checkpoint is never left half done."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {s: h for s in (signal.SIGINT, signal.SIGTERM) if callable(h := signal.getsignal(s))}
+    caught: list[int] = []
+    for s in held:
+        signal.signal(s, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        for s, h in held.items():
+            signal.signal(s, h)
+    if caught:
+        held[caught[0]](caught[0], None)  # the usual handler: raises KeyboardInterrupt
+
+
+@dataclass
+class _Progress:
+    """Where a run stands: its last completed and last saved step, and what a checkpoint of it holds."""
+
+    start: int
+    means: RunningMeans
+    csv: MetricsLog | None
+    bar: tqdm
+    done: int = 0
+    saved: int = 0
+    extra: dict = field(default_factory=dict)  # the trainer's extra state at the end of step ``done``
+    last: dict = field(default_factory=dict)  # the last logged means
+    t0: float = field(default_factory=time.perf_counter)
+
+
+@dataclass
+class TrainingLoop:
+    """The optimisation loop both trainers run; the trainer supplies data, model and loss as callables.
+
+    Step s: lr from the config's :class:`LRSchedule`; forward + backward of each of ``make_batch(s)``'s
+    micro-batches (loss scaled by 1 / their number, so the gradient is that of their mean); grad-norm clip;
+    optimiser step. Then the means of the loss parts go to the bar and, every ``log_every`` steps, to
+    ``loss.csv``; every ``checkpoint_every`` steps and at the end a checkpoint is written.
+
+    Args:
+        make_batch: step -> this rank's micro-batches of the step, deterministic in the step (so a resumed run
+            sees the batches an uninterrupted one would).
+        micro_loss: micro-batch -> (loss tensor, float parts with "loss"); the loop calls backward.
+        write_model: writes the weights to a path (checkpoints and the final file).
+        extra_state: more checkpoint state (e.g. RNG), taken at the end of each step; the trainer restores it.
+        batch_stats: the step's micro-batches -> more metrics (e.g. the mean rollout horizon).
+        prefetch: batches made ahead on a background thread (0: made in the loop).
+        ddp: the DistributedDataParallel wrapper of ``model`` when data-parallel (gradients all-reduced with
+            the last micro-batch only); only ``rank`` 0 writes.
+    """
+
+    cfg: LoopConfig
+    run: Path
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    make_batch: Callable[[int], Sequence[Any]]
+    micro_loss: Callable[[Any], tuple[torch.Tensor, dict[str, float]]]
+    write_model: Callable[[Path], None]
+    metrics: MetricsSpec
+    extra_state: Callable[[], dict] = dict
+    batch_stats: Callable[[Sequence[Any]], dict[str, float]] | None = None
+    prefetch: int = 0
+    ddp: torch.nn.Module | None = None
+    rank: int = 0
+
+    def __post_init__(self):
+        self.schedule = LRSchedule.of(self.cfg)
+
+    def train(self, state: dict, final: Path, progress: bool = True, log=print) -> dict:
+        """Run from the checkpoint ``state`` ({}: from step 0) to the last step, then write ``final`` and the
+        loss plot. Returns run, weights, steps, last (the last logged means) and seconds.
+
+        Raises:
+            Interrupted: on ctrl-C / SIGTERM, after keeping a checkpoint of the last completed step.
+        """
+        start = int(state.get("step", 0))
+        csv_log = MetricsLog(self.run / "loss.csv", self.metrics.fields(), start) if self.rank == 0 else None
+        p = _Progress(start, RunningMeans.from_state(state.get("running")), csv_log,
+                      tqdm(total=self.cfg.steps, initial=start, desc=self.metrics.desc, unit="step",
+                           disable=not progress or self.rank != 0), done=start, saved=start)
+        self.model.train()
+        batches = self._batches(start)
+        try:
+            for step, micro in batches:
+                self._step(step, micro, p, log)
+        except KeyboardInterrupt:
+            raise self._stopped(p) from None
+        finally:
+            batches.close()
+            p.bar.close()
+        if self.rank == 0:
+            self.write_model(final)
+            plot_loss(self.run / "loss.csv", self.run / "loss.png", self.metrics.plot, self.metrics.title)
+        return {"run": str(self.run), "weights": str(final), "steps": self.cfg.steps, "last": p.last,
+                "seconds": time.perf_counter() - p.t0}
+
+    def _batches(self, start: int):
+        steps = range(start, self.cfg.steps)
+        if self.prefetch:
+            return Prefetcher(self.make_batch, steps, depth=self.prefetch)
+        return ((s, self.make_batch(s)) for s in steps)
+
+    def _step(self, step: int, micro: Sequence[Any], p: _Progress, log) -> None:
+        for g in self.optimizer.param_groups:
+            g["lr"] = self.schedule.at(step)
+        self.optimizer.zero_grad(set_to_none=True)
+        parts = self._accumulate(micro)
+        if not math.isfinite(parts["loss"]):
+            raise FloatingPointError(f"{self.metrics.desc}: non-finite loss at step {step}: {parts}")
+        gn = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip))
+        with _signals_held():
+            self.optimizer.step()
+            p.means.add({**parts, "grad_norm": gn, **(self.batch_stats(micro) if self.batch_stats else {})})
+            p.done, p.extra = step + 1, self.extra_state()
+            self._log(p, log)
+        if p.done % self.cfg.checkpoint_every == 0 or p.done == self.cfg.steps:
+            self._checkpoint(p)
+            if dist.is_available() and dist.is_initialized():
+                dist.barrier()
+
+    def _accumulate(self, micro: Sequence[Any]) -> dict[str, float]:
+        """Forward and backward of every micro-batch; the mean of their loss parts. Under DDP the gradients
+        are all-reduced once, with the last micro-batch."""
+        n, parts_sum = len(micro), {}
+        for j, batch in enumerate(micro):
+            hold = self.ddp is not None and j < n - 1
+            with self.ddp.no_sync() if hold else contextlib.nullcontext():
+                loss, parts = self.micro_loss(batch)
+                (loss / n).backward()
+            for k, v in parts.items():
+                parts_sum[k] = parts_sum.get(k, 0.0) + v / n
+        return parts_sum
+
+    def _log(self, p: _Progress, log) -> None:
+        """Advance the bar; every ``log_every`` steps a row of means (and every 10 rows a log line)."""
+        p.bar.update(1)
+        if p.done % self.cfg.log_every and p.done != self.cfg.steps:
+            return
+        spec, p.last = self.metrics, p.means.pop()
+        elapsed = time.perf_counter() - p.t0
+        p.bar.set_postfix({label: f"{p.last[key]:.4f}" for label, key in spec.bar})
+        if p.csv is not None:
+            row = {"step": p.done, "lr": f"{self.schedule.at(p.done - 1):.3e}", "seconds": f"{elapsed:.1f}",
+                   **{k: f"{v:.{spec.digits}f}" for k, v in p.last.items()}}
+            if spec.rate:
+                row[spec.rate[0]] = f"{(p.done - p.start) * spec.rate[1] / elapsed:.1f}"
+            p.csv.append(row)
+        if p.done % (self.cfg.log_every * 10) == 0 and self.rank == 0:
+            log(f"step {p.done}/{self.cfg.steps}: " + ", ".join(f"{k} {v:.4f}" for k, v in p.last.items()))
+
+    def _checkpoint(self, p: _Progress) -> None:
+        with _signals_held():
+            if self.rank == 0:
+                state = {"optimizer": self.optimizer.state_dict(), "running": p.means.state(), **p.extra}
+                save_checkpoint(self.run, p.done, self.write_model, state, self.cfg.keep_checkpoints)
+            p.saved = p.done
+
+    def _stopped(self, p: _Progress) -> Interrupted:
+        """Keep the last completed step (unless a checkpoint has it already) and say how to go on."""
+        if p.done > p.saved:
+            self._checkpoint(p)
+        kept = self.run / "checkpoints" / f"{p.saved:06d}"
+        where = (f"checkpoint kept at {kept}; resume with the same command" if p.saved
+                 else "no step completed, nothing kept; rerun the same command")
+        return Interrupted(f"{self.metrics.desc} stopped after step {p.done} of {self.cfg.steps}; {where}")

@@ -29,3 +29,17 @@ def test_render_and_ingest_flows(prefect_harness, roots):
     assert first["splits"][0]["frames"] == 12
     second = ingest_frames_flow(dataset="synthetic")
     assert [s["status"] for s in second["splits"]] == ["up to date"]
+
+
+def test_data_flows_build_their_stage_config_from_their_parameters(prefect_harness, roots):
+    """The parameters are the config's fields: lists from JSON become the config's tuples, a root or out folder
+    given as a string is used, and ``force`` rebuilds an up-to-date split."""
+    from flows.data import ingest_frames_flow, render_world_flow
+
+    out = roots[0] / "elsewhere"
+    render = render_world_flow(world="tiny", splits=["val"], workers=1, out=str(out))
+    assert render["out"] == str(out) and (out / "val" / "seq_0000" / "meta.json").is_file()
+    first = ingest_frames_flow(root=render["out"], splits=["val"])
+    assert [s["status"] for s in first["splits"]] == ["built"] and first["root"] == str(out)
+    again = ingest_frames_flow(root=render["out"], splits=["val"], force=True)
+    assert [s["status"] for s in again["splits"]] == ["built"]

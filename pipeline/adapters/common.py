@@ -1,4 +1,5 @@
-"""Helpers shared by the real-dataset adapters: derived files, image headers, parsed numbers, gaps.
+"""Helpers shared by the real-dataset adapters: derived files, manifest rows, image headers, parsed
+numbers, gaps.
 
 Derived files (projected LiDAR depth, rasterised motion masks, extracted JPEGs) are written atomically
 under the adapter's ``derived_root`` and referred to as ``derived://<relative path>``.
@@ -9,12 +10,14 @@ from __future__ import annotations
 import json
 import struct
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
 
 from cache_schema import constants as C
 from cache_schema.errors import ValidationError
+from cache_schema.manifest import FrameRecord
 from pipeline.adapters.base import SkipRecord
 from pipeline.atomic import atomic_path
 
@@ -81,6 +84,64 @@ def write_mask_png(path: Path, mask: np.ndarray) -> None:
     if not okay:  # pragma: no cover
         raise RuntimeError("PNG encoding failed")
     write_bytes(path, buf.tobytes())
+
+
+def write_derived_depth(adapter, rel: str, depth_m: np.ndarray) -> str:
+    """Write a depth image under the adapter's derived root; return its manifest path."""
+    write_depth_png(require_derived_root(adapter) / rel, depth_m)
+    return derived_uri(rel)
+
+
+def write_derived_mask(adapter, rel: str, mask: np.ndarray) -> str:
+    """Write a motion mask under the adapter's derived root; return its manifest path."""
+    write_mask_png(require_derived_root(adapter) / rel, mask)
+    return derived_uri(rel)
+
+
+# --- manifest rows --------------------------------------------------------------------------------
+
+
+def frame_record(
+    adapter,
+    split: str,
+    sequence_id: str,
+    frame_index: int,
+    *,
+    timestamp_ns: int,
+    image_path: str,
+    size: tuple[int, int],
+    intrinsics,
+    cam_to_world: np.ndarray,
+    extras: dict,
+    depth_path: str | None = None,
+    motion_mask_path: str | None = None,
+) -> FrameRecord:
+    """One camera frame's manifest row, filled as every real-dataset adapter fills it.
+
+    ``size`` is (width, height) and ``intrinsics`` (fx, fy, cx, cy) in pixels; ``depth_kind`` is
+    ``sparse`` where there is a depth path (LiDAR or annotated maps), else ``none``.
+    """
+    width, height = size
+    fx, fy, cx, cy = intrinsics
+    return FrameRecord(
+        dataset=adapter.name,
+        split=split,
+        sequence_id=sequence_id,
+        frame_index=frame_index,
+        timestamp_ns=timestamp_ns,
+        image_path=image_path,
+        width=width,
+        height=height,
+        fx=float(fx),
+        fy=float(fy),
+        cx=float(cx),
+        cy=float(cy),
+        cam_to_world=cam_to_world,
+        depth_path=depth_path,
+        depth_kind="sparse" if depth_path else "none",
+        motion_mask_path=motion_mask_path,
+        extras=extras,
+    )
 
 
 # --- image headers --------------------------------------------------------------------------------
@@ -223,6 +284,13 @@ def clock_gaps(timestamps_ns, nominal_period_s: float, where: str, factor: float
             )
         )
     return out
+
+
+def split_folders(root: Path, is_split: Callable[[Path], bool]) -> list[str]:
+    """Sorted names of the entries of ``root`` that ``is_split`` accepts; none where root is missing."""
+    if not Path(root).is_dir():
+        return []
+    return sorted(p.name for p in Path(root).iterdir() if is_split(p))
 
 
 def relpath(path: Path, root: Path) -> str:

@@ -21,6 +21,7 @@ Context/target roles from any ``*_view_idx.json`` of the split go to ``extras.vi
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -33,12 +34,12 @@ from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, re
 from pipeline.adapters.common import (
     as_matrix,
     check_rigid,
-    derived_uri,
+    frame_record,
     image_size,
     load_json,
     relpath,
-    require_derived_root,
-    write_mask_png,
+    split_folders,
+    write_derived_mask,
 )
 
 FULL_LIST = "full_list.txt"
@@ -47,17 +48,28 @@ MASKS_DIR = "binary_masks"
 VIEW_IDX_GLOB = "*_view_idx.json"
 
 
+@dataclass
+class _Clip:
+    """What every frame of a clip needs from its metadata file and the split's mask and view files."""
+
+    split: str
+    meta: Path
+    name: str  # scene_name (or the metadata file's stem): the sequence id
+    where: str
+    frames: list
+    mask_dir: Path | None
+    mask_offset: int  # 1 where the clip's masks are numbered from 00001
+    use_ts: bool  # every frame has a numeric timestamp
+    views: dict[str, dict[int, str]]
+
+
 @register_adapter
 class DynamicRE10KAdapter(DatasetAdapter):
     name = "dre10k"
     version = "1"
 
     def splits(self) -> list[str]:
-        if not self.root.is_dir():
-            return []
-        return sorted(
-            p.name for p in self.root.iterdir() if (p / FULL_LIST).is_file() or (p / METADATA_DIR).is_dir()
-        )
+        return split_folders(self.root, lambda p: (p / FULL_LIST).is_file() or (p / METADATA_DIR).is_dir())
 
     def metadata_files(self, split: str) -> list[Path]:
         """The clips' JSON files: from full_list.txt if present, else every metadata/*.json."""
@@ -135,92 +147,82 @@ class DynamicRE10KAdapter(DatasetAdapter):
         one_based = (d / "00001.npy").is_file() and not (d / "00000.npy").is_file()
         return d, 1 if one_based else 0
 
-    def _scan_clip(self, split: str, meta: Path, views, result: AdapterResult) -> None:
+    def _open_clip(self, split: str, meta: Path, views, skipped: list[SkipRecord]) -> _Clip:
+        """A clip's metadata JSON, its mask folder and view roles; a test clip without masks is reported."""
         data = load_json(meta)
         if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
             raise ValidationError(str(meta), "expected an object with a 'frames' list")
         frames = data["frames"]
-        clip = str(data.get("scene_name") or meta.stem)
-        base = clip.split("_context_")[0]  # the loader's rule for the mask folder name
-        where = f"dre10k/{split}/{clip}"
+        name = str(data.get("scene_name") or meta.stem)
+        base = name.split("_context_")[0]  # the loader's rule for the mask folder name
+        where = f"dre10k/{split}/{name}"
         mask_dir, offset = self._mask_dir(split, base)
         if split == "test" and mask_dir is None:
-            result.skipped.append(SkipRecord(where, "no binary_masks folder for this clip: no motion masks"))
+            skipped.append(SkipRecord(where, "no binary_masks folder for this clip: no motion masks"))
         use_ts = bool(frames) and all(
             isinstance(f, dict) and isinstance(f.get("timestamp"), (int, float)) for f in frames
         )
-        clip_views = views.get(clip) or views.get(base) or {}
+        clip_views = views.get(name) or views.get(base) or {}
+        return _Clip(split, meta, name, where, frames, mask_dir, offset, use_ts, clip_views)
+
+    def _scan_clip(self, split: str, meta: Path, views, result: AdapterResult) -> None:
+        clip = self._open_clip(split, meta, views, result.skipped)
         k = 0
-        for i, f in enumerate(frames):
-            fwhere = f"{meta}: frames[{i}]"
-            if not isinstance(f, dict) or "image_path" not in f:
-                raise ValidationError(fwhere, "missing field 'image_path'")
-            if "fxfycxcy" not in f:
-                raise ValidationError(fwhere, "missing field 'fxfycxcy'")
-            fx, fy, cx, cy = as_matrix(f["fxfycxcy"], (4,), fwhere, "fxfycxcy")
-            if "w2c" in f:
-                c2w = rigid.invert(check_rigid(as_matrix(f["w2c"], (4, 4), fwhere, "w2c"), fwhere, "w2c"))
-            elif "transform_matrix" in f:
-                c2w = check_rigid(
-                    as_matrix(f["transform_matrix"], (4, 4), fwhere, "transform_matrix"),
-                    fwhere,
-                    "transform_matrix",
-                )
-            else:
-                raise ValidationError(fwhere, "missing field 'w2c' (or 'transform_matrix')")
-            img = _normalise(meta.parent / f["image_path"])  # lexical: the manifest path must stay under root
-            try:
-                rel_img = relpath(img, self.root)
-            except ValueError:
-                raise ValidationError(
-                    fwhere, f"image_path {f['image_path']!r} leaves the dataset root"
-                ) from None
-            if not img.is_file():
-                result.skipped.append(SkipRecord(f"{where} frame {i}", f"image {f['image_path']} missing"))
-                continue
-            w, h = image_size(img)
-            mask_path = None
-            if mask_dir is not None:
-                npy = mask_dir / f"{i + offset:05d}.npy"
-                if npy.is_file():
-                    mask_path = self._convert_mask(split, clip, i, npy, w, h)
-                else:
-                    result.skipped.append(
-                        SkipRecord(f"{where} frame {i}", f"mask {npy.name} missing: no motion mask")
-                    )
-            ts_ns = int(np.round(f["timestamp"] * 1000)) if use_ts else i
-            result.records.append(
-                FrameRecord(
-                    dataset=self.name,
-                    split=split,
-                    sequence_id=clip,
-                    frame_index=k,
-                    timestamp_ns=ts_ns,
-                    image_path=rel_img,
-                    width=w,
-                    height=h,
-                    fx=float(fx),
-                    fy=float(fy),
-                    cx=float(cx),
-                    cy=float(cy),
-                    cam_to_world=c2w,
-                    depth_kind="none",
-                    motion_mask_path=mask_path,
-                    extras={
-                        "scale": "arbitrary",
-                        "source_frame": i,
-                        "timestamp_source": "frame timestamp (us)"
-                        if use_ts
-                        else "frame index (no time in the metadata)",
-                        "motion_mask_source": "binary_masks" if mask_path else "none",
-                        "views": {name: roles.get(i) for name, roles in clip_views.items()},
-                        "clean_image_path": f.get("gt_image_path"),
-                        "world_frame": "the clip's own world (arbitrary scale, not re-centred)",
-                        "distortion": None,
-                    },
-                )
-            )
-            k += 1
+        for i, f in enumerate(clip.frames):
+            record = self._frame_record(clip, i, f, k, result.skipped)
+            if record is not None:
+                result.records.append(record)
+                k += 1
+
+    def _frame_record(self, clip: _Clip, i: int, f, k: int, skipped: list[SkipRecord]) -> FrameRecord | None:
+        """Frame ``i`` of the metadata as manifest row ``k``, or None (reported) when its image is missing."""
+        fwhere = f"{clip.meta}: frames[{i}]"
+        intrinsics, c2w = _frame_camera(f, fwhere)
+        # Lexical, not resolved: the manifest path must stay under root.
+        img = _normalise(clip.meta.parent / f["image_path"])
+        try:
+            rel_img = relpath(img, self.root)
+        except ValueError:
+            raise ValidationError(fwhere, f"image_path {f['image_path']!r} leaves the dataset root") from None
+        if not img.is_file():
+            skipped.append(SkipRecord(f"{clip.where} frame {i}", f"image {f['image_path']} missing"))
+            return None
+        w, h = image_size(img)
+        mask_path = self._frame_mask(clip, i, w, h, skipped)
+        return frame_record(
+            self,
+            clip.split,
+            clip.name,
+            k,
+            timestamp_ns=int(np.round(f["timestamp"] * 1000)) if clip.use_ts else i,
+            image_path=rel_img,
+            size=(w, h),
+            intrinsics=intrinsics,
+            cam_to_world=c2w,
+            motion_mask_path=mask_path,
+            extras={
+                "scale": "arbitrary",
+                "source_frame": i,
+                "timestamp_source": "frame timestamp (us)"
+                if clip.use_ts
+                else "frame index (no time in the metadata)",
+                "motion_mask_source": "binary_masks" if mask_path else "none",
+                "views": {name: roles.get(i) for name, roles in clip.views.items()},
+                "clean_image_path": f.get("gt_image_path"),
+                "world_frame": "the clip's own world (arbitrary scale, not re-centred)",
+                "distortion": None,
+            },
+        )
+
+    def _frame_mask(self, clip: _Clip, i: int, w: int, h: int, skipped: list[SkipRecord]) -> str | None:
+        """The derived motion mask of frame ``i`` where the clip has masks (a missing one is reported)."""
+        if clip.mask_dir is None:
+            return None
+        npy = clip.mask_dir / f"{i + clip.mask_offset:05d}.npy"
+        if not npy.is_file():
+            skipped.append(SkipRecord(f"{clip.where} frame {i}", f"mask {npy.name} missing: no motion mask"))
+            return None
+        return self._convert_mask(clip.split, clip.name, i, npy, w, h)
 
     def _convert_mask(self, split, clip, i, npy: Path, w: int, h: int) -> str:
         try:
@@ -234,9 +236,25 @@ class DynamicRE10KAdapter(DatasetAdapter):
         m = (m > 0).astype(np.uint8)
         if m.shape != (h, w):
             m = cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)
-        rel = f"{split}/{clip}/motion/{i:05d}.png"
-        write_mask_png(require_derived_root(self) / rel, m > 0)
-        return derived_uri(rel)
+        return write_derived_mask(self, f"{split}/{clip}/motion/{i:05d}.png", m > 0)
+
+
+def _frame_camera(f, fwhere: str) -> tuple[np.ndarray, np.ndarray]:
+    """(fx, fy, cx, cy) and camera-to-world of one metadata frame, from ``w2c`` or ``transform_matrix``."""
+    if not isinstance(f, dict) or "image_path" not in f:
+        raise ValidationError(fwhere, "missing field 'image_path'")
+    if "fxfycxcy" not in f:
+        raise ValidationError(fwhere, "missing field 'fxfycxcy'")
+    intrinsics = as_matrix(f["fxfycxcy"], (4,), fwhere, "fxfycxcy")
+    if "w2c" in f:
+        c2w = rigid.invert(check_rigid(as_matrix(f["w2c"], (4, 4), fwhere, "w2c"), fwhere, "w2c"))
+    elif "transform_matrix" in f:
+        c2w = check_rigid(
+            as_matrix(f["transform_matrix"], (4, 4), fwhere, "transform_matrix"), fwhere, "transform_matrix"
+        )
+    else:
+        raise ValidationError(fwhere, "missing field 'w2c' (or 'transform_matrix')")
+    return intrinsics, c2w
 
 
 def _normalise(p: Path) -> Path:

@@ -43,12 +43,11 @@ from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, re
 from pipeline.adapters.common import (
     DEFAULT_SPEED_THRESHOLD_MPS,
     clock_gaps,
-    derived_uri,
+    frame_record,
     image_size,
     relpath,
-    require_derived_root,
-    write_depth_png,
-    write_mask_png,
+    write_derived_depth,
+    write_derived_mask,
 )
 from pipeline.adapters.kitti_eigen_split import eigen_test_frames
 
@@ -195,78 +194,66 @@ class KittiAdapter(DatasetAdapter):
         return [_Frame(i, ts, img, T) for (i, ts, img, _), T in zip(kept, poses)]
 
     def _scan_drive(self, split: str, drive: str, eigen_flags: dict, result: AdapterResult) -> None:
-        date, name = drive.split("/")
-        seq = name.removesuffix("_sync")
-        where = f"kitti/{split}/{seq}"
+        date = drive.split("/")[0]
+        where = f"kitti/{split}/{_sequence_id(drive)}"
         calib = self.calib(date)
-        width, height = calib.size
         frames = self._load_frames(drive, where, result.skipped)
         if not frames:
             result.skipped.append(SkipRecord(where, "no usable frame (images, timestamps, OXTS)"))
             return
         result.skipped.extend(clock_gaps([f.timestamp_ns for f in frames], FRAME_PERIOD_S, where))
-
-        T_imu_cam2 = rigid.invert(calib.T_cam2_imu)
-        T_map_world = frames[0].T_map_imu  # world = the drive's first IMU pose
         ann_dir = self._annotated_dir(drive)
         masks = self._motion_masks(drive, calib, frames, where, result.skipped)
-        fx, fy, cx, cy = calib.K[0, 0], calib.K[1, 1], calib.K[0, 2], calib.K[1, 2]
-
         for k, f in enumerate(frames):
-            w, h = image_size(f.image)
-            if (w, h) != (width, height):
-                raise ValidationError(
-                    str(f.image), f"image is {w}x{h} but S_rect_02 of {date} says {width}x{height}"
-                )
-            extras = {
-                "camera": "image_02",
-                "kitti_frame": f.index,
-                "calib_date": date,
-                "distortion": None,
-                "world_frame": "first IMU pose of the drive (x forward, y left, z up)",
-                "timestamp_clock": "local time read as UTC",
-                "pixel_offset": self.pixel_offset,
-            }
-            if eigen_flags:
-                key = (drive, f.index)
-                extras["eigen_test_frame"] = key in eigen_flags
-                extras["eigen_benchmark_frame"] = bool(eigen_flags.get(key, False))
+            _check_image_size(f.image, calib, date)
+            extras = self._frame_extras(drive, date, f, eigen_flags)
             depth_path, depth_source = self._depth(drive, calib, f, ann_dir, extras, where, result.skipped)
             extras["depth_source"] = depth_source
-            mask_path = None
-            if masks is not None:
-                mask_path = self._write_mask(drive, f.index, masks[k])
-                extras["motion_mask_source"] = "tracklets"
-                extras["speed_threshold_mps"] = self.speed_threshold
-            else:
-                extras["motion_mask_source"] = "none"
-            c2w = rigid.relative_to(T_map_world, f.T_map_imu) @ T_imu_cam2
+            mask_path = self._frame_mask(drive, f, masks[k] if masks is not None else None, extras)
             result.records.append(
-                FrameRecord(
-                    dataset=self.name,
-                    split=split,
-                    sequence_id=seq,
-                    frame_index=k,
-                    timestamp_ns=f.timestamp_ns,
-                    image_path=relpath(f.image, self.root),
-                    width=width,
-                    height=height,
-                    fx=float(fx),
-                    fy=float(fy),
-                    cx=float(cx),
-                    cy=float(cy),
-                    cam_to_world=c2w,
-                    depth_path=depth_path,
-                    depth_kind="sparse" if depth_path else "none",
-                    motion_mask_path=mask_path,
-                    extras=extras,
-                )
+                self._record(split, drive, calib, k, f, frames[0], extras, depth_path, mask_path)
             )
         if eigen_flags:
-            present = {f.index for f in frames}
-            for d, i, _ in eigen_test_frames():
-                if d == drive and i not in present:
-                    result.skipped.append(SkipRecord(f"{where} frame {i}", "Eigen test frame not available"))
+            _report_missing_eigen_frames(drive, frames, where, result.skipped)
+
+    def _frame_extras(self, drive: str, date: str, f: _Frame, eigen_flags: dict) -> dict:
+        """The extras every frame of a drive has, with the Eigen flags in the eigen_test split."""
+        extras = {
+            "camera": "image_02",
+            "kitti_frame": f.index,
+            "calib_date": date,
+            "distortion": None,
+            "world_frame": "first IMU pose of the drive (x forward, y left, z up)",
+            "timestamp_clock": "local time read as UTC",
+            "pixel_offset": self.pixel_offset,
+        }
+        if eigen_flags:
+            key = (drive, f.index)
+            extras["eigen_test_frame"] = key in eigen_flags
+            extras["eigen_benchmark_frame"] = bool(eigen_flags.get(key, False))
+        return extras
+
+    def _record(
+        self, split, drive, calib, k: int, f: _Frame, first: _Frame, extras, depth_path, mask_path
+    ) -> FrameRecord:
+        """Frame ``f`` as manifest row ``k``: ``c2w = T_world_imu(f) @ inv(T_cam2_imu)``, with the world
+        the drive's first IMU pose."""
+        K = calib.K
+        c2w = rigid.relative_to(first.T_map_imu, f.T_map_imu) @ rigid.invert(calib.T_cam2_imu)
+        return frame_record(
+            self,
+            split,
+            _sequence_id(drive),
+            k,
+            timestamp_ns=f.timestamp_ns,
+            image_path=relpath(f.image, self.root),
+            size=calib.size,
+            intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+            cam_to_world=c2w,
+            extras=extras,
+            depth_path=depth_path,
+            motion_mask_path=mask_path,
+        )
 
     # --- depth ----------------------------------------------------------------------------------
 
@@ -285,11 +272,8 @@ class KittiAdapter(DatasetAdapter):
         velo = self.root / drive / "velodyne_points" / "data" / f"{f.index:010d}.bin"
         velo_path = None
         if velo.is_file():
-            rel = f"{drive.split('/')[1].removesuffix('_sync')}/depth_velodyne/{f.index:010d}.png"
-            write_depth_png(
-                require_derived_root(self) / rel, self.velodyne_depth(calib, kf.read_velodyne(velo))
-            )
-            velo_path = derived_uri(rel)
+            rel = f"{_sequence_id(drive)}/depth_velodyne/{f.index:010d}.png"
+            velo_path = write_derived_depth(self, rel, self.velodyne_depth(calib, kf.read_velodyne(velo)))
         ann_path = None
         if ann_dir is not None and (ann_dir / f"{f.index:010d}.png").is_file():
             ann = ann_dir / f"{f.index:010d}.png"
@@ -354,7 +338,33 @@ class KittiAdapter(DatasetAdapter):
                 masks[k] |= oriented_box.footprint(rays, T_cam_box, (t.l, t.w, t.h))
         return masks
 
-    def _write_mask(self, drive: str, index: int, mask: np.ndarray) -> str:
-        rel = f"{drive.split('/')[1].removesuffix('_sync')}/motion/{index:010d}.png"
-        write_mask_png(require_derived_root(self) / rel, mask)
-        return derived_uri(rel)
+    def _frame_mask(self, drive: str, f: _Frame, mask: np.ndarray | None, extras: dict) -> str | None:
+        """Write frame ``f``'s tracklet mask (None: the drive has no tracklets) and say so in extras."""
+        if mask is None:
+            extras["motion_mask_source"] = "none"
+            return None
+        rel = f"{_sequence_id(drive)}/motion/{f.index:010d}.png"
+        path = write_derived_mask(self, rel, mask)
+        extras["motion_mask_source"] = "tracklets"
+        extras["speed_threshold_mps"] = self.speed_threshold
+        return path
+
+
+def _sequence_id(drive: str) -> str:
+    """``<date>_drive_<NNNN>`` of a ``<date>/<date>_drive_<NNNN>_sync`` drive folder."""
+    return drive.split("/")[1].removesuffix("_sync")
+
+
+def _check_image_size(image: Path, calib: kf.KittiCalib, date: str) -> None:
+    """The intrinsics belong to S_rect_02's size: an image of another size is not this calibration's."""
+    w, h = image_size(image)
+    width, height = calib.size
+    if (w, h) != (width, height):
+        raise ValidationError(str(image), f"image is {w}x{h} but S_rect_02 of {date} says {width}x{height}")
+
+
+def _report_missing_eigen_frames(drive: str, frames: list[_Frame], where: str, skipped) -> None:
+    present = {f.index for f in frames}
+    for d, i, _ in eigen_test_frames():
+        if d == drive and i not in present:
+            skipped.append(SkipRecord(f"{where} frame {i}", "Eigen test frame not available"))

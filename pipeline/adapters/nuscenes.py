@@ -33,6 +33,7 @@ from __future__ import annotations
 import bisect
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -45,11 +46,10 @@ from pipeline.adapters.common import (
     DEFAULT_SPEED_THRESHOLD_MPS,
     as_matrix,
     clock_gaps,
-    derived_uri,
+    frame_record,
     image_size,
-    require_derived_root,
-    write_depth_png,
-    write_mask_png,
+    write_derived_depth,
+    write_derived_mask,
 )
 from pipeline.adapters.nuscenes_splits import VERSION_SPLITS, split_scenes
 from pipeline.adapters.nuscenes_tables import Tables, load_tables
@@ -74,6 +74,21 @@ class _Box:
     T_global_box: np.ndarray
     size: tuple[float, float, float]  # length, width, height
     moving: bool
+
+
+@dataclass
+class _Scene:
+    """What every camera frame of a scene needs: its sequence, LiDAR sweeps, boxes and world origin."""
+
+    split: str
+    seq: str
+    where: str
+    token: str
+    location: str | None
+    lidars: list[dict]  # LIDAR_TOP sample_data, sorted by time
+    lidar_times: list[int]  # their timestamps (us), for bisection
+    boxes_at: Callable[[int], list[_Box]] | None  # None: no annotations, no masks
+    T_global_world: np.ndarray  # ego pose of the scene's first camera frame
 
 
 @register_adapter
@@ -183,98 +198,102 @@ class NuScenesAdapter(DatasetAdapter):
         if not cams:
             result.skipped.append(SkipRecord(where, f"no {self.camera} sample_data in this scene"))
             return
-        kept = []
-        for sd in cams:
-            img = self.root / sd["filename"]
-            if not img.is_file():
-                result.skipped.append(SkipRecord(f"{where}: {sd['filename']}", "image file missing"))
-            elif kept and sd["timestamp"] <= kept[-1]["timestamp"]:
-                result.skipped.append(
-                    SkipRecord(f"{where}: {sd['filename']}", "timestamp not after the previous frame's")
-                )
-            else:
-                kept.append(sd)
+        kept = self._usable_cameras(cams, where, result.skipped)
         if not kept:
             result.skipped.append(SkipRecord(where, "no usable camera frame"))
             return
         result.skipped.extend(clock_gaps([sd["timestamp"] * 1000 for sd in kept], CAMERA_PERIOD_S, where))
-        w0, h0 = image_size(self.root / kept[0]["filename"])
-        if (w0, h0) != (kept[0]["width"], kept[0]["height"]):
-            raise ValidationError(
-                f"{self.root / kept[0]['filename']}",
-                f"image is {w0}x{h0} but sample_data {kept[0]['token']} says {kept[0]['width']}x{kept[0]['height']}",
-            )
-
+        self._check_image_size(kept[0])
         T_global_world = t.transform("ego_pose", t.get("ego_pose", kept[0]["ego_pose_token"]))
         lidar_times = [sd["timestamp"] for sd in lidars]
         boxes_at = self._box_interpolator(t, scene, where, result.skipped)
         log = t.rows.get("log", {}).get(scene["log_token"], {})
+        ctx = _Scene(
+            split=split,
+            seq=seq,
+            where=where,
+            token=scene["token"],
+            location=log.get("location"),
+            lidars=lidars,
+            lidar_times=lidar_times,
+            boxes_at=boxes_at,
+            T_global_world=T_global_world,
+        )
         for k, sd in enumerate(kept):
-            cs = t.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            K = as_matrix(
-                cs["camera_intrinsic"],
-                (3, 3),
-                f"{t.path('calibrated_sensor')}: token {cs['token']}",
-                "camera_intrinsic",
-            )
-            T_ego_cam = t.transform("calibrated_sensor", cs)
-            T_global_cam = t.transform("ego_pose", t.get("ego_pose", sd["ego_pose_token"])) @ T_ego_cam
-            extras = {
-                "camera": self.camera,
-                "sample_data_token": sd["token"],
-                "is_key_frame": bool(sd["is_key_frame"]),
-                "scene_token": scene["token"],
-                "location": log.get("location"),
-                "distortion": None,
-                "world_frame": "ego pose of the scene's first frame (x forward, y left, z up)",
-            }
-            depth_path = self._depth(
-                t, sd, K, T_global_cam, lidars, lidar_times, seq, extras, where, result.skipped
-            )
-            mask_path = None
-            if boxes_at is not None:
-                boxes = boxes_at(sd["timestamp"])
-                mask_path = self._mask(sd, K, T_global_cam, boxes, seq)
-                extras["motion_mask_source"] = "keyframe boxes interpolated to the camera time"
-                extras["speed_threshold_mps"] = self.speed_threshold
-            else:
-                extras["motion_mask_source"] = "none"
-            result.records.append(
-                FrameRecord(
-                    dataset=self.name,
-                    split=split,
-                    sequence_id=seq,
-                    frame_index=k,
-                    timestamp_ns=int(sd["timestamp"]) * 1000,
-                    image_path=sd["filename"],
-                    width=int(sd["width"]),
-                    height=int(sd["height"]),
-                    fx=float(K[0, 0]),
-                    fy=float(K[1, 1]),
-                    cx=float(K[0, 2]),
-                    cy=float(K[1, 2]),
-                    cam_to_world=rigid.relative_to(T_global_world, T_global_cam),
-                    depth_path=depth_path,
-                    depth_kind="sparse" if depth_path else "none",
-                    motion_mask_path=mask_path,
-                    extras=extras,
+            result.records.append(self._frame_record(t, ctx, k, sd, result.skipped))
+
+    def _usable_cameras(self, cams: list[dict], where: str, skipped: list[SkipRecord]) -> list[dict]:
+        """The camera sample_data with an image file and a strictly later timestamp; the others reported."""
+        kept: list[dict] = []
+        for sd in cams:
+            img = self.root / sd["filename"]
+            if not img.is_file():
+                skipped.append(SkipRecord(f"{where}: {sd['filename']}", "image file missing"))
+            elif kept and sd["timestamp"] <= kept[-1]["timestamp"]:
+                skipped.append(
+                    SkipRecord(f"{where}: {sd['filename']}", "timestamp not after the previous frame's")
                 )
+            else:
+                kept.append(sd)
+        return kept
+
+    def _check_image_size(self, sd: dict) -> None:
+        """The manifest takes the size from sample_data; one image read shows the table fits the files."""
+        w0, h0 = image_size(self.root / sd["filename"])
+        if (w0, h0) != (sd["width"], sd["height"]):
+            raise ValidationError(
+                f"{self.root / sd['filename']}",
+                f"image is {w0}x{h0} but sample_data {sd['token']} says {sd['width']}x{sd['height']}",
             )
+
+    def _frame_record(
+        self, t: Tables, ctx: _Scene, k: int, sd: dict, skipped: list[SkipRecord]
+    ) -> FrameRecord:
+        """Camera sample_data ``sd`` as manifest row ``k``, with its LiDAR depth and motion mask."""
+        K, T_global_cam = _camera(t, sd)
+        extras = {
+            "camera": self.camera,
+            "sample_data_token": sd["token"],
+            "is_key_frame": bool(sd["is_key_frame"]),
+            "scene_token": ctx.token,
+            "location": ctx.location,
+            "distortion": None,
+            "world_frame": "ego pose of the scene's first frame (x forward, y left, z up)",
+        }
+        depth_path = self._depth(t, ctx, sd, K, T_global_cam, extras, skipped)
+        mask_path = None
+        if ctx.boxes_at is not None:
+            mask_path = self._mask(sd, K, T_global_cam, ctx.boxes_at(sd["timestamp"]), ctx.seq)
+            extras["motion_mask_source"] = "keyframe boxes interpolated to the camera time"
+            extras["speed_threshold_mps"] = self.speed_threshold
+        else:
+            extras["motion_mask_source"] = "none"
+        return frame_record(
+            self,
+            ctx.split,
+            ctx.seq,
+            k,
+            timestamp_ns=int(sd["timestamp"]) * 1000,
+            image_path=sd["filename"],
+            size=(int(sd["width"]), int(sd["height"])),
+            intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+            cam_to_world=rigid.relative_to(ctx.T_global_world, T_global_cam),
+            extras=extras,
+            depth_path=depth_path,
+            motion_mask_path=mask_path,
+        )
 
     # --- depth ----------------------------------------------------------------------------------
 
-    def _depth(self, t, sd, K, T_global_cam, lidars, lidar_times, seq, extras, where, skipped):
-        if not lidars:
+    def _depth(self, t, ctx: _Scene, sd, K, T_global_cam, extras, skipped) -> str | None:
+        """The derived depth of the LIDAR_TOP sweep nearest in time, or None (reported)."""
+        where = ctx.where
+        if not ctx.lidars:
             skipped.append(
                 SkipRecord(f"{where}: {sd['filename']}", "no LIDAR_TOP sample_data in the scene: depth none")
             )
             return None
-        i = bisect.bisect_left(lidar_times, sd["timestamp"])
-        near = min(
-            (j for j in (i - 1, i) if 0 <= j < len(lidars)),
-            key=lambda j: abs(lidar_times[j] - sd["timestamp"]),
-        )
-        lsd = lidars[near]
+        lsd = _nearest_sweep(ctx, sd["timestamp"])
         dt = (lsd["timestamp"] - sd["timestamp"]) / 1e6
         extras["lidar_sample_data_token"] = lsd["token"]
         extras["lidar_time_offset_s"] = dt
@@ -289,12 +308,7 @@ class NuScenesAdapter(DatasetAdapter):
         if not path.is_file():
             skipped.append(SkipRecord(f"{where}: {lsd['filename']}", "LIDAR_TOP file missing: depth none"))
             return None
-        data = path.read_bytes()
-        if len(data) % (4 * LIDAR_POINT_FLOATS):
-            raise ValidationError(
-                str(path), f"LiDAR file of {len(data)} bytes is not N x {LIDAR_POINT_FLOATS} float32"
-            )
-        pts = np.frombuffer(data, dtype=np.float32).reshape(-1, LIDAR_POINT_FLOATS)[:, :3]
+        pts = _read_lidar(path)
         cs = t.get("calibrated_sensor", lsd["calibrated_sensor_token"])
         T_global_lidar = t.transform("ego_pose", t.get("ego_pose", lsd["ego_pose_token"])) @ t.transform(
             "calibrated_sensor", cs
@@ -311,9 +325,7 @@ class NuScenesAdapter(DatasetAdapter):
             int(sd["height"]),
             min_depth=MIN_DEPTH_M,
         )
-        rel = f"{seq}/depth/{sd['timestamp']}.png"
-        write_depth_png(require_derived_root(self) / rel, depth)
-        return derived_uri(rel)
+        return write_derived_depth(self, f"{ctx.seq}/depth/{sd['timestamp']}.png", depth)
 
     # --- motion masks ---------------------------------------------------------------------------
 
@@ -406,6 +418,37 @@ class NuScenesAdapter(DatasetAdapter):
         for b in boxes:
             if b.moving:
                 mask |= oriented_box.footprint(rays, T_cam_global @ b.T_global_box, b.size)
-        rel = f"{seq}/motion/{sd['timestamp']}.png"
-        write_mask_png(require_derived_root(self) / rel, mask)
-        return derived_uri(rel)
+        return write_derived_mask(self, f"{seq}/motion/{sd['timestamp']}.png", mask)
+
+
+def _camera(t: Tables, sd: dict) -> tuple[np.ndarray, np.ndarray]:
+    """K and ``T_global_cam = T_global_ego(this frame's ego_pose) @ T_ego_cam`` of camera sample_data."""
+    cs = t.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    K = as_matrix(
+        cs["camera_intrinsic"],
+        (3, 3),
+        f"{t.path('calibrated_sensor')}: token {cs['token']}",
+        "camera_intrinsic",
+    )
+    T_ego_cam = t.transform("calibrated_sensor", cs)
+    return K, t.transform("ego_pose", t.get("ego_pose", sd["ego_pose_token"])) @ T_ego_cam
+
+
+def _nearest_sweep(ctx: _Scene, ts: int) -> dict:
+    """The scene's LIDAR_TOP sample_data nearest in time to ``ts`` (us); the earlier one on a tie."""
+    i = bisect.bisect_left(ctx.lidar_times, ts)
+    near = min(
+        (j for j in (i - 1, i) if 0 <= j < len(ctx.lidars)),
+        key=lambda j: abs(ctx.lidar_times[j] - ts),
+    )
+    return ctx.lidars[near]
+
+
+def _read_lidar(path: Path) -> np.ndarray:
+    """(N, 3) points of a ``.pcd.bin`` sweep (N x 5 float32: x, y, z, intensity, ring)."""
+    data = path.read_bytes()
+    if len(data) % (4 * LIDAR_POINT_FLOATS):
+        raise ValidationError(
+            str(path), f"LiDAR file of {len(data)} bytes is not N x {LIDAR_POINT_FLOATS} float32"
+        )
+    return np.frombuffer(data, dtype=np.float32).reshape(-1, LIDAR_POINT_FLOATS)[:, :3]

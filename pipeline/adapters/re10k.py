@@ -29,7 +29,7 @@ from cache_schema.errors import ValidationError
 from cache_schema.manifest import FrameRecord
 from fr3d_core import rigid
 from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, register_adapter
-from pipeline.adapters.common import check_rigid, image_size, relpath
+from pipeline.adapters.common import check_rigid, frame_record, image_size, relpath, split_folders
 
 FRAMES_DIR = "frames"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -85,12 +85,8 @@ class RealEstate10KAdapter(DatasetAdapter):
     version = "1"
 
     def splits(self) -> list[str]:
-        if not self.root.is_dir():
-            return []
-        return sorted(
-            p.name
-            for p in self.root.iterdir()
-            if p.is_dir() and p.name != FRAMES_DIR and any(p.glob("*.txt"))
+        return split_folders(
+            self.root, lambda p: p.is_dir() and p.name != FRAMES_DIR and any(p.glob("*.txt"))
         )
 
     def clips(self, split: str) -> list[Path]:
@@ -130,52 +126,53 @@ class RealEstate10KAdapter(DatasetAdapter):
                 )
             )
             return
-        stamps = {ln.timestamp_us for ln in lines}
-        extra = sorted(set(files) - stamps)
+        extra = sorted(set(files) - {ln.timestamp_us for ln in lines})
         if extra:
             result.skipped.append(
                 SkipRecord(where, f"{len(extra)} frame file(s) without a camera line, ignored")
             )
-        k = 0
-        last_ts = None
-        for ln in lines:
-            img = files.get(ln.timestamp_us)
-            if img is None:
-                result.skipped.append(SkipRecord(f"{where} t={ln.timestamp_us}", "frame not extracted"))
-                continue
-            if last_ts is not None and ln.timestamp_us <= last_ts:
-                result.skipped.append(
-                    SkipRecord(f"{clip_file}:{ln.line}", "timestamp not after the previous line's")
-                )
-                continue
-            last_ts = ln.timestamp_us
-            w, h = image_size(img)
-            fx, fy, cx, cy = ln.intrinsics * [w, h, w, h]
-            result.records.append(
-                FrameRecord(
-                    dataset=self.name,
-                    split=split,
-                    sequence_id=clip,
-                    frame_index=k,
-                    timestamp_ns=ln.timestamp_us * 1000,
-                    image_path=relpath(img, self.root),
-                    width=w,
-                    height=h,
-                    fx=float(fx),
-                    fy=float(fy),
-                    cx=float(cx),
-                    cy=float(cy),
-                    cam_to_world=rigid.invert(ln.w2c),
-                    depth_kind="none",
-                    extras={
-                        "scale": "arbitrary",
-                        "youtube_url": url,
-                        "timestamp_us": ln.timestamp_us,
-                        "intrinsics_normalised": ln.intrinsics.tolist(),
-                        "world_frame": "the clip's SLAM world (arbitrary scale, not re-centred)",
-                        "motion_mask_source": "none",
-                        "distortion": None,
-                    },
-                )
-            )
-            k += 1
+        usable = _usable_lines(clip_file, where, lines, files, result.skipped)
+        for k, (ln, img) in enumerate(usable):
+            result.records.append(self._record(split, clip, k, ln, img, url))
+
+    def _record(self, split: str, clip: str, k: int, ln: CameraLine, img: Path, url: str) -> FrameRecord:
+        """The manifest row of one camera line, its intrinsics scaled to the stored image."""
+        w, h = image_size(img)
+        return frame_record(
+            self,
+            split,
+            clip,
+            k,
+            timestamp_ns=ln.timestamp_us * 1000,
+            image_path=relpath(img, self.root),
+            size=(w, h),
+            intrinsics=ln.intrinsics * [w, h, w, h],
+            cam_to_world=rigid.invert(ln.w2c),
+            extras={
+                "scale": "arbitrary",
+                "youtube_url": url,
+                "timestamp_us": ln.timestamp_us,
+                "intrinsics_normalised": ln.intrinsics.tolist(),
+                "world_frame": "the clip's SLAM world (arbitrary scale, not re-centred)",
+                "motion_mask_source": "none",
+                "distortion": None,
+            },
+        )
+
+
+def _usable_lines(
+    clip_file: Path, where: str, lines: list[CameraLine], files: dict[int, Path], skipped: list[SkipRecord]
+) -> list[tuple[CameraLine, Path]]:
+    """(camera line, frame file) of the lines with an extracted frame and a strictly later timestamp;
+    the others are reported."""
+    out: list[tuple[CameraLine, Path]] = []
+    for ln in lines:
+        img = files.get(ln.timestamp_us)
+        if img is None:
+            skipped.append(SkipRecord(f"{where} t={ln.timestamp_us}", "frame not extracted"))
+            continue
+        if out and ln.timestamp_us <= out[-1][0].timestamp_us:
+            skipped.append(SkipRecord(f"{clip_file}:{ln.line}", "timestamp not after the previous line's"))
+            continue
+        out.append((ln, img))
+    return out

@@ -53,11 +53,13 @@ from pipeline.adapters.common import (
     check_jpeg_bytes,
     clock_gaps,
     derived_uri,
+    frame_record,
     jpeg_size,
     require_derived_root,
+    split_folders,
     write_bytes,
-    write_depth_png,
-    write_mask_png,
+    write_derived_depth,
+    write_derived_mask,
 )
 
 FRAME_PERIOD_S = 0.1
@@ -118,6 +120,16 @@ class _Image:
     extras: dict = field(default_factory=dict)
 
 
+@dataclass
+class _LidarSource:
+    """A segment's LiDAR inputs beside the range images: laser calibrations and TOP's per-pixel poses."""
+
+    path: Path  # the lidar component (range images)
+    calib_path: Path
+    calib: dict  # laser -> (T_vehicle_laser, inclination min, max, values or None)
+    pixel_poses: wp.RowLookup
+
+
 @register_adapter
 class WaymoAdapter(DatasetAdapter):
     name = "waymo"
@@ -134,9 +146,7 @@ class WaymoAdapter(DatasetAdapter):
     # --- discovery ------------------------------------------------------------------------------
 
     def splits(self) -> list[str]:
-        if not self.root.is_dir():
-            return []
-        return sorted(p.name for p in self.root.iterdir() if (p / wp.CAMERA_IMAGE).is_dir())
+        return split_folders(self.root, lambda p: (p / wp.CAMERA_IMAGE).is_dir())
 
     def segments(self, split: str) -> list[str]:
         return sorted(p.stem for p in (self.root / split / wp.CAMERA_IMAGE).glob("*.parquet"))
@@ -213,60 +223,43 @@ class WaymoAdapter(DatasetAdapter):
                     str(self._path(split, wp.CAMERA_CALIBRATION, seg)),
                     f"{wp.KEY_CAMERA}: no calibration for camera {_NAME_OF.get(c, c)}",
                 )
-
         images = self._extract_images(split, seg, cams)
-        for c, imgs in images.items():
-            seq_where = f"{where}_{_NAME_OF.get(c, c)}"
-            result.skipped.extend(clock_gaps([ts * 1000 for ts in sorted(imgs)], FRAME_PERIOD_S, seq_where))
-            for ts, img in imgs.items():
-                if ts not in vposes:
-                    result.skipped.append(
-                        SkipRecord(
-                            f"{seq_where} frame {ts}", "no vehicle_pose for this frame: no depth, no mask"
-                        )
-                    )
+        _report_frames(images, vposes, where, result.skipped)
         self._depth(split, seg, cams, images, vposes, where, result.skipped)
         self._masks(split, seg, cams, images, vposes, where, result.skipped)
-
         for c, imgs in images.items():
-            cam = cams[c]
-            cname = _NAME_OF.get(c, str(c))
             for k, ts in enumerate(sorted(imgs)):
-                img = imgs[ts]
-                c2w = rigid.relative_to(T_world_ref, img.T_world_vehicle) @ cam.T_vehicle_cv
-                extras = {
-                    "camera": cname,
-                    "segment": seg,
-                    "frame_timestamp_us": ts,
-                    "pose_timestamp_s": img.pose_ts,
-                    "distortion": cam.dist.as_dict(),
-                    "waymo_intrinsic": cam.raw,
-                    "principal_point_shift_px": -0.5,
-                    "rolling_shutter_direction": cam.shutter,
-                    "world_frame": "vehicle_pose of the segment's first frame (x forward, y left, z up)",
-                    **img.extras,
-                }
-                result.records.append(
-                    FrameRecord(
-                        dataset=self.name,
-                        split=split,
-                        sequence_id=f"{seg}_{cname}",
-                        frame_index=k,
-                        timestamp_ns=int(ts) * 1000,
-                        image_path=derived_uri(img.rel),
-                        width=cam.width,
-                        height=cam.height,
-                        fx=float(cam.fx),
-                        fy=float(cam.fy),
-                        cx=float(cam.cx),
-                        cy=float(cam.cy),
-                        cam_to_world=c2w,
-                        depth_path=img.depth,
-                        depth_kind="sparse" if img.depth else "none",
-                        motion_mask_path=img.mask,
-                        extras=extras,
-                    )
-                )
+                result.records.append(self._record(split, seg, cams[c], k, imgs[ts], T_world_ref))
+
+    def _record(self, split, seg, cam: _Camera, k: int, img: _Image, T_world_ref) -> FrameRecord:
+        """Image ``img`` as manifest row ``k`` of the camera's sequence, re-centred on ``T_world_ref``."""
+        cname = _NAME_OF.get(cam.name, str(cam.name))
+        extras = {
+            "camera": cname,
+            "segment": seg,
+            "frame_timestamp_us": img.ts,
+            "pose_timestamp_s": img.pose_ts,
+            "distortion": cam.dist.as_dict(),
+            "waymo_intrinsic": cam.raw,
+            "principal_point_shift_px": -0.5,
+            "rolling_shutter_direction": cam.shutter,
+            "world_frame": "vehicle_pose of the segment's first frame (x forward, y left, z up)",
+            **img.extras,
+        }
+        return frame_record(
+            self,
+            split,
+            f"{seg}_{cname}",
+            k,
+            timestamp_ns=int(img.ts) * 1000,
+            image_path=derived_uri(img.rel),
+            size=(cam.width, cam.height),
+            intrinsics=(cam.fx, cam.fy, cam.cx, cam.cy),
+            cam_to_world=rigid.relative_to(T_world_ref, img.T_world_vehicle) @ cam.T_vehicle_cv,
+            extras=extras,
+            depth_path=img.depth,
+            motion_mask_path=img.mask,
+        )
 
     # --- images ---------------------------------------------------------------------------------
 
@@ -300,7 +293,7 @@ class WaymoAdapter(DatasetAdapter):
                         here,
                         f"JPEG is {jpeg_size(jpeg, here)}, calibration says {(cams[c].width, cams[c].height)}",
                     )
-                rel = f"{split}/{seg}/{cname}/{ts}.jpg"
+                rel = f"{_camera_dir(split, seg, c)}/{ts}.jpg"
                 target = derived / rel
                 if not (target.is_file() and target.stat().st_size == len(jpeg)):
                     write_bytes(target, jpeg)
@@ -310,26 +303,17 @@ class WaymoAdapter(DatasetAdapter):
     # --- depth ----------------------------------------------------------------------------------
 
     def _depth(self, split, seg, cams, images, vposes, where, skipped) -> None:
+        """Project each wanted frame's LiDAR returns into every selected camera that has an image of it;
+        a frame's depth images are written once all its lasers have been read."""
         lidar_path = self._path(split, wp.LIDAR, seg)
         if not lidar_path.is_file():
             skipped.append(SkipRecord(where, "no lidar component: no depth for this segment"))
-            for imgs in images.values():
-                for img in imgs.values():
-                    img.extras["depth_source"] = "none"
+            _mark_all(images, "depth_source", "none")
             return
-        lcal = self._lidar_calibrations(self._path(split, wp.LIDAR_CALIBRATION, seg))
-        pose_lookup = wp.RowLookup(
-            self._path(split, wp.LIDAR_POSE, seg),
-            [wp.KEY_TS, wp.KEY_LASER],
-            [wp.LPOSE_VALUES, wp.LPOSE_SHAPE],
-            "lidar_pose",
-        )
+        src = self._lidar_source(split, seg)
         cols = [wp.KEY_TS, wp.KEY_LASER, wp.LIDAR_RANGE, wp.LIDAR_SHAPE]
         pf = wp.open_component(lidar_path, cols, "lidar")
-        keys = pf.read(columns=[wp.KEY_TS, wp.KEY_LASER])
-        lasers_per_ts: dict[int, int] = {}
-        for ts in keys.column(wp.KEY_TS).to_pylist():
-            lasers_per_ts[ts] = lasers_per_ts.get(ts, 0) + 1
+        lasers_per_ts = _lasers_per_frame(pf)
 
         # Wanted frames: an image of a selected camera and a frame pose.
         wanted = {ts for imgs in images.values() for ts in imgs if ts in vposes}
@@ -343,37 +327,7 @@ class WaymoAdapter(DatasetAdapter):
                 if ts not in wanted:
                     continue
                 laser = int(lasers[j])
-                here = f"{lidar_path}: laser {laser}, frame {ts}"
-                if laser not in lcal:
-                    raise ValidationError(
-                        str(self._path(split, wp.LIDAR_CALIBRATION, seg)), f"no calibration for laser {laser}"
-                    )
-                shape = wp.list_values(batch.column(wp.LIDAR_SHAPE)[j], here, wp.LIDAR_SHAPE).astype(int)
-                values = wp.list_values(batch.column(wp.LIDAR_RANGE)[j], here, wp.LIDAR_RANGE)
-                if shape.size != 3 or values.size != int(np.prod(shape)):
-                    raise ValidationError(
-                        here, f"{wp.LIDAR_RANGE}: {values.size} values for shape {shape.tolist()}"
-                    )
-                ranges = values.reshape(shape)[..., 0]
-                T_vl, inc_min, inc_max, inc_values = lcal[laser]
-                inc = range_image.beam_inclinations(ranges.shape[0], inc_min, inc_max, inc_values)
-                pixel_pose = None
-                if laser == wp.TOP_LASER:
-                    if (ts, laser) not in pose_lookup:
-                        raise ValidationError(
-                            str(pose_lookup.path), f"no lidar_pose row for TOP at frame {ts}"
-                        )
-                    row = pose_lookup.row((ts, laser))
-                    pshape = wp.list_values(row[wp.LPOSE_SHAPE], here, wp.LPOSE_SHAPE).astype(int)
-                    pvals = wp.list_values(row[wp.LPOSE_VALUES], here, wp.LPOSE_VALUES)
-                    if pshape.tolist() != [*ranges.shape, 6] or pvals.size != int(np.prod(pshape)):
-                        raise ValidationError(
-                            str(pose_lookup.path),
-                            f"{wp.LPOSE_VALUES}: shape {pshape.tolist()} "
-                            f"does not match the range image {list(ranges.shape)}",
-                        )
-                    pixel_pose = pvals.reshape(pshape)
-                pts, _ = range_image.range_image_to_points(ranges, inc, T_vl, pixel_pose, vposes[ts])
+                pts = _laser_points(src, batch, j, ts, laser, vposes[ts])
                 used_lasers.setdefault(ts, []).append(
                     next((k for k, v in wp.LASER_NAMES.items() if v == laser), str(laser))
                 )
@@ -385,16 +339,19 @@ class WaymoAdapter(DatasetAdapter):
                 seen[ts] = seen.get(ts, 0) + 1
                 if seen[ts] == lasers_per_ts[ts]:
                     self._finish_depth(split, seg, cams, images, ts, pending.pop(ts, {}), used_lasers.pop(ts))
-        for imgs in images.values():
-            for ts, img in imgs.items():
-                if img.depth is None:
-                    img.extras["depth_source"] = "none"
-                    if ts in vposes:
-                        skipped.append(
-                            SkipRecord(
-                                f"{where} frame {ts}", "no LiDAR range image for this frame: depth none"
-                            )
-                        )
+        _report_missing_depth(images, vposes, where, skipped)
+
+    def _lidar_source(self, split, seg) -> _LidarSource:
+        lidar_path = self._path(split, wp.LIDAR, seg)
+        calib_path = self._path(split, wp.LIDAR_CALIBRATION, seg)
+        calib = self._lidar_calibrations(calib_path)
+        pixel_poses = wp.RowLookup(
+            self._path(split, wp.LIDAR_POSE, seg),
+            [wp.KEY_TS, wp.KEY_LASER],
+            [wp.LPOSE_VALUES, wp.LPOSE_SHAPE],
+            "lidar_pose",
+        )
+        return _LidarSource(lidar_path, calib_path, calib, pixel_poses)
 
     def _lidar_calibrations(self, path: Path) -> dict:
         cols = [wp.KEY_LASER, wp.LCAL_EXTRINSIC, wp.LCAL_INC_MIN, wp.LCAL_INC_MAX]
@@ -425,10 +382,8 @@ class WaymoAdapter(DatasetAdapter):
             depth = lidar.rasterize_nearest(
                 np.floor(uvz[:, 0] + 0.5), np.floor(uvz[:, 1] + 0.5), uvz[:, 2], cam.width, cam.height
             )
-            rel = f"{split}/{seg}/{_NAME_OF.get(c, str(c))}/depth/{ts}.png"
-            write_depth_png(require_derived_root(self) / rel, depth)
             img = images[c][ts]
-            img.depth = derived_uri(rel)
+            img.depth = write_derived_depth(self, f"{_camera_dir(split, seg, c)}/depth/{ts}.png", depth)
             img.extras["depth_source"] = "lidar return 1 (" + ", ".join(sorted(lasers)) + ")"
 
     # --- motion masks ---------------------------------------------------------------------------
@@ -439,9 +394,7 @@ class WaymoAdapter(DatasetAdapter):
             skipped.append(
                 SkipRecord(where, "no lidar_box component (e.g. the testing split): no motion masks")
             )
-            for imgs in images.values():
-                for img in imgs.values():
-                    img.extras["motion_mask_source"] = "none"
+            _mark_all(images, "motion_mask_source", "none")
             return
         cols = [wp.KEY_TS, *wp.BOX_CENTER, *wp.BOX_SIZE, wp.BOX_HEADING]
         pf = wp.open_component(path, cols, "lidar_box")
@@ -473,9 +426,7 @@ class WaymoAdapter(DatasetAdapter):
                     ctr = centre[r] + np.array([speed[r, 0], speed[r, 1], 0.0]) * dt
                     T_cv_box = T_cv_vf @ oriented_box.box_pose(ctr, heading[r])
                     mask |= oriented_box.footprint(cam.pixel_rays(), T_cv_box, size[r])
-                rel = f"{split}/{seg}/{_NAME_OF.get(c, str(c))}/motion/{ts}.png"
-                write_mask_png(require_derived_root(self) / rel, mask)
-                img.mask = derived_uri(rel)
+                img.mask = write_derived_mask(self, f"{_camera_dir(split, seg, c)}/motion/{ts}.png", mask)
                 img.extras.update(
                     {
                         "motion_mask_source": "lidar_box speed",
@@ -485,3 +436,83 @@ class WaymoAdapter(DatasetAdapter):
                         "boxes_without_speed": no_speed,
                     }
                 )
+
+
+# --- helpers ----------------------------------------------------------------------------------------
+
+
+def _camera_dir(split: str, seg: str, c: int) -> str:
+    """Where one camera's derived files of a segment go, under the derived root."""
+    return f"{split}/{seg}/{_NAME_OF.get(c, str(c))}"
+
+
+def _mark_all(images: dict[int, dict[int, _Image]], key: str, value) -> None:
+    for imgs in images.values():
+        for img in imgs.values():
+            img.extras[key] = value
+
+
+def _report_frames(images, vposes, where: str, skipped: list[SkipRecord]) -> None:
+    """Clock gaps per camera sequence, and the images without a frame pose (kept, without depth or mask)."""
+    for c, imgs in images.items():
+        seq_where = f"{where}_{_NAME_OF.get(c, c)}"
+        skipped.extend(clock_gaps([ts * 1000 for ts in sorted(imgs)], FRAME_PERIOD_S, seq_where))
+        for ts in imgs:
+            if ts not in vposes:
+                skipped.append(
+                    SkipRecord(f"{seq_where} frame {ts}", "no vehicle_pose for this frame: no depth, no mask")
+                )
+
+
+def _report_missing_depth(images, vposes, where: str, skipped: list[SkipRecord]) -> None:
+    """Mark the images no range image reached; report those that had a frame pose (the others already are)."""
+    for imgs in images.values():
+        for ts, img in imgs.items():
+            if img.depth is None:
+                img.extras["depth_source"] = "none"
+                if ts in vposes:
+                    skipped.append(
+                        SkipRecord(f"{where} frame {ts}", "no LiDAR range image for this frame: depth none")
+                    )
+
+
+def _lasers_per_frame(pf) -> dict[int, int]:
+    """How many range images (one per laser) each frame has in the lidar component."""
+    keys = pf.read(columns=[wp.KEY_TS, wp.KEY_LASER])
+    out: dict[int, int] = {}
+    for ts in keys.column(wp.KEY_TS).to_pylist():
+        out[ts] = out.get(ts, 0) + 1
+    return out
+
+
+def _laser_points(src: _LidarSource, batch, j: int, ts: int, laser: int, T_world_vehicle) -> np.ndarray:
+    """Return-1 points of row ``j`` of a lidar batch in the frame's vehicle frame; TOP's points are
+    motion-compensated with their per-pixel poses."""
+    here = f"{src.path}: laser {laser}, frame {ts}"
+    if laser not in src.calib:
+        raise ValidationError(str(src.calib_path), f"no calibration for laser {laser}")
+    shape = wp.list_values(batch.column(wp.LIDAR_SHAPE)[j], here, wp.LIDAR_SHAPE).astype(int)
+    values = wp.list_values(batch.column(wp.LIDAR_RANGE)[j], here, wp.LIDAR_RANGE)
+    if shape.size != 3 or values.size != int(np.prod(shape)):
+        raise ValidationError(here, f"{wp.LIDAR_RANGE}: {values.size} values for shape {shape.tolist()}")
+    ranges = values.reshape(shape)[..., 0]
+    T_vl, inc_min, inc_max, inc_values = src.calib[laser]
+    inc = range_image.beam_inclinations(ranges.shape[0], inc_min, inc_max, inc_values)
+    pixel_pose = _top_pixel_pose(src.pixel_poses, ts, ranges.shape, here) if laser == wp.TOP_LASER else None
+    pts, _ = range_image.range_image_to_points(ranges, inc, T_vl, pixel_pose, T_world_vehicle)
+    return pts
+
+
+def _top_pixel_pose(pixel_poses: wp.RowLookup, ts: int, range_shape, here: str) -> np.ndarray:
+    """TOP's per-pixel vehicle poses at frame ``ts``, shaped like its range image (H, W, 6)."""
+    if (ts, wp.TOP_LASER) not in pixel_poses:
+        raise ValidationError(str(pixel_poses.path), f"no lidar_pose row for TOP at frame {ts}")
+    row = pixel_poses.row((ts, wp.TOP_LASER))
+    pshape = wp.list_values(row[wp.LPOSE_SHAPE], here, wp.LPOSE_SHAPE).astype(int)
+    pvals = wp.list_values(row[wp.LPOSE_VALUES], here, wp.LPOSE_VALUES)
+    if pshape.tolist() != [*range_shape, 6] or pvals.size != int(np.prod(pshape)):
+        raise ValidationError(
+            str(pixel_poses.path),
+            f"{wp.LPOSE_VALUES}: shape {pshape.tolist()} does not match the range image {list(range_shape)}",
+        )
+    return pvals.reshape(pshape)

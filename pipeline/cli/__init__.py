@@ -22,7 +22,9 @@ COMMAND_MODULES = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(extra=()) -> argparse.ArgumentParser:
+    """``fr3d`` with every stage command, plus the commands of the ``extra`` ``register(subparsers)``
+    callables (the flow-level ``demo`` of ``flows.cli``)."""
     parser = argparse.ArgumentParser(
         prog="fr3d",
         description="FR3D: forecast future depth, camera poses and 3D scenes from a few monocular frames.",
@@ -31,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    for register in extra:
+        register(sub)
     return parser
 
 

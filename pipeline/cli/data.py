@@ -1,40 +1,53 @@
-"""``fr3d render`` and ``fr3d ingest``: the data stages."""
+"""``fr3d render`` and ``fr3d ingest``: the data stages.
+
+Their flags are the fields of :class:`pipeline.render.RenderConfig` and
+:class:`pipeline.ingest.IngestConfig` (``pipeline.cli.config_args``), so they cannot drift from the flows'
+parameters; ``--no-progress`` is a display option of the command, not a stage setting.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 from pipeline.adapters.base import known_datasets
 
 
+def _json_object(text: str) -> dict:
+    """``--options``: adapter options as one JSON object (values keep their JSON types)."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise argparse.ArgumentTypeError(f"not JSON ({e.msg}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object, e.g. '{{\"camera\": \"FRONT\"}}', "
+                                         f"got {text!r}")
+    return value
+
+
 def _render(args) -> int:
+    from pipeline.cli.config_args import config_from_args
     from pipeline.render import RenderConfig, render_world
 
-    cfg = RenderConfig(
-        world=args.world,
-        scale=args.scale,
-        seed=args.seed,
-        splits=tuple(args.splits) if args.splits else None,
-        workers=args.workers,
-        out=args.out,
-    )
-    s = render_world(cfg, progress=not args.no_progress)
+    s = render_world(config_from_args(RenderConfig, args), progress=not args.no_progress)
     print(f"rendered {s.frames_rendered} frames into {s.out}")
     return 0
 
 
 def _ingest(args) -> int:
-    from pipeline.ingest import ingest_frames
+    from pipeline.cli.config_args import config_from_args
+    from pipeline.ingest import IngestConfig, ingest_frames
 
-    options = json.loads(args.options) if args.options else None
-    s = ingest_frames(args.dataset, root=args.root, splits=args.splits, options=options, force=args.force)
+    s = ingest_frames(config_from_args(IngestConfig, args))
     print("\n".join(s.lines()))
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from pipeline.cli.config_args import add_config_arguments, field_help
+    from pipeline.ingest import IngestConfig
+    from pipeline.render import WORLDS, RenderConfig
+
     fmt = argparse.ArgumentDefaultsHelpFormatter
     p = sub.add_parser(
         "render",
@@ -43,15 +56,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "poses, agent boxes). Complete, up-to-date sequences are kept; only missing or stale ones are drawn.",
         formatter_class=fmt,
     )
-    p.add_argument("--world", default="default", choices=["default", "teacher", "teacher-mixed", "tiny"],
-                   help="preset: 'default' = train/val/zs-wide/zs-12hz, 'teacher' = many short sequences "
-                   "for training the small teacher, 'teacher-mixed' = other cameras, palettes and 12 Hz for "
-                   "fine-tuning it, 'tiny' = seconds-long smoke world")
-    p.add_argument("--scale", type=float, default=1.0, help="multiplies the number of sequences per split")
-    p.add_argument("--seed", type=int, default=None, help="world seed (default: the preset's)")
-    p.add_argument("--splits", nargs="*", default=None, help="only these splits (default: all of the preset)")
-    p.add_argument("--workers", type=int, default=2, help="parallel render processes")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: $FR3D_DATA/synthetic)")
+    # --world by hand only for argparse's check of the preset names; its default and help are the field's.
+    p.add_argument("--world", dest="world", default=RenderConfig.world, choices=sorted(WORLDS),
+                   help=field_help(RenderConfig)["world"])
+    add_config_arguments(p, RenderConfig, skip=("world",))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_render)
 
@@ -62,9 +70,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "write the manifest atomically. Unchanged inputs are not re-ingested.",
         formatter_class=fmt,
     )
-    p.add_argument("--dataset", required=True, choices=known_datasets(), help="dataset adapter")
-    p.add_argument("--root", type=Path, default=None, help="dataset root (default: $FR3D_DATA/<dataset>)")
-    p.add_argument("--splits", nargs="*", default=None, help="only these splits (default: all found)")
-    p.add_argument("--options", default=None, help="adapter options as a JSON object, e.g. '{\"camera\": \"FRONT\"}'")
-    p.add_argument("--force", action="store_true", help="rebuild even when the inputs are unchanged")
+    helps = field_help(IngestConfig)
+    # By hand, for argparse's check of the adapter names and for JSON options (values keep their types, which
+    # NAME=VALUE pairs would not); defaults and help are the fields'.
+    p.add_argument("--dataset", dest="dataset", default=IngestConfig.dataset, choices=known_datasets(),
+                   help=helps["dataset"])
+    p.add_argument("--options", dest="options", type=_json_object, default=IngestConfig.options,
+                   metavar="JSON", help=helps["options"])
+    add_config_arguments(p, IngestConfig, skip=("dataset", "options"))
     p.set_defaults(func=_ingest)

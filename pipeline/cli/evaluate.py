@@ -1,25 +1,27 @@
-"""``fr3d evaluate``: rollouts of every method on some splits, scored, as tables, a report and pictures."""
+"""``fr3d evaluate``: rollouts of every method on some splits, scored, as tables, a report and pictures.
+
+The flags are :class:`pipeline.evaluate.EvalConfig`'s fields (``pipeline.cli.config_args``)."""
 
 from __future__ import annotations
 
 import argparse
 
 
+def parse_horizons(values: list[str] | None):
+    """``--horizons 0.2 1.0`` -> seconds; ``--horizons frames:1,3,5`` -> the frame spec; none -> None."""
+    if not values:
+        return None
+    return values[0] if values[0].startswith("frames:") else tuple(float(h) for h in values)
+
+
 def _evaluate(args) -> int:
+    from pipeline.cli.config_args import config_from_args
     from pipeline.evaluate import EvalConfig, evaluate_rollouts
     from pipeline.report import headline
-    from pipeline.train_student import trained_students
 
-    students = dict(s.split("=", 1) for s in args.student) if args.student else trained_students(
-        args.schedule, teacher_weights=args.teacher_weights)
-    horizons = None
-    if args.horizons:
-        horizons = args.horizons[0] if args.horizons[0].startswith("frames:") else tuple(float(h) for h in args.horizons)
-    cfg = EvalConfig(dataset=args.dataset, splits=tuple(args.splits), students=students, tag=args.tag,
-                     stride=args.stride, max_windows=args.max_windows, teacher_weights=args.teacher_weights,
-                     horizons=horizons, pictures=not args.no_pictures)
-    cmd = "fr3d evaluate " + " ".join(f"--{k} {v}" for k, v in (("splits", " ".join(args.splits)), ("tag", args.tag)))
-    r = evaluate_rollouts(cfg, log=print if args.verbose else (lambda *_: None), runtime=not args.no_runtime, command=cmd)
+    cfg = config_from_args(EvalConfig, args, horizons=parse_horizons(args.horizons))
+    cmd = "fr3d evaluate " + " ".join(f"--{k} {v}" for k, v in (("splits", " ".join(cfg.splits)), ("tag", cfg.tag)))
+    r = evaluate_rollouts(cfg, log=print if args.verbose else (lambda *_: None), command=cmd)
     for split in cfg.splits:
         print(f"{split}: AbsRel (scale & shift) by horizon")
         for m, row in headline(r["table"], split).items():
@@ -29,6 +31,9 @@ def _evaluate(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from pipeline.cli.config_args import add_config_arguments
+    from pipeline.evaluate import EvalConfig
+
     p = sub.add_parser(
         "evaluate",
         help="forecast rollouts of FR3D, its ablations and the baselines; depth/pose tables, report, pictures",
@@ -38,18 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "results.parquet/csv, report.md and PNGs under $FR3D_CACHE/results/rollouts/<tag>/.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--dataset", default="synthetic", help="dataset of the manifests and token stores")
-    p.add_argument("--splits", nargs="+", default=["val"], help="splits to evaluate")
-    p.add_argument("--student", nargs="*", default=None, metavar="NAME=WEIGHTS",
-                   help="students to evaluate (default: every variant trained with --schedule)")
-    p.add_argument("--schedule", default="demo", help="training schedule whose variants are evaluated by default")
+    add_config_arguments(p, EvalConfig, skip=("horizons",), metavars={"students": "NAME=WEIGHTS"},
+                         aliases={"students": ["--student"]})
     p.add_argument("--horizons", nargs="+", default=None,
                    help="seconds (e.g. 0.2 1.0 2.0) or frames:1,3,5 (default: the paper's by frame rate)")
-    p.add_argument("--stride", type=int, default=4, help="frames between evaluation windows")
-    p.add_argument("--max-windows", type=int, default=None, help="at most this many windows per split")
-    p.add_argument("--teacher-weights", default=None, help="teacher whose token stores to use (default: shipped)")
-    p.add_argument("--tag", default="val", help="results folder name")
-    p.add_argument("--no-pictures", action="store_true", help="tables only")
-    p.add_argument("--no-runtime", action="store_true", help="skip the runtime profile")
     p.add_argument("--verbose", action="store_true", help="a line per sequence")
     p.set_defaults(func=_evaluate)

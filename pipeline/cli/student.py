@@ -9,7 +9,8 @@ def _train(args) -> int:
     from pipeline.train_student import train_variants
 
     results = train_variants(variants=args.variants, schedule=args.schedule, train=tuple(args.train),
-                             preset=args.preset, teacher_weights=args.teacher_weights, nproc=args.nproc,
+                             preset=args.preset, teacher_weights=args.teacher_weights, device=args.device,
+                             nproc=args.nproc,
                              overrides={k: v for k, v in (("steps", args.steps), ("batch", args.batch),
                                                           ("lr", args.lr), ("seed", args.seed),
                                                           ("init", args.init), ("out", args.out)) if v is not None},
@@ -22,7 +23,7 @@ def _train(args) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     from fr3d_core.student.config import PRESETS, VARIANTS
-    from pipeline.train_student import SCHEDULES
+    from pipeline.train_student import SCHEDULES, StudentTrainConfig
 
     p = sub.add_parser(
         "train-student",
@@ -36,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--variants", nargs="+", default=["A6"],
                    help=f"ablation variants ({', '.join(f'{k}: {v.label}' for k, v in VARIANTS.items())}) or 'all'")
     p.add_argument("--schedule", default="demo", choices=sorted(SCHEDULES),
-                   help="training recipe (steps, batch, lr): " + "; ".join(f"{k}: {v['about']}" for k, v in SCHEDULES.items()))
+                   help="training recipe (steps, batch, lr): " + "; ".join(f"{k}: {v.about}" for k, v in SCHEDULES.items()))
     p.add_argument("--train", nargs="+", default=["synthetic/train"],
                    help="token stores: dataset/split (extracted with --teacher-weights) or .zarr paths")
     p.add_argument("--preset", default="fr3d-tiny", choices=sorted(PRESETS), help="student size")
@@ -47,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed of initialisation and batch sampling")
     p.add_argument("--init", default=None, help="finetune from these student weights")
     p.add_argument("--out", default=None, help="run folder (one variant only)")
+    p.add_argument("--device", default=StudentTrainConfig.device,
+                   help="where to train: cpu, cuda or cuda:N (with --nproc, one GPU per process)")
     p.add_argument("--nproc", type=int, default=1, help="data-parallel processes (torchrun; gloo on CPU, nccl on GPU)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)

@@ -1,10 +1,13 @@
-"""``fr3d teacher inspect``: what a teacher checkpoint holds and the token shapes it produces.
+"""``fr3d teacher inspect``: what a teacher checkpoint holds and the token shapes it produces; and
+``fr3d eval-teacher``: a teacher's depth and poses scored against ground truth.
 
     fr3d teacher inspect cut3r_512_dpt_4_64.pth --size 336x512
     fr3d teacher inspect teacher.safetensors
+    fr3d eval-teacher teacher.safetensors --splits val --device cuda
 
 Shapes come from running the modules on the meta device, so even the full-size preset costs no
-weights and no compute.
+weights and no compute. ``eval-teacher``'s arguments are the fields of
+:class:`pipeline.eval_teacher.EvalTeacherConfig` (``pipeline.cli.config_args``).
 """
 
 from __future__ import annotations
@@ -74,6 +77,31 @@ def _inspect(args) -> int:
     width = max(len(k) for k, _ in lines)
     print("\n".join(f"{k:<{width}}  {v}" for k, v in lines))
     return 0
+
+
+def _eval_teacher(args) -> int:
+    from pipeline.cli.config_args import config_from_args
+    from pipeline.eval_teacher import EvalTeacherConfig, evaluate_teacher, results_markdown
+
+    print(results_markdown(evaluate_teacher(config_from_args(EvalTeacherConfig, args))))
+    return 0
+
+
+def register_eval_teacher(sub: argparse._SubParsersAction) -> None:
+    """``fr3d eval-teacher WEIGHTS [--splits ...] [--device ...]``: the weights positional, the rest flags."""
+    from pipeline.cli.config_args import add_config_arguments, field_help
+    from pipeline.eval_teacher import EvalTeacherConfig
+
+    p = sub.add_parser(
+        "eval-teacher",
+        help="score a teacher's depth and poses against ground truth",
+        description="Run the teacher over whole sequences (state carried) and report per-frame depth AbsRel "
+        "/ delta1 (scale+shift, median and no alignment, GT up to --max-depth) and Sim(3)-aligned ATE / RPE.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("weights", metavar="WEIGHTS", help=field_help(EvalTeacherConfig)["weights"])
+    add_config_arguments(p, EvalTeacherConfig, skip=("weights",))
+    p.set_defaults(func=_eval_teacher)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

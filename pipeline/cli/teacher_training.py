@@ -20,6 +20,7 @@ def _train(args) -> int:
         warmup_steps=args.warmup_steps,
         seed=args.seed,
         checkpoint_every=args.checkpoint_every,
+        device=args.device,
         out=str(args.out) if args.out else None,
     )
     r = train_teacher(cfg, progress=not args.no_progress)
@@ -37,6 +38,8 @@ def _eval(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from pipeline.train_teacher import TeacherTrainConfig
+
     fmt = argparse.ArgumentDefaultsHelpFormatter
     p = sub.add_parser(
         "train-teacher",
@@ -59,6 +62,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup-steps", type=int, default=100, help="linear warm-up steps before the cosine decay")
     p.add_argument("--seed", type=int, default=0, help="seed of initialisation and batch sampling")
     p.add_argument("--checkpoint-every", type=int, default=100, help="steps between resumable checkpoints")
+    p.add_argument("--device", default=TeacherTrainConfig.device,
+                   help="where to train: cpu, cuda or cuda:N")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: $FR3D_CACHE/teacher/<preset>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)

@@ -10,7 +10,9 @@ from fr3d_core import metrics as M
 from fr3d_core import rigid
 from fr3d_core.horizons import horizon_steps
 from pipeline import images
-from pipeline.evaluate import EvalConfig, Forecast, evaluate_rollouts, score_window
+from fr3d_core.rollout.methods import Forecast
+from fr3d_core.rollout.scoring import score_window
+from pipeline.evaluate import EvalConfig, evaluate_rollouts
 from pipeline.extract import ExtractConfig, extract_tokens
 from pipeline.ingest import dataset_root_of, ingest_frames, load_manifest
 from pipeline.train_student import StudentTrainConfig, train_student
@@ -19,7 +21,7 @@ from tests.factories import micro_teacher_file
 quiet = dict(progress=False, log=lambda *_: None)
 TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
         "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
-COLUMNS = ["dataset", "split", "method", "horizon", "seconds", "steps", "region", "metric", "value", "n"]
+COLUMNS = ["dataset", "split", "method", "label", "role", "horizon", "seconds", "steps", "region", "metric", "value", "n"]
 
 
 @pytest.fixture
@@ -34,36 +36,37 @@ def trained(tiny_world_copy, roots, tmp_path):
     return weights, r["weights"]
 
 
-def _cfg(weights, student, tmp_path, **kw):
-    return EvalConfig(splits=("val",), students={"FR3D (A6)": student}, teacher_weights=str(weights),
+def _cfg(weights, student, tmp_path, name="A6", **kw):
+    return EvalConfig(splits=("val",), students={name: student}, teacher_weights=str(weights),
                       horizons=(0.2, 0.4, 0.6), stride=1, out=str(tmp_path / "eval"), **kw)
 
 
 def test_report_tables_and_pictures_on_a_tiny_run(trained, tmp_path):
     weights, student = trained
-    r = evaluate_rollouts(_cfg(weights, student, tmp_path), log=lambda *_: None, runtime=True)
+    r = evaluate_rollouts(_cfg(weights, student, tmp_path), log=lambda *_: None)
     df = pd.read_parquet(r["results"])
     assert list(df.columns) == COLUMNS
-    assert set(df["method"]) == {"Oracle", "Copy Last", "CUT3R-Prompt", "Const. velocity", "FR3D (A6)"}
+    assert set(df["method"]) == {"oracle", "copy-last", "cut3r-prompt", "const-velocity", "A6"}
+    assert set(df[df["method"] == "A6"]["label"]) == {"FR3D (A6)"} and set(df[df["method"] == "A6"]["role"]) == {"fr3d"}
     # 1 val sequence of 12 frames, context 4, longest horizon 6 steps, stride 1: 3 windows
     d = df[(df["metric"] == "abs_rel_ss") & (df["region"] == "all")]
     assert set(d["n"]) == {3} and set(d["horizon"]) == {"0.2s", "0.4s", "0.6s"}
-    assert df[(df["method"] == "Const. velocity")]["metric"].isin(["ate", "rpe_t", "rpe_r"]).all()
-    assert not df[(df["method"] == "Copy Last") & (df["metric"] == "ate")].size  # no pose forecast
+    assert df[(df["method"] == "const-velocity")]["metric"].isin(["ate", "rpe_t", "rpe_r"]).all()
+    assert not df[(df["method"] == "copy-last") & (df["metric"] == "ate")].size  # no pose forecast
     # the oracle at every horizon is the teacher on the real frame: its scale ratio to itself is 1
-    assert np.allclose(df[(df["method"] == "Oracle") & (df["metric"] == "scale_vs_oracle")]["value"], 1.0)
+    assert np.allclose(df[(df["method"] == "oracle") & (df["metric"] == "scale_vs_oracle")]["value"], 1.0)
     text = open(r["report"]).read()
     for heading in ("Depth, scale & shift", "Camera pose", "Ablation", "static regions", "gap closed", "Runtime"):
         assert heading in text
     assert "| FR3D (A6) |" in text and "FR3D (A6) minus each method" in text and "claims checked" in text
     claims = pd.read_csv(r["claims"])
-    assert "FR3D (A6) error grows with the horizon (AbsRel)" in set(claims["claim"])
+    assert "FR3D error grows with the horizon (AbsRel)" in set(claims["claim"]) and set(claims["method"]) == {"A6"}
     # paired.csv: FR3D minus each method on the same windows = the difference of the two rows of results
     paired = pd.read_csv(r["paired"])
-    assert set(paired["baseline"]) == {"Oracle", "Copy Last", "CUT3R-Prompt"}
+    assert set(paired["baseline"]) == {"oracle", "copy-last", "cut3r-prompt"}
     for row in paired.itertuples():
         sel = d[d["horizon"] == row.horizon].set_index("method")["value"]
-        assert row.mean == pytest.approx(sel["FR3D (A6)"] - sel[row.baseline])
+        assert row.mean == pytest.approx(sel["A6"] - sel[row.baseline])
         assert row.n == 3 and row.sequences == 1 and np.isnan(row.lo)  # one sequence: no interval
     for f in r["figures"]:
         assert f.endswith(".png") and open(f, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
@@ -76,19 +79,19 @@ def test_paired_differences_pair_windows_by_sequence_and_start():
     rows = []
     # two sequences x two windows; FR3D is 0.1 below Copy Last everywhere but in one window of s1 (0.3 below)
     for seq, start, fr3d, cl in (("s0", 0, 0.2, 0.3), ("s0", 4, 0.4, 0.5), ("s1", 0, 0.1, 0.4), ("s1", 4, 0.2, 0.3)):
-        for method, v in (("FR3D (A6)", fr3d), ("Copy Last", cl)):
+        for method, role, v in (("A6", "fr3d", fr3d), ("copy-last", "", cl)):
             rows.append({"dataset": "synthetic", "split": "val", "sequence": seq, "start": start, "method": method,
-                         "horizon": "1s", "seconds": 1.0, "steps": 5, "region": "all", "metric": "abs_rel_ss",
+                         "role": role, "horizon": "1s", "seconds": 1.0, "steps": 5, "region": "all", "metric": "abs_rel_ss",
                          "value": v})
     rows.append({**rows[0], "metric": "delta1_ss", "value": 0.9})  # other metrics are not paired
-    rows.append({**rows[0], "method": "Oracle", "sequence": "s9", "value": 0.1})  # no FR3D window to pair with
+    rows.append({**rows[0], "method": "oracle", "role": "", "sequence": "s9", "value": 0.1})  # no FR3D window to pair with
     p = paired_differences(pd.DataFrame(rows))
-    assert list(p["baseline"]) == ["Copy Last"]
+    assert list(p["baseline"]) == ["copy-last"]
     r = p.iloc[0]
     assert r["mean"] == pytest.approx(-0.15) and (r["n"], r["sequences"]) == (4, 2)
     # resampling the two sequences: means -0.1 (s0 s0), -0.15, -0.2 (s1 s1)
     assert r["lo"] == pytest.approx(-0.2) and r["hi"] == pytest.approx(-0.1)
-    assert "| Copy Last | **-0.150 [-0.200, -0.100]** |" in paired_table(p, ["1s"])
+    assert "| Copy Last | **-0.150 [-0.200, -0.100]** |" in paired_table(p, ["1s"], {"copy-last": "Copy Last"})
 
 
 def test_claim_checks_by_hand():
@@ -96,43 +99,46 @@ def test_claim_checks_by_hand():
 
     rows = []
 
+    roles = {"A6": "fr3d", "A2": "foresight"}
+
     def add(seq, start, method, horizon, metric, value, region="all"):
         steps = {"1s": 5, "2s": 10}[horizon]
         rows.append({"dataset": "synthetic", "split": "val", "sequence": seq, "start": start, "method": method,
+                     "role": roles.get(method, ""),
                      "horizon": horizon, "seconds": steps / 5, "steps": steps, "region": region, "metric": metric,
                      "value": value})
 
     for seq, off in (("s0", 0.0), ("s1", 0.1)):  # s1 is harder for every method by 0.1
         for start in (0, 4):
             for h, grow in (("1s", 0.0), ("2s", 0.05)):
-                add(seq, start, "FR3D (A6)", h, "abs_rel_ss", 0.20 + off + grow)
-                add(seq, start, "Copy Last", h, "abs_rel_ss", 0.30 + off + grow)  # FR3D 0.1 better everywhere
+                add(seq, start, "A6", h, "abs_rel_ss", 0.20 + off + grow)
+                add(seq, start, "copy-last", h, "abs_rel_ss", 0.30 + off + grow)  # FR3D 0.1 better everywhere
                 # CUT3R-Foresight: 0.01 better than FR3D on s0, 0.01 worse on s1: a tie
-                add(seq, start, "CUT3R-Foresight (A2)", h, "abs_rel_ss", 0.20 + off + grow + (-0.01 if seq == "s0" else 0.01))
-                add(seq, start, "FR3D (A6)", h, "abs_rel_ss", 0.1 + off, region="static")
-                add(seq, start, "FR3D (A6)", h, "abs_rel_ss", 0.4 + off, region="dynamic")
-                add(seq, start, "FR3D (A6)", h, "ate", 2.0)
-                add(seq, start, "Const. velocity", h, "ate", 1.0)  # constant velocity is 1 m better
+                add(seq, start, "A2", h, "abs_rel_ss", 0.20 + off + grow + (-0.01 if seq == "s0" else 0.01))
+                add(seq, start, "A6", h, "abs_rel_ss", 0.1 + off, region="static")
+                add(seq, start, "A6", h, "abs_rel_ss", 0.4 + off, region="dynamic")
+                add(seq, start, "A6", h, "ate", 2.0)
+                add(seq, start, "const-velocity", h, "ate", 1.0)  # constant velocity is 1 m better
     c = claim_checks(pd.DataFrame(rows)).set_index(["claim", "horizon"])
     assert len(c) == 2 + 2 + 1 + 2 + 2
-    cl = c.loc[("FR3D (A6) beats Copy Last (AbsRel)", "2s")]
+    cl = c.loc[("FR3D beats Copy Last (AbsRel)", "2s")]
     assert cl["mean"] == pytest.approx(-0.1) and cl["holds"] and cl["resolved"] and cl["sequences"] == 2
-    tie = c.loc[("FR3D (A6) beats CUT3R-Foresight (A2) (AbsRel)", "1s")]
+    tie = c.loc[("FR3D beats CUT3R-Foresight (AbsRel)", "1s")]
     assert tie["mean"] == pytest.approx(0.0, abs=1e-12) and not tie["resolved"]
     assert (tie["lo"], tie["hi"]) == (pytest.approx(-0.01), pytest.approx(0.01))
-    grow = c.loc[("FR3D (A6) error grows with the horizon (AbsRel)", "1s -> 2s")]
+    grow = c.loc[("FR3D error grows with the horizon (AbsRel)", "1s -> 2s")]
     assert grow["mean"] == pytest.approx(0.05) and grow["holds"] and grow["resolved"]
-    dyn = c.loc[("FR3D (A6) dynamic regions harder than static (AbsRel)", "1s")]
+    dyn = c.loc[("FR3D dynamic regions harder than static (AbsRel)", "1s")]
     assert dyn["mean"] == pytest.approx(0.3) and dyn["holds"]
-    ate = c.loc[("FR3D (A6) pose ATE beats Const. velocity", "2s")]
+    ate = c.loc[("FR3D pose ATE beats Const. velocity", "2s")]
     assert ate["mean"] == pytest.approx(1.0) and not ate["holds"] and ate["resolved"]
     text = claims_table(claim_checks(pd.DataFrame(rows)))
-    assert "| FR3D (A6) pose ATE beats Const. velocity | 2s | +1.000 [+1.000, +1.000] | **no** | yes |" in text
+    assert "| FR3D pose ATE beats Const. velocity | 2s | +1.000 [+1.000, +1.000] | **no** | yes |" in text
 
 
 def test_corrupting_future_images_leaves_forecasts_unchanged(trained, tmp_path):
     weights, student = trained
-    cfg = _cfg(weights, student, tmp_path, max_windows=1, baselines=("Oracle",), pictures=False)
+    cfg = _cfg(weights, student, tmp_path, max_windows=1, baselines=("oracle",), pictures=False, runtime=False)
     before = pd.read_parquet(evaluate_rollouts(cfg, log=lambda *_: None)["results"])
     # the only window has context frames 0-3: overwrite every later image with noise
     table = load_manifest("synthetic", "val")
@@ -148,9 +154,9 @@ def test_corrupting_future_images_leaves_forecasts_unchanged(trained, tmp_path):
     key = ["method", "horizon", "region", "metric"]
     a, b = before.set_index(key)["value"], after.set_index(key)["value"]
     # every FR3D number against GT is unchanged (its scale relative to the oracle moves with the oracle)
-    fr3d = (a.index.get_level_values("method") == "FR3D (A6)") & (a.index.get_level_values("metric") != "scale_vs_oracle")
+    fr3d = (a.index.get_level_values("method") == "A6") & (a.index.get_level_values("metric") != "scale_vs_oracle")
     assert fr3d.any() and np.array_equal(a[fr3d].values, b[fr3d].values)
-    oracle = (a.index.get_level_values("method") == "Oracle") & (a.index.get_level_values("metric") == "abs_rel_ss")
+    oracle = (a.index.get_level_values("method") == "oracle") & (a.index.get_level_values("metric") == "abs_rel_ss")
     assert not np.allclose(a[oracle].values, b[oracle].values)  # the corruption did reach the future frames
 
 
@@ -197,8 +203,73 @@ def test_train_and_evaluate_flows_skip_finished_work(trained, tmp_path):
     first = train_student_flow(**kw)
     again = train_student_flow(**kw)
     assert first[0]["weights"] == again[0]["weights"] and again[0].get("skipped")
-    r = evaluate_rollouts_flow(splits=["val"], students={"CUT3R-Foresight (A2)": first[0]["weights"]},
+    r = evaluate_rollouts_flow(splits=["val"], students={"A2": first[0]["weights"]},
                                teacher_weights=str(weights), tag="flow", stride=2, runtime=False,
                                horizons=[0.2, 0.6])
     text = open(r["report"]).read()
     assert "| CUT3R-Foresight (A2) |" in text and "## synthetic / val (2 windows, horizons 0.2s, 0.6s; 1 frames per forecast step" in text
+
+
+def test_any_student_name_gets_the_same_paired_and_claims_tables(trained, tmp_path):
+    """Statistics follow the student's role (its variant), never its name or label."""
+    weights, student = trained
+    tables = {}
+    for name in ("FR3D", "mine"):
+        r = evaluate_rollouts(_cfg(weights, student, tmp_path / name, name=name, pictures=False, runtime=False),
+                              log=lambda *_: None)
+        paired, claims = pd.read_csv(r["paired"]), pd.read_csv(r["claims"])
+        assert not paired.empty and not claims.empty and set(paired["method"]) == set(claims["method"]) == {name}
+        assert f"| {name} |" in open(r["report"]).read()
+        tables[name] = (paired.drop(columns="method"), claims.drop(columns="method"))
+    for a, b in zip(tables["FR3D"], tables["mine"]):
+        pd.testing.assert_frame_equal(a, b)
+
+
+def test_evaluate_cli_bad_student_files_are_one_line_errors(trained, tmp_path, capsys):
+    import torch
+
+    from flows.cli import main
+    from fr3d_core.student.checkpoint import save_student
+    from fr3d_core.student.config import StudentConfig
+    from fr3d_core.student.model import Forecaster
+
+    weights, _ = trained
+    corrupt = tmp_path / "corrupt.safetensors"
+    corrupt.write_bytes(b"\x00" * 40)
+    torch.manual_seed(0)
+    other = tmp_path / "other-teacher.safetensors"  # a student sized for another teacher's tokens
+    save_student(Forecaster(StudentConfig(pose_dim=12, spatial_dim=20, grid=(2, 3), **TINY)), other, {"variant": "A6"})
+    args = ["evaluate", "--splits", "val", "--teacher-weights", str(weights), "--out", str(tmp_path / "e"),
+            "--no-pictures", "--no-runtime"]
+    for path, rule in ((corrupt, "not a readable safetensors file"), (other, "reads tokens of 12 pose / 20 spatial")):
+        assert main([*args, "--student", f"x={path}"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(path) in err and rule in err and "Traceback" not in err
+
+
+def test_evaluate_on_an_absent_gpu_is_a_one_line_error(trained, tmp_path):
+    import torch
+
+    from cache_schema.errors import ValidationError
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    weights, student = trained
+    with pytest.raises(ValidationError, match="device cuda: no CUDA device"):
+        evaluate_rollouts(_cfg(weights, student, tmp_path, device="cuda", pictures=False, runtime=False),
+                          log=lambda *_: None)
+
+
+@pytest.mark.gpu
+def test_evaluate_on_cuda_matches_cpu(trained, tmp_path):
+    import torch
+
+    if not torch.cuda.is_available():
+        pytest.skip("needs a CUDA device")
+    weights, student = trained
+    kw = dict(pictures=False, runtime=False, shape_instances=False)
+    tables = [pd.read_parquet(evaluate_rollouts(_cfg(weights, student, tmp_path / d, device=d, **kw),
+                                                log=lambda *_: None)["results"]) for d in ("cpu", "cuda")]
+    key = ["method", "horizon", "region", "metric"]
+    a, b = (t.set_index(key)["value"].sort_index() for t in tables)
+    assert a.index.equals(b.index) and np.allclose(a.values, b.values, rtol=1e-3, atol=1e-4)

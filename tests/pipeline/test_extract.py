@@ -1,12 +1,17 @@
-"""The extract-tokens stage: store layout, exact tokens, skip, resume after kill -9, staleness, parallel."""
+"""The extract-tokens stage: store layout, exact tokens, skip, resume after kill -9, staleness, parallel,
+the device setting, one declaration of every setting, and store lookup without building the teacher."""
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +21,8 @@ import zarr
 import cache_schema.token_store as TS
 from cache_schema import ValidationError
 from fr3d_core.teacher.checkpoint import load_teacher
-from pipeline.extract import ExtractConfig, StaleStoreError, extract_tokens, sequence_tokens
+import pipeline.stores as stores
+from pipeline.extract import ExtractConfig, StaleStoreError, extract_tokens, plan_extraction, sequence_tokens
 from pipeline.ingest import ingest_frames, load_manifest
 from tests.factories import micro_teacher_file
 
@@ -89,10 +95,10 @@ def test_incomplete_store_is_not_valid(setup, monkeypatch):
 
     real = ex.extract_sequence
 
-    def fail_second(store, i, threads=None):
+    def fail_second(store, i, threads=None, device="cpu"):
         if i == 1:
             raise RuntimeError("worker died")
-        return real(store, i, threads)
+        return real(store, i, threads, device)
 
     monkeypatch.setattr(ex, "extract_sequence", fail_second)
     with pytest.raises(RuntimeError):
@@ -106,8 +112,8 @@ _KILLABLE = """
 import sys, time
 import pipeline.extract as ex
 real = ex.extract_sequence
-def slow(store, i, threads=None):
-    r = real(store, i, threads)
+def slow(store, i, threads=None, device="cpu"):
+    r = real(store, i, threads, device)
     print("done", i, flush=True)
     time.sleep(30)  # the test kills us here, after the first sequence is complete
     return r
@@ -135,11 +141,108 @@ def test_kill9_then_rerun_equals_uninterrupted(setup, roots, tmp_path):
 
 
 def test_two_parallel_workers_lose_nothing(setup, tmp_path):
-    par = extract_tokens(ExtractConfig(split="train", weights=str(setup)), workers=2, **quiet)
+    par = extract_tokens(ExtractConfig(split="train", weights=str(setup), workers=2), **quiet)
     a = _arrays(par.store)
     os.environ["FR3D_CACHE"] = str(tmp_path / "cache_serial")
     ingest_frames("synthetic", splits=["train"], log=lambda *_: None)
-    ser = extract_tokens(ExtractConfig(split="train", weights=str(setup)), workers=1, **quiet)
+    ser = extract_tokens(ExtractConfig(split="train", weights=str(setup), workers=1), **quiet)
     b = _arrays(ser.store)
     assert all(np.array_equal(a[k], b[k]) for k in TS.DIMS)
     assert np.abs(a["spatial"].astype(np.float32)).sum(axis=(1, 2, 3)).min() > 0  # every frame written
+
+
+def test_every_setting_has_one_default_for_the_command_and_the_flow():
+    from pipeline.cli import build_parser
+
+    defaults = {f.name: f.default for f in dataclasses.fields(ExtractConfig)}
+    args = vars(build_parser().parse_args(["extract"]))
+    assert {k: args[k] for k in defaults if k != "split"} == {k: v for k, v in defaults.items() if k != "split"}
+    pytest.importorskip("prefect")
+    from flows.tokens import extract_tokens_flow
+
+    params = inspect.signature(extract_tokens_flow.fn).parameters
+    assert {k: p.default for k, p in params.items()} == defaults
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a CUDA device")
+def test_cuda_without_a_gpu_is_a_one_line_error_before_any_work(setup, roots, capsys):
+    with pytest.raises(ValidationError, match="no CUDA device"):
+        plan_extraction(ExtractConfig(split="val", weights=str(setup), device="cuda"))
+    assert not (roots[1] / "tokens").exists()  # refused before a store was made
+    from pipeline.cli import main
+
+    assert main(["extract", "--splits", "val", "--weights", str(setup), "--device", "cuda", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no CUDA device" in err
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_store_extracted_on_cuda_is_the_cpu_store(setup):
+    cfg = ExtractConfig(split="val", weights=str(setup))
+    cpu = extract_tokens(cfg, **quiet)
+    on_cpu, attrs_cpu = _arrays(cpu.store), dict(zarr.open_group(cpu.store, mode="r").attrs)
+    # the device is not in the store's key: the complete CPU store is taken as it is
+    assert extract_tokens(dataclasses.replace(cfg, device="cuda"), **quiet).extracted == 0
+    shutil.rmtree(cpu.store)
+    gpu = extract_tokens(dataclasses.replace(cfg, device="cuda"), **quiet)
+    assert gpu.store == cpu.store and gpu.extracted == 1
+    on_gpu, attrs_gpu = _arrays(gpu.store), dict(zarr.open_group(gpu.store, mode="r").attrs)
+    for k in TS.DIMS:
+        if k in (TS.POSE, TS.SPATIAL):  # fp32 on both devices: at most a rounding step of float16 apart
+            np.testing.assert_allclose(on_gpu[k].astype(np.float32), on_cpu[k].astype(np.float32),
+                                       rtol=2e-3, atol=1e-3)
+        else:
+            assert np.array_equal(on_gpu[k], on_cpu[k])
+    stamps = ("created", "code_version")
+    assert {k: v for k, v in attrs_gpu.items() if k not in stamps} == \
+        {k: v for k, v in attrs_cpu.items() if k not in stamps}
+
+
+def _no_teacher(*_, **__):
+    raise AssertionError("the teacher was built")
+
+
+def test_store_lookup_in_a_fresh_process_builds_no_teacher(setup, monkeypatch):
+    import pipeline.extract as ex
+
+    made = extract_tokens(ExtractConfig(split="val", weights=str(setup)), **quiet)
+    first = stores.store_path("synthetic", "val", setup)
+    monkeypatch.setattr(stores, "_IDENTITIES", {})  # a new process: only the memo file remembers the teacher
+    for module in (stores, ex):
+        monkeypatch.setattr(module, "frozen_teacher", _no_teacher)
+    monkeypatch.setattr(stores, "load_checkpoint", _no_teacher)
+    assert stores.store_path("synthetic", "val", setup) == first == Path(made.store)
+    assert stores.resolve_stores(["synthetic/val"], str(setup)) == [first]
+    # a rerun over the complete store plans and finishes without the teacher too
+    assert extract_tokens(ExtractConfig(split="val", weights=str(setup)), **quiet).extracted == 0
+
+
+def test_rewritten_weights_are_another_identity(setup, roots, monkeypatch):
+    first = stores.teacher_identity(setup)
+    mtime = setup.stat().st_mtime_ns
+    micro_teacher_file(setup, seed=1)
+    os.utime(setup, ns=(mtime + 10**9, mtime + 10**9))  # a later mtime even where the clock is coarse
+    second = stores.teacher_identity(setup)
+    assert second.sha256 != first.sha256 and second.store_name != first.store_name
+    assert stores.store_path("synthetic", "val", setup).parent.name == second.store_name
+    monkeypatch.setattr(stores, "_IDENTITIES", {})
+    monkeypatch.setattr(stores, "frozen_teacher", _no_teacher)
+    assert stores.teacher_identity(setup).sha256 == second.sha256  # remembered for the new file too
+    assert len(json.loads((roots[1] / stores.IDENTITY_FILE).read_text())) == 2
+
+
+@pytest.mark.parametrize("corrupt", ["truncated", "not a mapping", "entry without config"])
+def test_a_corrupt_identity_memo_is_hashed_again(setup, roots, monkeypatch, corrupt):
+    first = stores.teacher_identity(setup)
+    memo = roots[1] / stores.IDENTITY_FILE
+    key = next(iter(json.loads(memo.read_text())))
+    memo.write_text({"truncated": '{"' + key[:10], "not a mapping": "[]",
+                     "entry without config": json.dumps({key: {"sha256": first.sha256}})}[corrupt])
+    monkeypatch.setattr(stores, "_IDENTITIES", {})
+    built = []
+    real = stores.frozen_teacher
+    monkeypatch.setattr(stores, "frozen_teacher", lambda *a, **k: built.append(a) or real(*a, **k))
+    again = stores.teacher_identity(setup)
+    assert built and again.sha256 == first.sha256 and again.config.to_dict() == first.config.to_dict()
+    assert json.loads(memo.read_text())[key]["sha256"] == first.sha256  # the memo is whole again

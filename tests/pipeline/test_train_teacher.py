@@ -1,4 +1,4 @@
-"""Teacher training: batches follow the data, the loss goes down, and a killed run resumes exactly."""
+"""Teacher training: batches follow the data, the loss goes down, a stopped run resumes exactly, devices."""
 
 from __future__ import annotations
 
@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 import torch
 
+from cache_schema.errors import ValidationError
 from fr3d_core import rigid
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline import train_teacher as tt
 from pipeline.ingest import ingest_frames
+from pipeline.interrupts import Interrupted
 from tests.factories import MICRO
 
 
@@ -58,32 +60,57 @@ def test_batches_are_windows_of_the_data_with_consistent_flips(ingested, tmp_pat
     assert flips == {False, True}
 
 
-def test_resume_after_kill_equals_uninterrupted(ingested, tmp_path, monkeypatch):
-    full = tt.train_teacher(_cfg(tmp_path / "full"), progress=False, log=lambda *_: None)
+def test_an_interrupted_run_keeps_its_last_step_and_resumes_exactly(ingested, tmp_path, monkeypatch):
+    # rows every 2 steps: the stop at step 3 falls between rows, so the resumed row 4 must still average 3-4
+    full = tt.train_teacher(_cfg(tmp_path / "full", log_every=2), progress=False, log=lambda *_: None)
 
     real = tt.make_batch
 
-    def dies_at_step_3(seqs, cfg, step):
+    def stopped_at_step_3(seqs, cfg, step):
         if step == 3:
-            raise KeyboardInterrupt("killed")
+            raise KeyboardInterrupt  # what ctrl-C (or SIGTERM under `fr3d`) raises
         return real(seqs, cfg, step)
 
-    monkeypatch.setattr(tt, "make_batch", dies_at_step_3)
-    with pytest.raises(KeyboardInterrupt):
-        tt.train_teacher(_cfg(tmp_path / "resumed"), progress=False, log=lambda *_: None)
+    monkeypatch.setattr(tt, "make_batch", stopped_at_step_3)
+    with pytest.raises(Interrupted, match=r"train-teacher stopped after step 3 of 4; checkpoint kept at .*000003"):
+        tt.train_teacher(_cfg(tmp_path / "resumed", log_every=2), progress=False, log=lambda *_: None)
+    assert (tmp_path / "resumed" / "checkpoints" / "last").resolve().name == "000003"
     monkeypatch.setattr(tt, "make_batch", real)
     lines = []
-    resumed = tt.train_teacher(_cfg(tmp_path / "resumed"), progress=False, log=lines.append)
-    assert "resuming from step 2" in lines
+    resumed = tt.train_teacher(_cfg(tmp_path / "resumed", log_every=2), progress=False, log=lines.append)
+    assert "resuming from step 3" in lines
     a, b = load_teacher(full["weights"]).state_dict(), load_teacher(resumed["weights"]).state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
     def losses(run):
-        return [(r["step"], r["loss"]) for r in csv.DictReader(open(f"{run}/loss.csv"))]
+        return [(r["step"], r["loss"], r["log_depth"]) for r in csv.DictReader(open(f"{run}/loss.csv"))]
 
-    assert losses(full["run"]) == losses(resumed["run"])
+    assert losses(full["run"]) == losses(resumed["run"]) and [r[0] for r in losses(full["run"])] == ["2", "4"]
     assert (tmp_path / "resumed" / "checkpoints" / "last").resolve().name == "000004"
     assert (tmp_path / "full" / "loss.png").stat().st_size > 1000
+
+
+def test_an_absent_or_unknown_device_is_one_line_before_any_work(tmp_path):
+    if not torch.cuda.is_available():
+        with pytest.raises(ValidationError, match="device cuda:0: no CUDA device on this machine"):
+            tt.train_teacher(_cfg(tmp_path / "gpu", device="cuda:0"), progress=False, log=lambda *_: None)
+        assert not (tmp_path / "gpu").exists()
+    with pytest.raises(ValidationError, match="device mps: unknown device type"):
+        tt.train_teacher(_cfg(tmp_path / "mps", device="mps"), progress=False, log=lambda *_: None)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("bf16", [False, True])
+def test_training_on_cuda_follows_the_cpu_run(ingested, tmp_path, bf16):
+    quiet = dict(progress=False, log=lambda *_: None)
+    cpu = tt.train_teacher(_cfg(tmp_path / "cpu", steps=2), **quiet)
+    gpu = tt.train_teacher(_cfg(tmp_path / "gpu", steps=2, device="cuda", bf16=bf16), **quiet)
+    rows = [list(csv.DictReader(open(f"{r['run']}/loss.csv"))) for r in (cpu, gpu)]
+    assert [r["step"] for r in rows[1]] == ["1", "2"]
+    for a, b in zip(*rows):  # bf16 rounds the forward to ~3 significant digits
+        assert float(b["loss"]) == pytest.approx(float(a["loss"]), rel=5e-2 if bf16 else 1e-3)
+    assert load_teacher(gpu["weights"]).state_dict().keys() == load_teacher(cpu["weights"]).state_dict().keys()
 
 
 def test_loss_decreases_on_a_fixed_batch(ingested, tmp_path):

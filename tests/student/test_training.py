@@ -1,9 +1,16 @@
-"""Student training: loader windows, autoregressive windows, resume after a kill, 2-process DDP."""
+"""Student training: loader windows, autoregressive windows, stop and resume, 2-process DDP, devices."""
 
 from __future__ import annotations
 
 import csv
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +21,10 @@ from cache_schema.errors import ValidationError
 from fr3d_core.losses.distill import DistillLossWeights, distill_loss
 from fr3d_core.student.checkpoint import load_student
 from pipeline import train_student as ts
+from pipeline.interrupts import Interrupted
+from pipeline.schedules import LRSchedule, Schedule
 from pipeline.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
+from pipeline.training_run import MetricsLog
 from tests.factories import fake_token_store
 
 TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
@@ -132,33 +142,116 @@ def test_per_window_horizons_equal_each_window_on_its_own(stores):
     assert parts["spatial"] != pytest.approx(ts.window_loss(model, pose, spatial, 1, DistillLossWeights())[1]["spatial"], rel=1e-3)
 
 
-def test_resume_after_kill_equals_uninterrupted(stores, tmp_path, monkeypatch):
+def test_an_interrupted_run_keeps_its_last_step_and_resumes_exactly(stores, tmp_path, monkeypatch):
     quiet = dict(progress=False, log=lambda *_: None)
-    full = ts.train_student(_cfg(stores, tmp_path / "full"), **quiet)
+    # rows every 2 steps: the stop at step 3 falls between rows, so the resumed row 4 must still average 3-4
+    full = ts.train_student(_cfg(stores, tmp_path / "full", log_every=2), **quiet)
     real = TokenWindows.read
     calls = {"n": 0}
 
-    def dies(self, idx, length):
+    def stopped(self, idx, length):
         calls["n"] += 1
-        if calls["n"] == 4:  # batch of step 3: steps 0-2 done, checkpoint at step 2
-            raise KeyboardInterrupt("killed")
+        if calls["n"] == 4:  # ctrl-C while reading the batch of step 3: steps 0-2 done, checkpoint at step 2
+            raise KeyboardInterrupt
         return real(self, idx, length)
 
-    monkeypatch.setattr(TokenWindows, "read", dies)
-    with pytest.raises(KeyboardInterrupt):
-        ts.train_student(_cfg(stores, tmp_path / "resumed", prefetch=1), **quiet)
+    monkeypatch.setattr(TokenWindows, "read", stopped)
+    with pytest.raises(Interrupted, match=r"stopped after step 3 of 6; checkpoint kept at .*000003; resume"):
+        ts.train_student(_cfg(stores, tmp_path / "resumed", prefetch=1, log_every=2), **quiet)
+    assert (tmp_path / "resumed" / "checkpoints" / "last").resolve().name == "000003"
     monkeypatch.setattr(TokenWindows, "read", real)
     lines = []
-    resumed = ts.train_student(_cfg(stores, tmp_path / "resumed"), progress=False, log=lines.append)
-    assert any(line.startswith("resuming from step 2") for line in lines)
+    resumed = ts.train_student(_cfg(stores, tmp_path / "resumed", log_every=2), progress=False, log=lines.append)
+    assert "resuming from step 3" in lines
     a, b = load_student(full["weights"])[0].state_dict(), load_student(resumed["weights"])[0].state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
 
     def losses(run):
         return [(r["step"], r["loss"], r["horizon"]) for r in csv.DictReader(open(f"{run}/loss.csv"))]
 
-    assert losses(full["run"]) == losses(resumed["run"]) and len(losses(full["run"])) == 6
+    assert losses(full["run"]) == losses(resumed["run"]) and [r[0] for r in losses(full["run"])] == ["2", "4", "6"]
     assert (tmp_path / "full" / "loss.png").stat().st_size > 1000
+
+
+def test_a_stop_before_the_first_step_keeps_nothing(stores, tmp_path, monkeypatch):
+    def stopped(self, idx, length):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(TokenWindows, "read", stopped)
+    with pytest.raises(Interrupted, match="stopped after step 0 of 6; no step completed, nothing kept"):
+        ts.train_student(_cfg(stores, tmp_path / "run"), progress=False, log=lambda *_: None)
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_sigterm_stops_the_cli_with_a_checkpoint_of_the_last_step(tmp_path):
+    """The real ``fr3d train-student``: SIGTERM once its bar shows a step -> exit 2, one line, a checkpoint."""
+    store = fake_token_store(tmp_path / "long.zarr", [20])  # the CLI's defaults need 4 + 5 frames at stride 2
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "pipeline.cli", "train-student", "--variants", "A2", "--steps", "100000",
+           "--batch", "2", "--train", str(store), "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            cwd=Path(__file__).resolve().parents[2])
+    err: list[bytes] = []
+    reader = threading.Thread(target=lambda: err.extend(iter(lambda: proc.stderr.read1(4096), b"")), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 60
+    while not re.search(rb" [1-9]\d*/100000", b"".join(err)) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=60)
+    reader.join(timeout=10)
+    last = b"".join(err).decode().strip().splitlines()[-1]  # after the bar's own lines
+    assert proc.returncode == 2, last
+    m = re.fullmatch(r"fr3d train-student: interrupted: train-student A2 stopped after step (\d+) of 100000; "
+                     r"checkpoint kept at (\S+); resume with the same command", last)
+    assert m, last
+    step, kept = int(m[1]), Path(m[2])
+    assert step >= 1 and kept == out / "checkpoints" / f"{step:06d}"
+    assert (out / "checkpoints" / "last").resolve() == kept and (kept / "model.safetensors").exists()
+
+
+def test_the_device_is_checked_and_not_part_of_the_run_key(stores, tmp_path):
+    attrs = [{"dataset": "synthetic", "split": "train", "weights_sha256": "ab", "input_size": [144, 224],
+              "manifest_fingerprint": "x"}]
+    demo = ts.schedule_config("A6", "demo")
+    # the key of the demo run from before the device setting existed: existing run folders stay valid
+    assert ts.run_key(demo, attrs) == ts.run_key(replace(demo, device="cuda:1"), attrs) == "489c55fed458"
+    assert ts.run_key(replace(demo, lr=5e-4), attrs) != ts.run_key(demo, attrs)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValidationError, match="device cuda: no CUDA device"):
+            ts.train_student(_cfg(stores, tmp_path / "gpu", device="cuda"), progress=False, log=lambda *_: None)
+        with pytest.raises(ValidationError, match="device cuda"):
+            ts.launch_torchrun(_cfg(stores, tmp_path / "gpu", device="cuda"), nproc=2, log=lambda *_: None)
+        assert not (tmp_path / "gpu").exists()
+    with pytest.raises(ValidationError, match="device mps: unknown device type"):
+        ts.train_student(_cfg(stores, tmp_path / "mps", device="mps"), progress=False, log=lambda *_: None)
+
+
+def test_schedules_are_typed_recipes():
+    demo = ts.SCHEDULES["demo"]
+    assert isinstance(demo, Schedule) and demo.name == "demo"
+    cfg = ts.schedule_config("A2", "demo", lr=5e-4)
+    assert (cfg.steps, cfg.batch, cfg.lr, cfg.warmup_steps, cfg.min_lr_ratio) == (400, 16, 5e-4, 20, 0.02)
+    pre = ts.schedule_config("A6", "paper-pretrain")
+    assert (pre.steps, pre.batch, pre.lr, pre.min_lr_ratio) == (100_000, 32, 1e-4, 0.0)
+    lr = LRSchedule.of(cfg)
+    assert lr.at(0) == pytest.approx(5e-4 / 20) and lr.at(19) == pytest.approx(5e-4)
+    assert lr.at(399) == pytest.approx(5e-4 * 0.02, rel=1e-3) and lr.at(209) < lr.at(100)
+    with pytest.raises(ValueError, match="unknown schedule"):
+        ts.schedule_config("A6", "fast")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_training_on_cuda_follows_the_cpu_run(stores, tmp_path):
+    quiet = dict(progress=False, log=lambda *_: None)
+    cpu = ts.train_student(_cfg(stores, tmp_path / "cpu", steps=3, accum=2), **quiet)
+    gpu = ts.train_student(_cfg(stores, tmp_path / "gpu", steps=3, accum=2, device="cuda"), **quiet)
+    rows = [MetricsLog.read(Path(r["run"]) / "loss.csv") for r in (cpu, gpu)]
+    assert [r["step"] for r in rows[0]] == [r["step"] for r in rows[1]] == ["1", "2", "3"]
+    for a, b in zip(*rows):
+        assert float(b["loss"]) == pytest.approx(float(a["loss"]), rel=1e-3)
+    assert load_student(gpu["weights"])[0].spatial_in.weight.device.type == "cpu"  # weights files are device-free
 
 
 def test_two_process_ddp_step_equals_single_process_with_the_doubled_batch(stores, tmp_path):

@@ -1,0 +1,208 @@
+"""Evaluation methods: each one turns the windows of a sequence into a :class:`Forecast` per window.
+
+A method is an object with a stable ``id`` (what result tables, statistics and pictures are keyed by), a
+display ``label`` (what a report prints) and ``forecast(teacher, windows) -> list[Forecast]``. Adding a
+baseline means writing one such class and listing it in :data:`BASELINES`; nothing else changes.
+
+    Oracle            the teacher run on the real future frames (the store's tokens of those frames)
+    Copy Last         the last context frame's tokens at every future step (no pose forecast)
+    CUT3R-Prompt      the teacher's state after the context, queried with the GT future cameras (depth only)
+    Const. velocity   the teacher's last context motion repeated (pose only)
+    students          autoregressive rollouts of a forecaster (:class:`StudentMethod`)
+
+Roles name the methods the paper's claims are about: :data:`FR3D` (the FR3D under test) and
+:data:`FORESIGHT` (the CUT3R-Foresight it is compared with). They follow the students' variants, never their
+names, so ``--student mine=w.safetensors`` is checked like the default ``FR3D (A6)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+import torch
+
+from fr3d_core import rigid
+from fr3d_core.teacher.raymap import build_raymap
+from fr3d_core.teacher.tokens import FrameTokens
+
+FR3D, FORESIGHT = "fr3d", "foresight"  # roles
+ORACLE, COPY_LAST, PROMPT, CONST_VEL = "oracle", "copy-last", "cut3r-prompt", "const-velocity"  # baseline ids
+
+
+@dataclass
+class Forecast:
+    """One method's forecast of one window, per 1-based horizon step: what can be scored."""
+
+    depth: dict[int, np.ndarray] = field(default_factory=dict)  # step -> (H, W) z-depth
+    points: dict[int, np.ndarray] = field(default_factory=dict)  # step -> (H, W, 3) self-view pointmap
+    c2w: np.ndarray | None = None  # (max_steps, 4, 4) camera-to-world in the teacher's frame, or None
+    intrinsics: dict[int, np.ndarray] = field(default_factory=dict)  # step -> (3, 3) where the method decodes K
+
+
+@dataclass
+class Windows:
+    """The evaluation windows of one sequence, as every method receives them.
+
+    Context tokens are the store's (the teacher stepped causally up to each window's last context frame);
+    the future tokens are the Oracle's alone. Frame indices count from the sequence's first frame.
+    """
+
+    sequence: str
+    starts: list[int]  # first context frame of each window (B)
+    ends: list[int]  # last context frame of each window (B)
+    steps: list[int]  # horizon steps to decode, 1-based
+    stride: int  # frames per forecast step
+    ctx_pose: torch.Tensor  # (B, N, C_z)
+    ctx_spatial: torch.Tensor  # (B, N, h, w, C_s)
+    future_pose: torch.Tensor  # (B, S, C_z), S = max(steps)
+    future_spatial: torch.Tensor  # (B, S, h, w, C_s)
+    ctx_c2w: np.ndarray  # (B, 4, 4) the teacher's decoded pose of the last context frame
+    prev_c2w: np.ndarray  # (B, 4, 4) ... and of the one before it
+    K: np.ndarray  # (T, 3, 3) GT intrinsics at the teacher's input size (CUT3R-Prompt's query cameras)
+    c2w_gt: np.ndarray  # (T, 4, 4) GT camera-to-world (CUT3R-Prompt's query cameras)
+    images: Callable[[int], torch.Tensor]  # n -> (n, 3, H, W) the first n frames, as the teacher reads them
+
+    @property
+    def max_steps(self) -> int:
+        return max(self.steps)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+
+class Method(Protocol):
+    id: str
+    label: str
+    role: str | None
+
+    def forecast(self, teacher, windows: Windows) -> list[Forecast]: ...
+
+
+def token_forecasts(teacher, pose: torch.Tensor | None, spatial: torch.Tensor, steps: list[int],
+                    pose_for_heads: torch.Tensor) -> list[Forecast]:
+    """Decode the forecast tokens of B windows with the teacher's heads at the horizon steps.
+
+    Args:
+        pose: (B, S, C_z) forecast pose tokens, or None (the method forecasts no pose).
+        spatial: (B, S, h, w, C_s).
+        steps: 1-based horizon steps to decode depth at.
+        pose_for_heads: (B, C_z) pose token handed to the heads when ``pose`` is None.
+    """
+    out = [Forecast() for _ in range(spatial.shape[0])]
+    with torch.no_grad():
+        for k in steps:
+            pose_k = pose[:, k - 1] if pose is not None else pose_for_heads
+            dec = teacher.decode_geometry(FrameTokens(pose_k, spatial[:, k - 1]), with_intrinsics=False)
+            for b, f in enumerate(out):
+                f.depth[k] = dec["depth"][b].cpu().numpy()
+                f.points[k] = dec["pts3d_self"][b].cpu().numpy()
+        if pose is not None:
+            c2w = teacher.decode_pose(pose.flatten(0, 1))["camera_pose"].unflatten(0, pose.shape[:2])
+            for b, f in enumerate(out):
+                f.c2w = c2w[b].double().cpu().numpy()
+    return out
+
+
+@dataclass
+class Oracle:
+    id: str = ORACLE
+    label: str = "Oracle"
+    role: str | None = None
+
+    def forecast(self, teacher, w: Windows) -> list[Forecast]:
+        return token_forecasts(teacher, w.future_pose, w.future_spatial, w.steps, w.ctx_pose[:, -1])
+
+
+@dataclass
+class CopyLast:
+    id: str = COPY_LAST
+    label: str = "Copy Last"
+    role: str | None = None
+
+    def forecast(self, teacher, w: Windows) -> list[Forecast]:
+        last = w.ctx_spatial[:, -1:].expand(-1, w.max_steps, -1, -1, -1)
+        return token_forecasts(teacher, None, last, w.steps, w.ctx_pose[:, -1])
+
+
+@dataclass
+class ConstVelocity:
+    id: str = CONST_VEL
+    label: str = "Const. velocity"
+    role: str | None = None
+
+    def forecast(self, teacher, w: Windows) -> list[Forecast]:
+        return [Forecast(c2w=rigid.constant_velocity(np.stack([w.prev_c2w[b], w.ctx_c2w[b]]), w.max_steps))
+                for b in range(len(w))]
+
+
+@dataclass
+class CutPrompt:
+    """CUT3R-Prompt: step the teacher through the frames up to each window's last context frame ``e`` and
+    query its state with the GT cameras of frames e + k * stride (relative to the sequence's first frame)."""
+
+    id: str = PROMPT
+    label: str = "CUT3R-Prompt"
+    role: str | None = None
+
+    def forecast(self, teacher, w: Windows) -> list[Forecast]:
+        images = w.images(max(w.ends) + 1)
+        H, W = images.shape[-2:]
+        by_end: dict[int, Forecast] = {}
+        with torch.no_grad():
+            state, memory = teacher.init_state(1)
+            for t in range(max(w.ends) + 1):
+                _, state, memory = teacher.step(state, memory, teacher.encode(images[t : t + 1]))
+                if t in w.ends:
+                    by_end[t] = self._query(teacher, state, memory, w, t, H, W)
+        return [by_end[e] for e in w.ends]
+
+    @staticmethod
+    def _query(teacher, state, memory, w: Windows, t: int, H: int, W: int) -> Forecast:
+        frames = [t + k * w.stride for k in w.steps]
+        rel = np.stack([rigid.invert(w.c2w_gt[0]) @ w.c2w_gt[i] for i in frames])
+        ray = build_raymap(torch.from_numpy(rel).float(), torch.from_numpy(w.K[frames]).float(), H, W)
+        f = Forecast()
+        for i, k in enumerate(w.steps):
+            q = teacher.query(state, memory, ray[i : i + 1])
+            f.depth[k] = q["pts3d_self"][0, ..., 2].cpu().numpy()
+            f.points[k] = q["pts3d_self"][0].cpu().numpy()
+        return f
+
+
+@dataclass
+class StudentMethod:
+    """A trained forecaster rolled out autoregressively from the context tokens."""
+
+    id: str
+    label: str
+    model: torch.nn.Module
+    info: dict = field(default_factory=dict)  # the weights' header info (variant, teacher hash, step_s, ...)
+    role: str | None = None
+
+    def forecast(self, teacher, w: Windows) -> list[Forecast]:
+        pose, spatial = self.model.forecast(w.ctx_pose, w.ctx_spatial, steps=w.max_steps)
+        pose = pose if self.model.config.pose_stream else None
+        return token_forecasts(teacher, pose, spatial, w.steps, w.ctx_pose[:, -1])
+
+
+BASELINES: dict[str, Callable[[], Method]] = {m.id: m for m in (Oracle, CopyLast, CutPrompt, ConstVelocity)}
+BASELINE_IDS = tuple(BASELINES)
+
+
+def assign_roles(students: list[StudentMethod], fr3d: str | None = None, foresight: str | None = None) -> None:
+    """Give the FR3D and CUT3R-Foresight roles: the ids asked for, else the first student of variant A6
+    (else the first student) and the first of variant A2."""
+    ids = [s.id for s in students]
+    for want in (fr3d, foresight):
+        if want is not None and want not in ids:
+            raise ValueError(f"no student {want!r} to give a role to; students: {', '.join(ids) or 'none'}")
+
+    def first(variant: str) -> str | None:
+        return next((s.id for s in students if s.info.get("variant") == variant), None)
+
+    fr3d = fr3d or first("A6") or (ids[0] if ids else None)
+    foresight = foresight or first("A2")
+    for s in students:
+        s.role = FR3D if s.id == fr3d else FORESIGHT if s.id == foresight and s.id != fr3d else None
