@@ -1,9 +1,14 @@
-"""Flow ``train-student``: train FR3D forecasters (one task per ablation variant) on teacher token stores."""
+"""Flow ``train-student``: train FR3D forecasters (one task per ablation variant) on teacher token stores.
+
+Its parameters are :class:`pipeline.train_student.StudentTrainConfig`'s fields (a test walks them) plus the
+variants to loop over, the named schedule and the torchrun process count. The fields the schedule sets
+(steps, batch, lr, warmup, final lr ratio) default to None: the schedule's value."""
 
 from __future__ import annotations
 
 from prefect import flow, get_run_logger, task
 
+from pipeline.schedules import SCHEDULED_FIELDS
 from pipeline.train_student import StudentTrainConfig, expand_variants, train_variants
 
 
@@ -16,24 +21,42 @@ def train_variant_task(variant: str, schedule: str, fields: dict, nproc: int) ->
     return {k: v for k, v in r.items() if k in ("variant", "weights", "run", "steps", "last", "seconds", "skipped")}
 
 
+_D = StudentTrainConfig()
+
+
 @flow(name="train-student")
 def train_student_flow(
-    variants: list[str] | None = None,
+    variants: list[str] = ("A6",),
     schedule: str = "demo",
-    train: list[str] | None = None,
-    preset: str = "fr3d-tiny",
+    nproc: int = 1,
+    preset: str = _D.preset,
+    train: list[str] = _D.train,
+    teacher_weights: str | None = _D.teacher_weights,
     steps: int | None = None,
     batch: int | None = None,
+    accum: int = _D.accum,
     lr: float | None = None,
-    seed: int = 0,
-    teacher_weights: str | None = None,
-    nproc: int = 1,
-    frame_stride: int | None = None,
-    device: str = StudentTrainConfig.device,
+    min_lr_ratio: float | None = None,
+    warmup_steps: int | None = None,
+    weight_decay: float = _D.weight_decay,
+    betas: list[float] = _D.betas,
+    grad_clip: float = _D.grad_clip,
+    frame_stride: int = _D.frame_stride,
+    max_horizon: int = _D.max_horizon,
+    horizon_ramp: float = _D.horizon_ramp,
+    horizon_per: str = _D.horizon_per,
+    standardise: bool = _D.standardise,
+    init: str | None = _D.init,
+    seed: int = _D.seed,
+    log_every: int = _D.log_every,
+    checkpoint_every: int = _D.checkpoint_every,
+    keep_checkpoints: int = _D.keep_checkpoints,
+    prefetch: int = _D.prefetch,
+    threads: int | None = _D.threads,
+    device: str = _D.device,
+    out: str | None = _D.out,
 ) -> list[dict]:
-    fields = {"preset": preset, "seed": seed, "teacher_weights": teacher_weights, "device": device,
-              **{k: v for k, v in (("steps", steps), ("batch", batch), ("lr", lr),
-                                                ("frame_stride", frame_stride)) if v is not None}}
-    if train:
-        fields["train"] = tuple(train)
-    return [train_variant_task(v, schedule, fields, nproc) for v in expand_variants(variants or ["A6"])]
+    params = dict(locals())
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()
+              if k not in ("variants", "schedule", "nproc") and not (k in SCHEDULED_FIELDS and v is None)}
+    return [train_variant_task(v, schedule, fields, nproc) for v in expand_variants(list(variants))]

@@ -1,4 +1,4 @@
-"""The ``device`` setting every compute stage takes (extraction, evaluation, both trainers).
+"""The ``device`` setting every compute stage takes (extraction, evaluation, both trainers, teacher scoring).
 
 ``"cpu"`` or ``"cuda"`` (``"cuda:N"`` for one GPU of several). Precision follows the device: fp32 on CPU (this
 CPU class has no fast bf16; measured in ``pipeline/train_teacher.py``), bf16 autocast on CUDA when the stage
@@ -19,7 +19,10 @@ DEVICES = ("cpu", "cuda")
 
 def resolve_device(name: str | torch.device | None) -> torch.device:
     """A torch device from a setting (None: cpu); refuses unknown names and absent GPUs."""
-    device = torch.device(name or "cpu")
+    try:
+        device = torch.device(name or "cpu")
+    except RuntimeError:  # a name torch cannot parse, e.g. "gpu"
+        raise ValidationError(f"device {name}", f"not a device name; use one of {', '.join(DEVICES)}") from None
     if device.type not in DEVICES:
         raise ValidationError(f"device {name}", f"unknown device type; use one of {', '.join(DEVICES)}")
     if device.type == "cuda":
@@ -35,3 +38,21 @@ def autocast(device: torch.device, reduced: bool = False):
     if device.type == "cuda" and reduced:
         return torch.autocast("cuda", dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+@contextlib.contextmanager
+def exact_fp32(device: torch.device):
+    """Full fp32 matmuls and convolutions on CUDA (cuDNN convolutions default to TF32 there), so that a
+    store's tokens differ between devices by no more than fp32 rounding; a no-op on CPU."""
+    if device.type != "cuda":
+        yield
+        return
+    backends = (torch.backends.cuda.matmul, torch.backends.cudnn.conv)
+    before = [b.fp32_precision for b in backends]
+    for b in backends:
+        b.fp32_precision = "ieee"
+    try:
+        yield
+    finally:
+        for b, p in zip(backends, before):
+            b.fp32_precision = p

@@ -22,7 +22,6 @@ Workers receive paths and sequence ids, never tensors.
 
 from __future__ import annotations
 
-import contextlib
 import datetime as dt
 import json
 import shutil
@@ -42,7 +41,7 @@ from cache_schema import constants as C
 from cache_schema.errors import ValidationError
 from fr3d_core.teacher.tokens import EncodedFrame
 from pipeline import paths
-from pipeline.devices import resolve_device
+from pipeline.devices import exact_fp32, resolve_device
 from pipeline.frames import load_sequences, sequence_ids, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest, manifest_path
 from pipeline.stores import TeacherIdentity, frozen_teacher, input_crop, teacher_identity, weights_path
@@ -312,24 +311,6 @@ def _manifest(dataset: str, split: str):
     return _MANIFESTS[key]
 
 
-@contextlib.contextmanager
-def _ieee_fp32(device: torch.device):
-    """Full fp32 matmuls and convolutions on CUDA (cuDNN convolutions default to TF32 there), so that a
-    store's tokens differ between devices by no more than fp32 rounding; a no-op on CPU."""
-    if device.type != "cuda":
-        yield
-        return
-    backends = (torch.backends.cuda.matmul, torch.backends.cudnn.conv)
-    before = [b.fp32_precision for b in backends]
-    for b in backends:
-        b.fp32_precision = "ieee"
-    try:
-        yield
-    finally:
-        for b, p in zip(backends, before):
-            b.fp32_precision = p
-
-
 @torch.no_grad()
 def sequence_tokens(teacher, images: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """Teacher tokens of one sequence: pose (T, D), spatial (T, h, w, C), float32 numpy on the CPU.
@@ -340,7 +321,7 @@ def sequence_tokens(teacher, images: torch.Tensor) -> tuple[np.ndarray, np.ndarr
     device = next(teacher.parameters()).device
     images = images.to(device)
     enc_tokens, enc = [], None
-    with _ieee_fp32(device):
+    with exact_fp32(device):
         for i in range(0, len(images), ENCODE_BATCH):
             enc = teacher.encode(images[i : i + ENCODE_BATCH])
             enc_tokens.append(enc.tokens)

@@ -59,6 +59,9 @@ class Schedule:
     min_lr_ratio: float = 0.0
 
     def fields(self) -> dict:
-        """The training-config fields this recipe sets."""
-        return {"steps": self.steps, "batch": self.batch, "lr": self.lr, "warmup_steps": self.warmup_steps,
-                "min_lr_ratio": self.min_lr_ratio}
+        """The training-config fields this recipe sets (:data:`SCHEDULED_FIELDS`)."""
+        return {k: getattr(self, k) for k in SCHEDULED_FIELDS}
+
+
+# The training-config fields a named recipe sets; a command or flow leaves them to the recipe unless given.
+SCHEDULED_FIELDS = ("steps", "batch", "lr", "warmup_steps", "min_lr_ratio")

@@ -56,20 +56,20 @@ from pipeline.training_run import (MetricsLog, MetricsSpec, TrainingLoop, config
 class StudentTrainConfig:
     """Settings of one student training run (the defaults are the paper's pretraining recipe)."""
 
-    preset: str = "fr3d-tiny"
-    variant: str = "A6"
+    preset: str = "fr3d-tiny"  # student size
+    variant: str = "A6"  # ablation variant: A2 (CUT3R-Foresight) ... A6 (FR3D)
     model_overrides: dict = field(default_factory=dict)  # StudentConfig fields to change (tests)
     train: tuple[str, ...] = ("synthetic/train",)  # token stores: "dataset/split" or paths to .zarr
-    teacher_weights: str | None = None  # which teacher's stores "dataset/split" means (default: shipped)
-    steps: int = 1000
+    teacher_weights: str | None = None  # which teacher's stores "dataset/split" means (None: the shipped one)
+    steps: int = 1000  # optimiser steps (the cosine schedule spans them)
     batch: int = 32  # windows per optimiser step, over all ranks and accumulation micro-steps
     accum: int = 1  # micro-steps per optimiser step (per rank)
-    lr: float = 1e-4  # 1e-4 pretraining, 5e-5 finetuning (paper)
-    min_lr_ratio: float = 0.0
-    warmup_steps: int = 0
-    weight_decay: float = 0.05
-    betas: tuple[float, float] = (0.9, 0.99)
-    grad_clip: float = 1.0
+    lr: float = 1e-4  # peak learning rate: 1e-4 pretraining, 5e-5 finetuning (paper)
+    min_lr_ratio: float = 0.0  # the cosine ends at this fraction of lr
+    warmup_steps: int = 0  # linear warm-up steps before the cosine
+    weight_decay: float = 0.05  # AdamW weight decay
+    betas: tuple[float, float] = (0.9, 0.99)  # AdamW betas
+    grad_clip: float = 1.0  # clip the gradient norm to this
     # Frames per forecast step: 2 at 10 Hz is the paper's 0.2 s step (Waymo stride 2). The evaluation picks
     # each dataset's stride to match the step in seconds (fr3d_core.horizons.choose_stride).
     frame_stride: int = 2
@@ -81,14 +81,14 @@ class StudentTrainConfig:
     standardise: bool = False
     loss: DistillLossWeights = field(default_factory=DistillLossWeights)
     init: str | None = None  # finetune from these student weights (another resolution or dataset)
-    seed: int = 0
-    log_every: int = 10
-    checkpoint_every: int = 100
-    keep_checkpoints: int = 2
-    prefetch: int = 2
-    threads: int | None = None
+    seed: int = 0  # seed of initialisation and batch sampling
+    log_every: int = 10  # steps per row of loss.csv
+    checkpoint_every: int = 100  # steps between resumable checkpoints
+    keep_checkpoints: int = 2  # newest checkpoints kept
+    prefetch: int = 2  # batches read ahead on a background thread
+    threads: int | None = None  # torch threads (None: torch's default)
     device: str = "cpu"  # cpu, cuda or cuda:N (under torchrun each rank takes GPU LOCAL_RANK)
-    out: str | None = None
+    out: str | None = None  # run folder (None: $FR3D_CACHE/students/<variant>/<preset>-<key>)
 
 
 # ------------------------------------------------------------------------------------------- planning
@@ -398,12 +398,11 @@ if __name__ == "__main__":
 
 
 def trained_students(schedule: str = "demo", variants=("all",), **fields) -> dict[str, str]:
-    """Report names -> weights of the variants already trained with ``schedule`` (others are left out)."""
-    from pipeline.report import STUDENT_NAMES
-
+    """Variant name (the evaluation's method id) -> weights of the variants already trained with
+    ``schedule`` (others are left out)."""
     out = {}
     for v in expand_variants(variants):
         done = finished_run(schedule_config(v, schedule, **fields))
         if done is not None:
-            out[STUDENT_NAMES[v]] = str(done)
+            out[v] = str(done)
     return out

@@ -41,30 +41,31 @@ from pipeline.training_run import MetricsSpec, TrainingLoop, configure_torch, re
 class TeacherTrainConfig:
     """Settings of one teacher training run."""
 
-    preset: str = "cut3r-tiny"
+    preset: str = "cut3r-tiny"  # teacher preset (see `fr3d teacher inspect`)
     model_overrides: dict = field(default_factory=dict)  # TeacherConfig fields to change (tests, ablations)
-    init: str | None = None  # fine-tune from these teacher weights (their config replaces preset and overrides)
-    data: tuple[str, ...] = ("synthetic/teacher-train", "synthetic/train")  # dataset/split manifests
-    steps: int = 1000
-    frames_per_step: int = 32
-    window_lengths: tuple[int, ...] = (4, 8, 16)
-    lr: float = 1e-3
-    min_lr_ratio: float = 0.02
-    warmup_steps: int = 100
-    weight_decay: float = 0.05
-    grad_clip: float = 1.0
+    init: str | None = None  # fine-tune these teacher weights (our safetensors; their config replaces the preset)
+    data: tuple[str, ...] = ("synthetic/teacher-train", "synthetic/train")  # ingested dataset/split manifests
+    steps: int = 1000  # optimisation steps (the cosine schedule spans them)
+    # frames per step (windows x window length); the shipped teacher was trained at 16
+    frames_per_step: int = 16
+    window_lengths: tuple[int, ...] = (4, 8, 16)  # window lengths drawn per step (state carried through)
+    lr: float = 1e-3  # peak AdamW learning rate
+    min_lr_ratio: float = 0.02  # the cosine ends at this fraction of lr
+    warmup_steps: int = 100  # linear warm-up steps before the cosine decay
+    weight_decay: float = 0.05  # AdamW weight decay
+    grad_clip: float = 1.0  # clip the gradient norm to this
     # Reduced precision: bf16 autocast of the forward on CUDA. CPU always trains in fp32: bf16 autocast gave
     # no real gain on this CPU class (1.7 vs 1.8 s per step quiet; far slower under load).
     bf16: bool = False
-    flip: bool = True
+    flip: bool = True  # mirror half the windows left-right (images, cameras and poses alike)
     brightness_jitter: float = 0.2  # images scaled by a gain in [1 - j, 1 + j] per window
-    seed: int = 0
-    log_every: int = 10
-    checkpoint_every: int = 250
-    keep_checkpoints: int = 2
-    threads: int | None = None
-    device: str = "cpu"  # cpu, cuda or cuda:N
-    out: str | None = None
+    seed: int = 0  # seed of initialisation and batch sampling
+    log_every: int = 10  # steps per row of loss.csv
+    checkpoint_every: int = 100  # steps between resumable checkpoints
+    keep_checkpoints: int = 2  # newest checkpoints kept
+    threads: int | None = None  # torch threads (None: torch's default)
+    device: str = "cpu"  # where to train: cpu, cuda or cuda:N
+    out: str | None = None  # run folder (None: $FR3D_CACHE/teacher/<preset>)
     loss: TeacherLossWeights = field(default_factory=TeacherLossWeights)
 
     def out_dir(self) -> Path:

@@ -40,6 +40,9 @@ class Stage:
     # names beside the fields that the command / flow may have: runner and display options, not settings
     cli_extra: frozenset[str] = frozenset()
     flow_extra: frozenset[str] = frozenset()
+    # fields a named schedule sets: the flow parameter defaults to None (the schedule's value) and the flag is
+    # absent from the parsed arguments unless given
+    from_schedule: frozenset[str] = frozenset()
 
 
 # A free dict and a nested dataclass of loss weights have no flag and no JSON-friendly flow parameter; tests and
@@ -67,6 +70,7 @@ STAGES = [
         # it sets are still each a flag); nproc: how many torchrun processes share one run, not what it trains
         cli_extra=DISPLAY | {"variants", "schedule", "nproc"},
         flow_extra=frozenset({"variants", "schedule", "nproc"}),
+        from_schedule=frozenset({"steps", "batch", "lr", "warmup_steps", "min_lr_ratio"}),
     ),
     Stage(
         "train-teacher", "pipeline.train_teacher:TeacherTrainConfig", "train-teacher",
@@ -83,19 +87,6 @@ STAGES = [
     Stage("eval-teacher", "pipeline.eval_teacher:EvalTeacherConfig", "eval-teacher", None,
           argv=("teacher.safetensors",), argv_fields={"weights": "teacher.safetensors"}),
 ]
-
-# Cases that fail only because the stage's files are being converted to derived flags / flow parameters
-# (pipeline/extract.py, flows/tokens.py, pipeline/cli/tokens.py; pipeline/train_*.py, pipeline/cli/student.py,
-# pipeline/cli/teacher_training.py, flows/student.py, flows/teacher.py). Not strict: they pass once converted.
-NOT_CONVERTED = {
-    ("train-student", "cli"): "pipeline/cli/student.py not derived from StudentTrainConfig yet",
-    ("train-student", "flow"): "flows/student.py not derived from StudentTrainConfig yet",
-    ("train-teacher", "cli"): "pipeline/cli/teacher_training.py not derived from TeacherTrainConfig yet",
-    ("train-teacher", "flow"): "flows/teacher.py not derived from TeacherTrainConfig yet",
-    ("eval-teacher", "cli"): "pipeline/cli/teacher_training.py still registers the old eval-teacher; "
-    "pipeline.cli.teacher.register_eval_teacher is the derived one",
-}
-
 
 def _load(ref: str):
     module, name = ref.split(":")
@@ -143,8 +134,9 @@ def cli_problems(cls, p: argparse.ArgumentParser, argv=(), argv_fields=None, set
     return problems
 
 
-def flow_problems(cls, fn, sets=frozenset()) -> list[str]:
-    """Fields that are no flow parameter, and parameters whose default is not the field's default."""
+def flow_problems(cls, fn, sets=frozenset(), from_schedule=frozenset()) -> list[str]:
+    """Fields that are no flow parameter, and parameters whose default is not the field's default (None for
+    the fields a schedule sets)."""
     params = inspect.signature(fn).parameters
     problems = []
     for f in dataclasses.fields(cls):
@@ -152,6 +144,9 @@ def flow_problems(cls, fn, sets=frozenset()) -> list[str]:
             continue
         if f.name not in params:
             problems.append(f"no flow parameter {f.name}")
+        elif f.name in from_schedule:
+            if params[f.name].default is not None:
+                problems.append(f"{f.name}: flow default {params[f.name].default!r}, not None (the schedule's)")
         elif not _same(params[f.name].default, _default(f)):
             problems.append(f"{f.name}: flow default {params[f.name].default!r} != config default {_default(f)!r}")
     return problems
@@ -166,14 +161,8 @@ def extra_problems(cls, dests: set[str], allowed: frozenset[str], where: str) ->
 # ------------------------------------------------------------------------------------------------ the tests
 
 
-def _cases(check: str, stages=STAGES) -> list:
-    """One case per stage, marked xfail where its files are not converted yet (NOT_CONVERTED)."""
-    out = []
-    for s in stages:
-        reason = NOT_CONVERTED.get((s.id, check))
-        marks = [pytest.mark.xfail(reason=reason, strict=False)] if reason else []
-        out.append(pytest.param(s, id=s.id, marks=marks))
-    return out
+def _cases(stages=STAGES) -> list:
+    return [pytest.param(s, id=s.id) for s in stages]
 
 
 @pytest.fixture(scope="module")
@@ -183,19 +172,19 @@ def fr3d_parser():
     return build_parser()
 
 
-@pytest.mark.parametrize("stage", _cases("cli"))
+@pytest.mark.parametrize("stage", _cases())
 def test_every_field_is_a_flag_with_the_config_default(stage: Stage, fr3d_parser):
     p = _subcommand(fr3d_parser, stage.command)
     assert cli_problems(_load(stage.config), p, stage.argv, stage.argv_fields, stage.cli_sets) == []
 
 
-@pytest.mark.parametrize("stage", _cases("flow", [s for s in STAGES if s.flow]))
+@pytest.mark.parametrize("stage", _cases([s for s in STAGES if s.flow]))
 def test_every_field_is_a_flow_parameter_with_the_config_default(stage: Stage):
     pytest.importorskip("prefect")
-    assert flow_problems(_load(stage.config), _load(stage.flow).fn, stage.flow_sets) == []
+    assert flow_problems(_load(stage.config), _load(stage.flow).fn, stage.flow_sets, stage.from_schedule) == []
 
 
-@pytest.mark.parametrize("stage", _cases("extra"))
+@pytest.mark.parametrize("stage", _cases())
 def test_no_setting_outside_the_config(stage: Stage, fr3d_parser):
     cls = _load(stage.config)
     dests = {a.dest for a in _subcommand(fr3d_parser, stage.command)._actions} - ARGPARSE_DESTS

@@ -29,7 +29,8 @@ class TeacherLossWeights:
 def unproject_depth(depth: Tensor, K: Tensor) -> Tensor:
     """Camera-frame points (..., H, W, 3) from z-depth (..., H, W) and intrinsics (..., 3, 3)."""
     H, W = depth.shape[-2:]
-    v, u = torch.meshgrid(torch.arange(H, dtype=depth.dtype), torch.arange(W, dtype=depth.dtype), indexing="ij")
+    v, u = torch.meshgrid(torch.arange(H, dtype=depth.dtype, device=depth.device),
+                          torch.arange(W, dtype=depth.dtype, device=depth.device), indexing="ij")
     fx, fy = K[..., 0, 0, None, None], K[..., 1, 1, None, None]
     cx, cy = K[..., 0, 2, None, None], K[..., 1, 2, None, None]
     return torch.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], dim=-1)

@@ -85,10 +85,11 @@ def _tuple_item(tp):
 
 
 def add_config_arguments(p: argparse.ArgumentParser, cls, skip=(), metavars: dict | None = None,
-                         aliases: dict | None = None, choices: dict | None = None) -> None:
+                         aliases: dict | None = None, choices: dict | None = None, unset: dict | None = None) -> None:
     """One flag per field of the dataclass ``cls`` (but ``skip``), defaults and help from the dataclass;
     ``aliases``: field -> further option strings (e.g. the singular ``--student``); ``choices``: field ->
-    the values it accepts."""
+    the values it accepts; ``unset``: field -> where its value comes from when the flag is not given (e.g. a
+    named schedule): such a field is left out of the parsed arguments unless given."""
     hints, helps = _hints(cls), field_help(cls)
     for f in dataclasses.fields(cls):
         if f.name in skip:
@@ -99,6 +100,9 @@ def add_config_arguments(p: argparse.ArgumentParser, cls, skip=(), metavars: dic
             kw["metavar"] = metavars[f.name]
         if choices and f.name in choices:
             kw["choices"] = list(choices[f.name])
+        if unset and f.name in unset:
+            kw["default"] = argparse.SUPPRESS
+            kw["help"] += f" (default: {unset[f.name]})"
         origin = typing.get_origin(tp)
         if tp is bool:
             kw["action"] = argparse.BooleanOptionalAction
@@ -115,6 +119,11 @@ def add_config_arguments(p: argparse.ArgumentParser, cls, skip=(), metavars: dic
 
 def config_from_args(cls, args: argparse.Namespace, **given):
     """The ``cls`` instance the parsed flags describe (fields in ``given`` set by the caller)."""
+    return cls(**fields_from_args(cls, args, **given))
+
+
+def fields_from_args(cls, args: argparse.Namespace, **given) -> dict:
+    """The field values the parsed flags hold (those left unset are absent), typed as ``cls`` declares."""
     hints = _hints(cls)
     values = {}
     for f in dataclasses.fields(cls):
@@ -129,4 +138,4 @@ def config_from_args(cls, args: argparse.Namespace, **given):
         elif typing.get_origin(tp) is dict and isinstance(v, list):
             v = _pairs(v)
         values[f.name] = v
-    return cls(**values)
+    return values

@@ -1,20 +1,24 @@
-"""``fr3d train-student``: distil the teacher's token dynamics into FR3D forecasters (one per variant)."""
+"""``fr3d train-student``: distil the teacher's token dynamics into FR3D forecasters (one per variant).
+
+The flags are :class:`pipeline.train_student.StudentTrainConfig`'s fields; the ones a named ``--schedule``
+sets (steps, batch, lr, warmup, final lr ratio) come from it unless given."""
 
 from __future__ import annotations
 
 import argparse
 
+# Set from Python only: a free dict of model sizes and a nested dataclass of loss weights (tests, ablations).
+PROGRAMMATIC = ("model_overrides", "loss")
+
 
 def _train(args) -> int:
-    from pipeline.train_student import train_variants
+    from pipeline.cli.config_args import fields_from_args
+    from pipeline.train_student import StudentTrainConfig, train_variants
 
-    results = train_variants(variants=args.variants, schedule=args.schedule, train=tuple(args.train),
-                             preset=args.preset, teacher_weights=args.teacher_weights, device=args.device,
-                             nproc=args.nproc,
-                             overrides={k: v for k, v in (("steps", args.steps), ("batch", args.batch),
-                                                          ("lr", args.lr), ("seed", args.seed),
-                                                          ("init", args.init), ("out", args.out)) if v is not None},
-                             progress=not args.no_progress)
+    fields = fields_from_args(StudentTrainConfig, args)
+    fields.pop("variant", None)
+    results = train_variants(variants=args.variants, schedule=args.schedule, nproc=args.nproc,
+                             overrides=fields, progress=not args.no_progress)
     for r in results:
         last = r.get("last") or {}
         print(f"{r['variant']}: {r['weights']} (loss {last.get('loss', float('nan')):.4f} at step {r['steps']})")
@@ -23,6 +27,8 @@ def _train(args) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     from fr3d_core.student.config import PRESETS, VARIANTS
+    from pipeline.cli.config_args import add_config_arguments
+    from pipeline.schedules import SCHEDULED_FIELDS
     from pipeline.train_student import SCHEDULES, StudentTrainConfig
 
     p = sub.add_parser(
@@ -38,18 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"ablation variants ({', '.join(f'{k}: {v.label}' for k, v in VARIANTS.items())}) or 'all'")
     p.add_argument("--schedule", default="demo", choices=sorted(SCHEDULES),
                    help="training recipe (steps, batch, lr): " + "; ".join(f"{k}: {v.about}" for k, v in SCHEDULES.items()))
-    p.add_argument("--train", nargs="+", default=["synthetic/train"],
-                   help="token stores: dataset/split (extracted with --teacher-weights) or .zarr paths")
-    p.add_argument("--preset", default="fr3d-tiny", choices=sorted(PRESETS), help="student size")
-    p.add_argument("--teacher-weights", default=None, help="teacher whose stores dataset/split means (default: shipped)")
-    p.add_argument("--steps", type=int, default=None, help="override the schedule's optimiser steps")
-    p.add_argument("--batch", type=int, default=None, help="override the schedule's windows per step")
-    p.add_argument("--lr", type=float, default=None, help="override the schedule's peak learning rate")
-    p.add_argument("--seed", type=int, default=None, help="seed of initialisation and batch sampling")
-    p.add_argument("--init", default=None, help="finetune from these student weights")
-    p.add_argument("--out", default=None, help="run folder (one variant only)")
-    p.add_argument("--device", default=StudentTrainConfig.device,
-                   help="where to train: cpu, cuda or cuda:N (with --nproc, one GPU per process)")
+    add_config_arguments(p, StudentTrainConfig, skip=("variant", *PROGRAMMATIC), choices={"preset": sorted(PRESETS)},
+                         unset={f: "the schedule's" for f in SCHEDULED_FIELDS})
     p.add_argument("--nproc", type=int, default=1, help="data-parallel processes (torchrun; gloo on CPU, nccl on GPU)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
