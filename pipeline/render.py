@@ -26,13 +26,14 @@ import numpy as np
 from tqdm import tqdm
 
 from fr3d_core.synthetic import WorldConfig, make_scenario, render_frame
-from fr3d_core.synthetic.config import default_world, teacher_mixed_world, teacher_world, tiny_world
+from fr3d_core.synthetic.config import default_world, full_world, teacher_mixed_world, teacher_world, tiny_world
 from pipeline import images, paths
 from pipeline.atomic import atomic_path, read_json, write_json
 
 SPLIT_RECORD = "_split.json"
 META = "meta.json"
-WORLDS = {"default": default_world, "teacher": teacher_world, "teacher-mixed": teacher_mixed_world, "tiny": tiny_world}
+WORLDS = {"default": default_world, "full": full_world, "teacher": teacher_world, "teacher-mixed": teacher_mixed_world,
+          "tiny": tiny_world}
 
 
 @dataclass
@@ -40,7 +41,8 @@ class RenderConfig:
     """Settings of the stage; ``fr3d render``'s flags and the ``render-world`` flow's parameters are these
     fields (same names, same defaults; tests/test_stage_settings.py walks them)."""
 
-    # world preset: 'default' = train/val/zs-wide/zs-12hz, 'teacher' = many short sequences for training the
+    # world preset: 'default' = train/val/zs-wide/zs-12hz, 'full' = the default plus 224 more training sequences
+    # in new towns (extra-train: 8x the default's training data), 'teacher' = many short sequences for training the
     # small teacher, 'teacher-mixed' = other cameras, palettes and 12 Hz for fine-tuning it, 'tiny' = a
     # seconds-long smoke world
     world: str = "default"

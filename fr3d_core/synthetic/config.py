@@ -185,6 +185,15 @@ def default_world(scale: float = 1.0, seed: int = 0) -> WorldConfig:
     )
 
 
+def full_world(scale: float = 1.0, seed: int = 0) -> WorldConfig:
+    """The reproduction-scale world: the default world's splits exactly (same seed, same settings, so every
+    number stays comparable with the demo's and a render into the same folder keeps them), plus ``extra-train``,
+    224 more training sequences of 40 frames at 10 Hz in towns of their own: 256 training sequences with
+    ``train``, 8x the default's. Students train on both (``--train synthetic/train synthetic/extra-train``)."""
+    extra = SplitSpec("extra-train", max(1, round(224 * scale)), n_frames=40)
+    return WorldConfig(seed=seed, splits=(*default_world(scale, seed).splits, extra))
+
+
 def teacher_world(scale: float = 1.0, seed: int = 1000) -> WorldConfig:
     """Many short sequences in many towns, for training the small teacher (towns matter more than frames)."""
     return WorldConfig(seed=seed, splits=(SplitSpec("teacher-train", max(1, round(240 * scale)), n_frames=16),))

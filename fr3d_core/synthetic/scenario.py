@@ -137,11 +137,19 @@ def _pedestrian_parts(rng):
     ]
 
 
+def split_key(name: str) -> int:
+    """The part of a split's name that enters its towns' seed.
+
+    Only the low 31 bits of the little-endian name bytes survive the modulo, i.e. the first four characters:
+    splits whose names start alike share their towns index by index (the five ``mixed-*`` splits of the
+    teacher-mixed world do). Kept as it is because every rendered world, and the shipped teacher's training
+    data, depend on it; a new split needs a name whose first four characters are its own."""
+    return int.from_bytes(name.encode()[:8].ljust(8, b"\0"), "little") % (2**31)
+
+
 def make_scenario(spec: SplitSpec, index: int, seed: int) -> Scenario:
     """Draw sequence ``index`` of split ``spec`` from the world seed."""
-    # Split names enter the seed through a stable hash so splits never share towns.
-    split_key = int.from_bytes(spec.name.encode()[:8].ljust(8, b"\0"), "little") % (2**31)
-    rng = np.random.default_rng([seed, split_key, index])
+    rng = np.random.default_rng([seed, split_key(spec.name), index])
     style = spec.town_style
     T = spec.n_frames
     dt = 1.0 / spec.fps

@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "pipeline.cli.tokens",
     "pipeline.cli.student",
     "pipeline.cli.evaluate",
+    "pipeline.cli.diagnose",
 ]
 
 

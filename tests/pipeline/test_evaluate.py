@@ -273,3 +273,26 @@ def test_evaluate_on_cuda_matches_cpu(trained, tmp_path):
     key = ["method", "horizon", "region", "metric"]
     a, b = (t.set_index(key)["value"].sort_index() for t in tables)
     assert a.index.equals(b.index) and np.allclose(a.values, b.values, rtol=1e-3, atol=1e-4)
+
+
+def test_diagnosis_sensitivity_agrees_with_the_evaluation(trained, tmp_path):
+    """Untouched true tokens score as the Oracle, the student's whole forecast as the student, window by window."""
+    from pipeline.diagnose import DiagnoseConfig, token_sensitivity
+
+    weights, student = trained
+    r = evaluate_rollouts(_cfg(weights, student, tmp_path, pictures=False, runtime=False, shape_instances=False),
+                          log=lambda *_: None)
+    w = pd.read_parquet(r["out"] + "/windows.parquet")
+    w = w[(w["metric"] == "abs_rel_ss") & (w["region"] == "all")].set_index(["method", "start", "steps"])["value"]
+    rows = token_sensitivity(DiagnoseConfig(student=student, teacher_weights=str(weights)), log=lambda *_: None)
+    special = {"none (Oracle)", "all (student)", "pose token"}
+    groups = set(rows["replaced"]) - special
+    assert special <= set(rows["replaced"]) and "encoder" in groups and len(groups) == 4  # encoder + 3 hooks
+    assert len(rows) > 0 and rows["abs_rel_ss"].notna().all()
+    for name, method in (("none (Oracle)", "oracle"), ("all (student)", "A6")):
+        d = rows[rows["replaced"] == name]
+        mine = d.set_index(["start", "steps"])["abs_rel_ss"]
+        theirs = w.loc[method].reindex(mine.index)
+        assert np.allclose(mine.values, theirs.values, rtol=1e-5), name
+    part = rows[rows["replaced"].isin(groups)]
+    assert (part["student_rel_rms"] > 0).all() and (part["copy_last_rel_rms"] > 0).all()

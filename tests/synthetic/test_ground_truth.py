@@ -161,3 +161,23 @@ def test_ego_behaviours_and_static_camera():
     assert yaw[-1] - yaw[0] > np.radians(45)  # a left turn turns left (towards +y)
     brake = seen["brake"]
     assert brake.ego_speed[0] > 5 and brake.ego_speed[-1] < brake.ego_speed[0]
+
+
+def test_full_world_keeps_the_default_splits_and_adds_new_towns():
+    from fr3d_core.synthetic.config import default_world, full_world
+    from fr3d_core.synthetic.config import teacher_mixed_world, teacher_world
+    from fr3d_core.synthetic.scenario import make_scenario, split_key
+
+    full, default = full_world(), default_world()
+    for name in ("train", "val", "zs-wide", "zs-12hz"):  # the same files: numbers stay comparable with the demo's
+        assert full.split_hash(name) == default.split_hash(name)
+    xl = full.split("extra-train")
+    assert xl.n_sequences + default.split("train").n_sequences >= 8 * default.split("train").n_sequences
+    assert (xl.n_frames, xl.fps, xl.camera, xl.style) == (40, 10.0, default.split("train").camera, "suburb")
+    others = [s.name for w in (full, teacher_world(), teacher_mixed_world()) for s in w.splits if s is not xl]
+    assert split_key(xl.name) not in {split_key(n) for n in others}
+    # towns of their own: the static scene of sequence i differs from sequence i of every default split
+    for name in ("train", "val", "zs-wide", "zs-12hz"):
+        for i in (0, 1):
+            a, b = make_scenario(xl, i, full.seed), make_scenario(default.split(name), i, default.seed)
+            assert a.static.center.shape != b.static.center.shape or not np.allclose(a.static.center, b.static.center)

@@ -1,0 +1,50 @@
+"""``fr3d diagnose sensitivity|probe``: where a student's token errors cost depth; what the tokens carry.
+
+The flags are :class:`pipeline.diagnose.DiagnoseConfig`'s fields."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _run(args) -> int:
+    from cache_schema.errors import ValidationError
+    from pipeline import diagnose as D
+    from pipeline import paths
+    from pipeline.atomic import atomic_path
+    from pipeline.cli.config_args import config_from_args
+
+    cfg = config_from_args(D.DiagnoseConfig, args)
+    log = print if args.verbose else (lambda *_: None)
+    if args.what == "sensitivity":
+        if not cfg.student:
+            raise ValidationError("diagnose sensitivity", "--student WEIGHTS is required")
+        rows = D.token_sensitivity(cfg, log)
+        text = D.sensitivity_summary(rows)
+    else:
+        rows = D.ego_motion_probe(cfg, log)
+        text = D.probe_summary(rows)
+    out = Path(args.out) if args.out else paths.results_dir() / "diagnose" / f"{args.what}-{cfg.split}.csv"
+    with atomic_path(out) as tmp:
+        rows.to_csv(tmp, index=False)
+    print(text)
+    print(f"rows: {out}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from pipeline import diagnose
+    from pipeline.cli.config_args import add_config_arguments
+
+    p = sub.add_parser(
+        "diagnose",
+        help="diagnose a student: which token errors cost depth (sensitivity); what tokens carry (probe)",
+        description=diagnose.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("what", choices=["sensitivity", "probe"], help="which diagnosis")
+    add_config_arguments(p, diagnose.DiagnoseConfig)
+    p.add_argument("--out", default=None, help="CSV of the rows (default: $FR3D_CACHE/results/diagnose/)")
+    p.add_argument("--verbose", action="store_true", help="a line per sequence")
+    p.set_defaults(func=_run)
