@@ -24,6 +24,7 @@ import torch
 
 import cache_schema.token_store as TS
 from cache_schema import constants as C
+from cache_schema.errors import ValidationError
 from fr3d_core import metrics as M
 from fr3d_core import rigid
 from fr3d_core.rollout.methods import token_forecasts
@@ -41,6 +42,8 @@ class DiagnoseConfig:
     train: str = "train"  # split the probe is fitted on
     teacher_weights: str | None = None  # which teacher's stores (None: the shipped one)
     max_windows: int | None = None  # at most this many windows (None: all)
+    horizons: tuple[float, ...] | None = None  # sensitivity: horizons in seconds (None: the paper's by frame rate)
+    stride: int = 4  # sensitivity: frames between windows
     offsets: tuple[int, ...] = (2, 10)  # probe: frames between the two tokens (k)
     seed: int = 0  # seed of the probe's initialisation
     device: str = "cpu"  # where the teacher and the student run: cpu, cuda or cuda:N
@@ -115,7 +118,7 @@ def token_sensitivity(cfg: DiagnoseConfig, log=print):
 
     model, info = load_student(cfg.student)
     ecfg = EvalConfig(dataset=cfg.dataset, splits=(cfg.split,), teacher_weights=cfg.teacher_weights,
-                      max_windows=cfg.max_windows, device=cfg.device)
+                      max_windows=cfg.max_windows, horizons=cfg.horizons, stride=cfg.stride, device=cfg.device)
     src = SplitSource.open(ecfg, cfg.split)
     model = model.to(src.device)
     rows, n = [], 0
@@ -129,6 +132,8 @@ def token_sensitivity(cfg: DiagnoseConfig, log=print):
         n += len(case.windows)
         rows += sensitivity_rows(case, src.teacher, model, _parts(src.attrs))
         log(f"sensitivity {cfg.split}/{case.windows.sequence}: {len(case.windows)} windows")
+    if not rows:
+        raise ValidationError(f"{cfg.dataset}/{cfg.split}", "no evaluation window fits these horizons")
     return pd.DataFrame(rows)
 
 
@@ -175,11 +180,13 @@ def probe_data(src: SplitSource, k: int) -> ProbeData:
     return ProbeData(**{f: np.concatenate(v) for f, v in parts.items()})
 
 
-def r2(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """Coefficient of determination per column (1 - SSE / SST about the column's own mean)."""
+def r2(pred: np.ndarray, true: np.ndarray, min_std: float = 0.0) -> np.ndarray:
+    """Coefficient of determination per column (1 - SSE / SST about the column's own mean); NaN for a column
+    whose spread is at most ``min_std`` (nothing to explain: e.g. yaw on a split without turns)."""
     sse = ((pred - true) ** 2).sum(0)
     sst = ((true - true.mean(0)) ** 2).sum(0)
-    return 1 - sse / np.maximum(sst, 1e-12)
+    out = 1 - sse / np.maximum(sst, 1e-12)
+    return np.where(true.std(0) > min_std, out, np.nan)
 
 
 def _standardise(train: np.ndarray, *others: np.ndarray):
@@ -214,29 +221,49 @@ def fit_mlp(x: np.ndarray, y: np.ndarray, x_eval: np.ndarray, seed: int = 0, hid
     return fit, pred
 
 
-def probe_rows(train: ProbeData, evaluation: ProbeData, k: int, seed: int = 0) -> list[dict]:
-    """R^2 per target of every probe on the evaluation pairs (and on the training pairs they were fitted on)."""
-    rows = []
+def subset(d: ProbeData, keep: np.ndarray) -> ProbeData:
+    return ProbeData(**{f: getattr(d, f)[keep] for f in ProbeData.__dataclass_fields__})
 
-    def add(probe: str, fit: np.ndarray | None, pred: np.ndarray):
-        for i, t in enumerate(TARGETS):
-            rows.append({"k": k, "probe": probe, "target": t, "r2_eval": float(r2(pred, evaluation.gt)[i]),
-                         "r2_train": None if fit is None else float(r2(fit, train.gt)[i]),
-                         "n_train": len(train.gt), "n_eval": len(evaluation.gt)})
+
+def held_out_split(d: ProbeData, fraction: float = 0.25) -> tuple[ProbeData, ProbeData]:
+    """(fit, held out): every ``1 / fraction``-th sequence held out whole (pairs of one sequence are alike)."""
+    seqs = list(dict.fromkeys(d.groups))
+    out = {s for i, s in enumerate(seqs) if i % round(1 / fraction) == round(1 / fraction) - 1}
+    held = np.isin(d.groups, list(out))
+    return subset(d, ~held), subset(d, held)
+
+
+def probe_rows(train: ProbeData, evals: dict[str, ProbeData], k: int, seed: int = 0) -> list[dict]:
+    """R^2 per target of every probe fitted on ``train``, on each evaluation set (and on ``train`` itself)."""
+    rows = []
+    floor = 0.01 * train.gt.std(0)  # a target that barely varies in an evaluation set is not scored there
+
+    def add(probe: str, fit: np.ndarray, preds: dict[str, np.ndarray]):
+        for name, pred in preds.items():
+            score, fitted = r2(pred, evals[name].gt, floor), r2(fit, train.gt)
+            rmse = np.sqrt(((pred - evals[name].gt) ** 2).mean(0))
+            for i, t in enumerate(TARGETS):
+                rows.append({"k": k, "probe": probe, "eval_on": name, "target": t, "r2_eval": float(score[i]),
+                             "r2_train": float(fitted[i]), "rmse_eval": float(rmse[i]),
+                             "std_eval": float(evals[name].gt[:, i].std()), "n_train": len(train.gt),
+                             "n_eval": len(evals[name].gt)})
 
     for kind in ("pose", "pooled"):
-        x, xe = getattr(train, kind), getattr(evaluation, kind)
-        add(f"mlp on {kind} tokens", *fit_mlp(x, train.gt, xe, seed))
-        add(f"ridge on {kind} tokens", fit_ridge(x, train.gt, x), fit_ridge(x, train.gt, xe))
+        x = getattr(train, kind)
+        fits = {n: fit_mlp(x, train.gt, getattr(e, kind), seed) for n, e in evals.items()}
+        add(f"mlp on {kind} tokens", next(iter(fits.values()))[0], {n: f[1] for n, f in fits.items()})
+        add(f"ridge on {kind} tokens", fit_ridge(x, train.gt, x),
+            {n: fit_ridge(x, train.gt, getattr(e, kind)) for n, e in evals.items()})
     # the teacher's head: its translation in the teacher's scale, one factor fitted on the training pairs
     s = float((train.head[:, :2] * train.gt[:, :2]).sum() / max((train.head[:, :2] ** 2).sum(), 1e-12))
     scale = np.array([s, s, 1.0])
-    add(f"teacher pose head (translation x {s:.3g})", train.head * scale, evaluation.head * scale)
+    add(f"teacher pose head (translation x {s:.3g})", train.head * scale, {n: e.head * scale for n, e in evals.items()})
     return rows
 
 
 def ego_motion_probe(cfg: DiagnoseConfig, log=print):
-    """The probe table: R^2 of every probe, target and offset k, fitted on ``cfg.train``, scored on ``cfg.split``."""
+    """The probe table: R^2 of every probe, target and offset k, fitted on three quarters of the sequences of
+    ``cfg.train`` and scored on the held-out quarter and on ``cfg.split``."""
     import pandas as pd
 
     ecfg = EvalConfig(dataset=cfg.dataset, splits=(cfg.split,), teacher_weights=cfg.teacher_weights,
@@ -244,9 +271,10 @@ def ego_motion_probe(cfg: DiagnoseConfig, log=print):
     train_src, eval_src = SplitSource.open(ecfg, cfg.train), SplitSource.open(ecfg, cfg.split)
     rows = []
     for k in cfg.offsets:
-        tr, ev = probe_data(train_src, k), probe_data(eval_src, k)
-        rows += probe_rows(tr, ev, k, cfg.seed)
-        log(f"probe k={k}: {len(tr.gt)} training pairs, {len(ev.gt)} evaluation pairs")
+        fit, held = held_out_split(probe_data(train_src, k))
+        evals = {f"{cfg.train} (held-out sequences)": held, cfg.split: probe_data(eval_src, k)}
+        rows += probe_rows(fit, evals, k, cfg.seed)
+        log(f"probe k={k}: {len(fit.gt)} fitting pairs, " + ", ".join(f"{len(e.gt)} on {n}" for n, e in evals.items()))
     return pd.DataFrame(rows)
 
 
@@ -271,13 +299,13 @@ def sensitivity_summary(rows) -> str:
 
 
 def probe_summary(rows) -> str:
-    """Markdown: R^2 on the evaluation pairs (training pairs in brackets) per offset, probe and target."""
-    lines = ["| k | probe | " + " | ".join(TARGETS) + " |", "|---|---|" + "---|" * len(TARGETS)]
-    for (k, probe), d in rows.groupby(["k", "probe"], sort=False):
+    """Markdown: R^2 on each evaluation set (on the fitting pairs in brackets) per offset, probe and target;
+    "-" where the target does not vary there."""
+    lines = ["| k | probe | scored on | " + " | ".join(TARGETS) + " |", "|---|---|---|" + "---|" * len(TARGETS)]
+    for (k, probe, on), d in rows.groupby(["k", "probe", "eval_on"], sort=False):
         cells = []
         for t in TARGETS:
             r = d[d["target"] == t].iloc[0]
-            cells.append(f"{r.r2_eval:.2f}" + (f" ({r.r2_train:.2f})" if r.r2_train == r.r2_train and
-                                               r.r2_train is not None else ""))
-        lines.append(f"| {k} | {probe} | " + " | ".join(cells) + " |")
+            cells.append(("-" if r.r2_eval != r.r2_eval else f"{r.r2_eval:.2f}") + f" ({r.r2_train:.2f})")
+        lines.append(f"| {k} | {probe} | {on} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -38,7 +38,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 import cache_schema.token_store as TS
-from fr3d_core.losses.distill import DistillLossWeights, distill_loss
+from fr3d_core.losses.distill import DistillLossWeights, depth_term, distill_loss
 from fr3d_core.student.checkpoint import load_student, save_student
 from fr3d_core.student.config import VARIANTS, for_tokens, get_preset, get_variant
 from fr3d_core.student.model import Forecaster
@@ -97,6 +97,8 @@ class StudentTrainConfig:
 def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
     """Hash of everything that decides the result: the config (minus logging/placement) and the stores."""
     d = asdict(cfg)
+    if not d["loss"]["depth_weight"]:
+        del d["loss"]["depth_weight"]  # added later: runs without it keep the folders they had
     for k in ("out", "log_every", "checkpoint_every", "keep_checkpoints", "prefetch", "threads", "device",
               "train", "teacher_weights"):
         d.pop(k)
@@ -132,7 +134,7 @@ def horizons_at(step: int, cfg: StudentTrainConfig, n: int | None = None) -> np.
 
 
 def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
-                weights: DistillLossWeights, forward=None) -> tuple[torch.Tensor, dict]:
+                weights: DistillLossWeights, forward=None, depth_of=None) -> tuple[torch.Tensor, dict]:
     """Loss of one batch of windows: roll k - 1 steps without gradients, then predict frame N + k - 1.
 
     Args:
@@ -140,6 +142,7 @@ def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
         pose, spatial: (B, L, ...) teacher-space windows, L >= N + max(k).
         k: the rollout horizon, one for the batch (int) or one per window (B,).
         forward: the graded call (a DDP wrapper of ``model``); default ``model``.
+        depth_of: the frozen teacher's depth from teacher-space spatial tokens, for ``weights.depth_weight``.
     """
     N = model.config.context
     B = spatial.shape[0]
@@ -157,7 +160,13 @@ def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
     rows = torch.arange(B, device=spatial.device)
     tgt_z, tgt_s = zp[rows, N + ks - 1], sp[rows, N + ks - 1]
     pred_z, pred_s = (forward or model)(torch.cat([ctx_z, tgt_z[:, None]], 1), torch.cat([ctx_s, tgt_s[:, None]], 1))
-    return distill_loss(pred_z if model.config.pose_stream else None, pred_s, tgt_z, tgt_s, weights)
+    loss, parts = distill_loss(pred_z if model.config.pose_stream else None, pred_s, tgt_z, tgt_s, weights)
+    if weights.depth_weight:
+        # the heads read teacher-space tokens: undo the model's per-channel standardisation first
+        d = depth_term(depth_of, *(s * model.spatial_std + model.spatial_mean for s in (pred_s, tgt_s)))
+        loss = loss + weights.depth_weight * d
+        parts = {**parts, "loss": float(loss.detach()), "depth": float(d.detach())}
+    return loss, parts
 
 
 def _setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
@@ -228,7 +237,8 @@ def _mean_horizon(micro: list) -> dict[str, float]:
 def _metrics(cfg: StudentTrainConfig) -> MetricsSpec:
     v = get_variant(cfg.variant)
     return MetricsSpec(desc=f"train-student {v.name}", title=f"student {v.name} ({v.label})",
-                       columns=("horizon", "loss", "spatial", "pose", "grad_norm"),
+                       columns=("horizon", "loss", "spatial", "pose", *(("depth",) if cfg.loss.depth_weight else ()),
+                                "grad_norm"),
                        plot=("loss", "spatial", "pose"), bar=(("loss", "loss"), ("k", "horizon")),
                        rate=("windows_per_s", cfg.batch))
 
@@ -247,6 +257,14 @@ def _weights_info(cfg: StudentTrainConfig, windows: TokenWindows) -> dict:
             "teacher_weights_sha256": windows.token_attrs["weights_sha256"],
             "train": [str(s) for s in windows.stores], "steps": cfg.steps, "frame_stride": cfg.frame_stride,
             "step_s": cfg.frame_stride * windows.frame_interval_s()}
+
+
+def _teacher_depth(windows: TokenWindows, device: torch.device):
+    """The frozen teacher's self-view depth of (B, h, w, C_s) teacher-space tokens, differentiable in them."""
+    from pipeline.stores import frozen_teacher
+
+    head = frozen_teacher(windows.token_attrs["weights_path"], device).downstream_head
+    return lambda spatial: head.self_pointmap(spatial)[0][..., 2]
 
 
 def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> dict:
@@ -275,10 +293,12 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
     if world > 1:
         forward = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
 
+    depth_of = _teacher_depth(windows, device) if cfg.loss.depth_weight else None
+
     def micro_loss(micro) -> tuple[torch.Tensor, dict]:
         k, pose, spatial = micro
         return window_loss(model, torch.from_numpy(pose).to(device), torch.from_numpy(spatial).to(device), k,
-                           cfg.loss, forward)
+                           cfg.loss, forward, depth_of)
 
     loop = TrainingLoop(cfg, run, model, opt, partial(_micro_batches, windows, cfg, rank, world), micro_loss,
                         lambda p: save_student(model, p, info), _metrics(cfg),

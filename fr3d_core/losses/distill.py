@@ -1,9 +1,13 @@
-"""The student's distillation loss: SmoothL1 between forecast and teacher tokens (FR3D, Eq. 6-8)."""
+"""The student's distillation loss: SmoothL1 between forecast and teacher tokens (FR3D, Eq. 6-8), and an
+optional output-space term: the frozen teacher's depth head decodes the forecast and the true tokens, and
+their log depths are compared (still distillation: no ground truth enters)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor
 
@@ -12,6 +16,18 @@ from torch import Tensor
 class DistillLossWeights:
     beta: float = 0.1  # SmoothL1 transition point (in the space the tokens are compared in)
     pose_weight: float = 10.0  # lambda: total = L_spatial + lambda * L_pose
+    # mu: + mu * L1(log depth of the forecast, log depth of the true tokens) through the teacher's depth head;
+    # 0 = off (the paper's loss). docs/student.md: 73-80 % of the students' depth error comes from the encoder
+    # channels, a third of the spatial channels, which token-space SmoothL1 weighs like the rest.
+    depth_weight: float = 0.0
+
+
+def depth_term(depth_of: Callable[[Tensor], Tensor], pred_spatial: Tensor, tgt_spatial: Tensor) -> Tensor:
+    """Mean |log d(pred) - log d(true)| of the teacher's self-view depth ``depth_of`` (B, h, w, C_s) -> (B, H, W);
+    the true tokens' depth carries no gradient."""
+    with torch.no_grad():
+        tgt = depth_of(tgt_spatial).clamp_min(1e-3).log()
+    return (depth_of(pred_spatial).clamp_min(1e-3).log() - tgt).abs().mean()
 
 
 def distill_loss(pred_pose: Tensor | None, pred_spatial: Tensor, tgt_pose: Tensor, tgt_spatial: Tensor,

@@ -34,9 +34,9 @@ def field_help(cls) -> dict[str, str]:
         if tok.type == tokenize.COMMENT:
             text = tok.string.lstrip("#").strip()
             if pending is not None:
-                out[pending] = text
+                out[pending] = text.replace("%", "%%")  # argparse %-formats help strings
             else:
-                above.append(text)
+                above.append(text.replace("%", "%%"))
         elif tok.type == tokenize.NAME and tok.start[1] == 4 and tok.string in names and pending is None:
             pending = tok.string
             if above:
@@ -85,11 +85,13 @@ def _tuple_item(tp):
 
 
 def add_config_arguments(p: argparse.ArgumentParser, cls, skip=(), metavars: dict | None = None,
-                         aliases: dict | None = None, choices: dict | None = None, unset: dict | None = None) -> None:
+                         aliases: dict | None = None, choices: dict | None = None, unset: dict | None = None,
+                         nested=()) -> None:
     """One flag per field of the dataclass ``cls`` (but ``skip``), defaults and help from the dataclass;
     ``aliases``: field -> further option strings (e.g. the singular ``--student``); ``choices``: field ->
     the values it accepts; ``unset``: field -> where its value comes from when the flag is not given (e.g. a
-    named schedule): such a field is left out of the parsed arguments unless given."""
+    named schedule): such a field is left out of the parsed arguments unless given; ``nested``: fields holding a
+    dataclass of their own, whose fields become ``--field-sub-field`` flags (e.g. ``--loss-depth-weight``)."""
     hints, helps = _hints(cls), field_help(cls)
     for f in dataclasses.fields(cls):
         if f.name in skip:
@@ -104,6 +106,9 @@ def add_config_arguments(p: argparse.ArgumentParser, cls, skip=(), metavars: dic
             kw["default"] = argparse.SUPPRESS
             kw["help"] += f" (default: {unset[f.name]})"
         origin = typing.get_origin(tp)
+        if dataclasses.is_dataclass(tp) and f.name in (nested or ()):
+            _add_nested(p, f.name, tp)
+            continue
         if tp is bool:
             kw["action"] = argparse.BooleanOptionalAction
         elif origin is tuple:
@@ -115,6 +120,17 @@ def add_config_arguments(p: argparse.ArgumentParser, cls, skip=(), metavars: dic
         else:
             raise TypeError(f"{cls.__name__}.{f.name}: no flag for type {tp!r}; skip it and add one by hand")
         p.add_argument(flag, *(aliases or {}).get(f.name, ()), **kw)
+
+
+def _add_nested(p: argparse.ArgumentParser, name: str, cls) -> None:
+    """Flags of a nested dataclass's scalar fields, left out of the parsed arguments unless given."""
+    hints, helps = _hints(cls), field_help(cls)
+    for f in dataclasses.fields(cls):
+        tp = _strip_optional(hints[f.name])
+        if tp not in (int, float, str):
+            raise TypeError(f"{cls.__name__}.{f.name}: nested flags take int, float or str, not {tp!r}")
+        p.add_argument(f"--{name}-{f.name}".replace("_", "-"), dest=f"{name}.{f.name}", type=tp,
+                       default=argparse.SUPPRESS, help=f"{helps.get(f.name, f.name)} (default: {_default(f)})")
 
 
 def config_from_args(cls, args: argparse.Namespace, **given):
@@ -129,6 +145,10 @@ def fields_from_args(cls, args: argparse.Namespace, **given) -> dict:
     for f in dataclasses.fields(cls):
         if f.name in given:
             values[f.name] = given[f.name]
+            continue
+        sub = {k.split(".", 1)[1]: v for k, v in vars(args).items() if k.startswith(f.name + ".")}
+        if sub:  # a nested dataclass: the flags given, over its defaults
+            values[f.name] = _strip_optional(hints[f.name])(**sub)
             continue
         if not hasattr(args, f.name):
             continue

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import argparse
 
-# Set from Python only: a free dict of model sizes and a nested dataclass of loss weights (tests, ablations).
-PROGRAMMATIC = ("model_overrides", "loss")
+# Set from Python only: a free dict of model sizes (tests, ablations). The loss weights are --loss-* flags.
+PROGRAMMATIC = ("model_overrides",)
 
 
 def _train(args) -> int:
@@ -45,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--schedule", default="demo", choices=sorted(SCHEDULES),
                    help="training recipe (steps, batch, lr): " + "; ".join(f"{k}: {v.about}" for k, v in SCHEDULES.items()))
     add_config_arguments(p, StudentTrainConfig, skip=("variant", *PROGRAMMATIC), choices={"preset": sorted(PRESETS)},
-                         unset={f: "the schedule's" for f in SCHEDULED_FIELDS})
+                         unset={f: "the schedule's" for f in SCHEDULED_FIELDS}, nested=("loss",))
     p.add_argument("--nproc", type=int, default=1, help="data-parallel processes (torchrun; gloo on CPU, nccl on GPU)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)

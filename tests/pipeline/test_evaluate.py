@@ -284,10 +284,15 @@ def test_diagnosis_sensitivity_agrees_with_the_evaluation(trained, tmp_path):
                           log=lambda *_: None)
     w = pd.read_parquet(r["out"] + "/windows.parquet")
     w = w[(w["metric"] == "abs_rel_ss") & (w["region"] == "all")].set_index(["method", "start", "steps"])["value"]
-    rows = token_sensitivity(DiagnoseConfig(student=student, teacher_weights=str(weights)), log=lambda *_: None)
+    rows = token_sensitivity(DiagnoseConfig(student=student, teacher_weights=str(weights), horizons=(0.2, 0.4, 0.6),
+                                            stride=1), log=lambda *_: None)
     special = {"none (Oracle)", "all (student)", "pose token"}
     groups = set(rows["replaced"]) - special
-    assert special <= set(rows["replaced"]) and "encoder" in groups and len(groups) == 4  # encoder + 3 hooks
+    import cache_schema.token_store as TS
+    from pipeline.stores import resolve_stores
+
+    attrs = TS.validate_token_store(resolve_stores(("synthetic/val",), str(weights))[0])
+    assert special <= set(rows["replaced"]) and groups == set(attrs["channel_groups"]) and "encoder" in groups
     assert len(rows) > 0 and rows["abs_rel_ss"].notna().all()
     for name, method in (("none (Oracle)", "oracle"), ("all (student)", "A6")):
         d = rows[rows["replaced"] == name]
@@ -296,3 +301,23 @@ def test_diagnosis_sensitivity_agrees_with_the_evaluation(trained, tmp_path):
         assert np.allclose(mine.values, theirs.values, rtol=1e-5), name
     part = rows[rows["replaced"].isin(groups)]
     assert (part["student_rel_rms"] > 0).all() and (part["copy_last_rel_rms"] > 0).all()
+
+
+def test_training_with_the_output_space_term_logs_it(trained, tmp_path):
+    from fr3d_core.losses.distill import DistillLossWeights
+    from pipeline.train_student import run_key
+    from pipeline.training_run import MetricsLog
+
+    weights, _ = trained
+    base = dict(train=("synthetic/train",), teacher_weights=str(weights), steps=2, batch=2, max_horizon=2,
+                model_overrides=TINY, frame_stride=1, log_every=1)
+    r = train_student(StudentTrainConfig(**base, loss=DistillLossWeights(depth_weight=1.0), out=str(tmp_path / "d")),
+                      **quiet)
+    rows = MetricsLog.read(tmp_path / "d" / "loss.csv")
+    assert len(rows) == 2 and all(float(x["depth"]) > 0 for x in rows)
+    assert float(rows[0]["loss"]) > float(rows[0]["spatial"]) + 10 * float(rows[0]["pose"])  # the term is added
+    # a run without the term keeps the key it had before the term existed; with it, another key
+    attrs = [{"dataset": "synthetic"}]
+    assert run_key(StudentTrainConfig(**base), attrs) != run_key(
+        StudentTrainConfig(**base, loss=DistillLossWeights(depth_weight=1.0)), attrs)
+    assert r["weights"].endswith("student.safetensors")

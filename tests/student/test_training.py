@@ -292,3 +292,23 @@ def test_finetuning_at_another_resolution_starts_from_the_pretrained_weights(sto
     assert torch.equal(model.spatial_in.weight, base.spatial_in.weight)
     assert torch.allclose(model.spatial_pos, base._spatial_positions(2, 6).reshape(2, 6, -1))
     ts.train_student(cfg, progress=False, log=lambda *_: None)  # and it trains
+
+
+def test_depth_term_pulls_the_decoded_depth_of_the_forecast_to_the_teachers():
+    """The output-space term: zero when forecast and true tokens agree, positive and differentiable otherwise."""
+    import torch
+
+    from fr3d_core.losses.distill import depth_term
+
+    torch.manual_seed(0)
+    mix = torch.randn(4, 3)
+
+    def depth_of(s):  # a stand-in head: a positive depth map from the tokens
+        return torch.nn.functional.softplus(s @ mix).sum(-1) + 1.0
+
+    true = torch.randn(2, 3, 5, 4)
+    assert float(depth_term(depth_of, true.clone(), true)) == 0.0
+    pred = (true + 0.3 * torch.randn_like(true)).requires_grad_()
+    d = depth_term(depth_of, pred, true)
+    d.backward()
+    assert float(d) > 0 and pred.grad is not None and float(pred.grad.abs().sum()) > 0
