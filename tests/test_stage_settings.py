@@ -63,8 +63,8 @@ STAGES = [
     Stage(
         "train-student", "pipeline.train_student:StudentTrainConfig", "train-student",
         "flows.student:train_student_flow",
-        # one config per variant, from the --variants list
-        cli_sets=PROGRAMMATIC | {"variant"},
+        # one config per variant, from the --variants list; the loss weights are --loss-* flags
+        cli_sets=frozenset({"model_overrides", "variant"}),
         flow_sets=PROGRAMMATIC | {"variant"},
         # variants: the list looped over; schedule: a named recipe that sets steps, batch, lr, ... (the fields
         # it sets are still each a flag); nproc: how many torchrun processes share one run, not what it trains
@@ -83,6 +83,9 @@ STAGES = [
     ),
     Stage("evaluate", "pipeline.evaluate:EvalConfig", "evaluate", "flows.evaluate:evaluate_rollouts_flow",
           cli_extra=DISPLAY),
+    # No flow of its own: a diagnosis is read at a terminal. what: which diagnosis; out: where its rows go
+    Stage("diagnose", "pipeline.diagnose:DiagnoseConfig", "diagnose", None, argv=("probe",),
+          cli_extra=frozenset({"what", "out", "verbose"})),
     # No flow of its own: the train-teacher flow scores the teacher it has just trained.
     Stage("eval-teacher", "pipeline.eval_teacher:EvalTeacherConfig", "eval-teacher", None,
           argv=("teacher.safetensors",), argv_fields={"weights": "teacher.safetensors"}),
@@ -120,7 +123,7 @@ def _same(a, b) -> bool:
 
 def cli_problems(cls, p: argparse.ArgumentParser, argv=(), argv_fields=None, sets=frozenset()) -> list[str]:
     """Fields without a flag, and flags whose default is not the field's default."""
-    dests = {a.dest for a in p._actions}
+    dests = {a.dest.split(".", 1)[0] for a in p._actions}  # "loss.beta": a flag of the nested field loss
     problems = [f"no flag for {f.name}" for f in dataclasses.fields(cls) if f.name not in dests | sets]
     args = p.parse_args(list(argv))
     built = config_from_args(cls, args)
@@ -187,7 +190,7 @@ def test_every_field_is_a_flow_parameter_with_the_config_default(stage: Stage):
 @pytest.mark.parametrize("stage", _cases())
 def test_no_setting_outside_the_config(stage: Stage, fr3d_parser):
     cls = _load(stage.config)
-    dests = {a.dest for a in _subcommand(fr3d_parser, stage.command)._actions} - ARGPARSE_DESTS
+    dests = {a.dest.split(".", 1)[0] for a in _subcommand(fr3d_parser, stage.command)._actions} - ARGPARSE_DESTS
     problems = extra_problems(cls, dests, stage.cli_extra, f"fr3d {stage.command}")
     if stage.flow:
         pytest.importorskip("prefect")
