@@ -105,46 +105,42 @@ def token_forecasts(teacher, pose: torch.Tensor | None, spatial: torch.Tensor, s
     return out
 
 
-@dataclass
-class Oracle:
-    id: str = ORACLE
-    label: str = "Oracle"
+class Baseline:
+    """A method without weights: its id and label belong to the class; no claim is about it (no role)."""
+
+    id: str
+    label: str
     role: str | None = None
+
+
+class Oracle(Baseline):
+    id, label = ORACLE, "Oracle"
 
     def forecast(self, teacher, w: Windows) -> list[Forecast]:
         return token_forecasts(teacher, w.future_pose, w.future_spatial, w.steps, w.ctx_pose[:, -1])
 
 
-@dataclass
-class CopyLast:
-    id: str = COPY_LAST
-    label: str = "Copy Last"
-    role: str | None = None
+class CopyLast(Baseline):
+    id, label = COPY_LAST, "Copy Last"
 
     def forecast(self, teacher, w: Windows) -> list[Forecast]:
         last = w.ctx_spatial[:, -1:].expand(-1, w.max_steps, -1, -1, -1)
         return token_forecasts(teacher, None, last, w.steps, w.ctx_pose[:, -1])
 
 
-@dataclass
-class ConstVelocity:
-    id: str = CONST_VEL
-    label: str = "Const. velocity"
-    role: str | None = None
+class ConstVelocity(Baseline):
+    id, label = CONST_VEL, "Const. velocity"
 
     def forecast(self, teacher, w: Windows) -> list[Forecast]:
         return [Forecast(c2w=rigid.constant_velocity(np.stack([w.prev_c2w[b], w.ctx_c2w[b]]), w.max_steps))
                 for b in range(len(w))]
 
 
-@dataclass
-class CutPrompt:
+class CutPrompt(Baseline):
     """CUT3R-Prompt: step the teacher through the frames up to each window's last context frame ``e`` and
     query its state with the GT cameras of frames e + k * stride (relative to the sequence's first frame)."""
 
-    id: str = PROMPT
-    label: str = "CUT3R-Prompt"
-    role: str | None = None
+    id, label = PROMPT, "CUT3R-Prompt"
 
     def forecast(self, teacher, w: Windows) -> list[Forecast]:
         images = w.images(max(w.ends) + 1)
