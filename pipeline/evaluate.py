@@ -43,7 +43,7 @@ from pipeline import paths
 from pipeline.devices import resolve_device
 from pipeline.frames import load_sequences, prepare_for_teacher, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest
-from pipeline.stores import frozen_teacher, resolve_stores
+from pipeline.stores import frozen_teacher, resolve_stores, store_teacher
 
 # The order methods run in (it decides the order of the per-window records, not any number).
 RUN_ORDER = ("oracle", "copy-last", "students", "const-velocity", "cut3r-prompt")
@@ -154,7 +154,8 @@ class SplitSource:
         attrs = TS.validate_token_store(store)
         device = resolve_device(cfg.device)
         return cls(cfg.dataset, split, store, attrs, zarr.open_group(str(store), mode="r"),
-                   load_manifest(cfg.dataset, split), frozen_teacher(attrs["weights_path"], device), device)
+                   load_manifest(cfg.dataset, split),
+                   frozen_teacher(store_teacher(attrs, cfg.teacher_weights, store), device), device)
 
     def sequences(self) -> list[tuple[str, int, int]]:
         """(id, offset, length) of every sequence in store order."""
@@ -329,7 +330,7 @@ def runtime_of(cfg: EvalConfig, students: list[StudentMethod]) -> dict:
     H, W = attrs["input_size"]
     device = resolve_device(cfg.device)
     return {f"{attrs['teacher_preset']} + {s.model.config.name} ({s.label})": runtime_profile(
-        frozen_teacher(attrs["weights_path"], device), s.model, H, W, device=device, repeats=3)}
+        frozen_teacher(store_teacher(attrs, cfg.teacher_weights), device), s.model, H, W, device=device, repeats=3)}
 
 
 def write_tables(out: Path, raw, table, paired, claims) -> None:

@@ -127,6 +127,20 @@ def resolve_stores(specs, teacher_weights: str | None = None) -> list[Path]:
     return out
 
 
+def store_teacher(attrs: dict, teacher_weights: str | os.PathLike | None = None, store: str = "token store") -> Path:
+    """The weights file of a store's teacher: the configured one (``teacher_weights``, None: the shipped one)
+    when its hash is the store's, else the path the store recorded. A moved or removed weights file is a
+    one-line error, never a teacher other than the one that made the tokens."""
+    configured = weights_path(teacher_weights)
+    if configured.is_file() and teacher_identity(configured).sha256 == attrs["weights_sha256"]:
+        return configured
+    recorded = Path(attrs["weights_path"])
+    if recorded.is_file() and teacher_identity(recorded).sha256 == attrs["weights_sha256"]:
+        return recorded
+    raise ValidationError(str(store), f"its teacher (weights sha256 {attrs['weights_sha256'][:12]}, recorded at "
+                                      f"{recorded}) is not there; pass --teacher-weights with those weights")
+
+
 def frozen_teacher(weights: str | os.PathLike, device: str = "cpu"):
     """The frozen teacher of a weights file, loaded once per process and device (every stage, split and the
     runtime profile share it); a rewritten file is loaded again."""

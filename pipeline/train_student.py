@@ -259,11 +259,11 @@ def _weights_info(cfg: StudentTrainConfig, windows: TokenWindows) -> dict:
             "step_s": cfg.frame_stride * windows.frame_interval_s()}
 
 
-def _teacher_depth(windows: TokenWindows, device: torch.device):
+def _teacher_depth(windows: TokenWindows, teacher_weights: str | None, device: torch.device):
     """The frozen teacher's self-view depth of (B, h, w, C_s) teacher-space tokens, differentiable in them."""
-    from pipeline.stores import frozen_teacher
+    from pipeline.stores import frozen_teacher, store_teacher
 
-    head = frozen_teacher(windows.token_attrs["weights_path"], device).downstream_head
+    head = frozen_teacher(store_teacher(windows.token_attrs, teacher_weights), device).downstream_head
     return lambda spatial: head.self_pointmap(spatial)[0][..., 2]
 
 
@@ -293,7 +293,7 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
     if world > 1:
         forward = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
 
-    depth_of = _teacher_depth(windows, device) if cfg.loss.depth_weight else None
+    depth_of = _teacher_depth(windows, cfg.teacher_weights, device) if cfg.loss.depth_weight else None
 
     def micro_loss(micro) -> tuple[torch.Tensor, dict]:
         k, pose, spatial = micro

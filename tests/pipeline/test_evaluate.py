@@ -321,3 +321,27 @@ def test_training_with_the_output_space_term_logs_it(trained, tmp_path):
     assert run_key(StudentTrainConfig(**base), attrs) != run_key(
         StudentTrainConfig(**base, loss=DistillLossWeights(depth_weight=1.0)), attrs)
     assert r["weights"].endswith("student.safetensors")
+
+
+def test_a_moved_teacher_file_is_found_by_its_hash_or_named(trained, tmp_path):
+    """Stores record their teacher's path; once that file moves, the configured weights of the same hash are
+    used, and without them the error names the store (not a traceback from deep inside the loader)."""
+    import shutil
+
+    import cache_schema.token_store as TS
+    from cache_schema.errors import ValidationError
+    from pipeline.stores import resolve_stores, store_teacher
+
+    weights, student = trained
+    moved = tmp_path / "moved" / "micro.safetensors"
+    moved.parent.mkdir()
+    shutil.move(str(weights), moved)
+    r = evaluate_rollouts(EvalConfig(splits=("val",), students={"A6": student}, teacher_weights=str(moved),
+                                     horizons=(0.2, 0.4), stride=2, out=str(tmp_path / "e"), pictures=False,
+                                     runtime=False), log=lambda *_: None)
+    assert len(pd.read_parquet(r["results"])) > 0
+    store = resolve_stores(("synthetic/val",), str(moved))[0]
+    attrs = TS.validate_token_store(store)
+    assert attrs["weights_path"] == str(weights) and store_teacher(attrs, str(moved)) == moved
+    with pytest.raises(ValidationError, match="its teacher .* is not there; pass --teacher-weights"):
+        store_teacher(attrs, None, str(store))  # the shipped teacher is another one
