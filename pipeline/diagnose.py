@@ -194,19 +194,24 @@ def _standardise(train: np.ndarray, *others: np.ndarray):
     return [(x - mu) / sd for x in (train, *others)] + [(mu, sd)]
 
 
-def fit_ridge(x: np.ndarray, y: np.ndarray, x_eval: np.ndarray, lam: float = 1.0) -> np.ndarray:
-    """Ridge regression on standardised features; the prediction for ``x_eval``."""
-    xs, xe, _ = _standardise(x, x_eval)
+def ridge_probe(x: np.ndarray, y: np.ndarray, lam: float = 1.0):
+    """Ridge regression on standardised features, fitted once; returns ``predict(x_new)``."""
+    xs, (xmu, xsd) = _standardise(x)
     ys, (ymu, ysd) = _standardise(y)
     w = np.linalg.solve(xs.T @ xs + lam * len(xs) * np.eye(xs.shape[1]), xs.T @ ys)
-    return xe @ w * ysd + ymu
+    return lambda a: (a - xmu) / xsd @ w * ysd + ymu
 
 
-def fit_mlp(x: np.ndarray, y: np.ndarray, x_eval: np.ndarray, seed: int = 0, hidden: int = 256,
-            steps: int = 2000, weight_decay: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
+def fit_ridge(x: np.ndarray, y: np.ndarray, x_eval: np.ndarray, lam: float = 1.0) -> np.ndarray:
+    """:func:`ridge_probe`'s prediction for ``x_eval``."""
+    return ridge_probe(x, y, lam)(x_eval)
+
+
+def mlp_probe(x: np.ndarray, y: np.ndarray, seed: int = 0, hidden: int = 256, steps: int = 2000,
+              weight_decay: float = 1e-2):
     """A one-hidden-layer MLP probe (full-batch AdamW, a fixed schedule: nothing is tuned on the evaluation
-    pairs); the predictions for the training and the evaluation features."""
-    xs, xe, _ = _standardise(x, x_eval)
+    pairs), trained once; returns ``predict(x_new)``."""
+    xs, (xmu, xsd) = _standardise(x)
     ys, (ymu, ysd) = _standardise(y)
     torch.manual_seed(seed)
     net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, y.shape[1]))
@@ -216,9 +221,18 @@ def fit_mlp(x: np.ndarray, y: np.ndarray, x_eval: np.ndarray, seed: int = 0, hid
         opt.zero_grad()
         torch.nn.functional.mse_loss(net(xt), yt).backward()
         opt.step()
-    with torch.no_grad():
-        fit, pred = (net(torch.from_numpy(a).float()).numpy() * ysd + ymu for a in (xs, xe))
-    return fit, pred
+
+    def predict(a: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return net(torch.from_numpy((a - xmu) / xsd).float()).numpy() * ysd + ymu
+
+    return predict
+
+
+def fit_mlp(x: np.ndarray, y: np.ndarray, x_eval: np.ndarray, seed: int = 0, **kw) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`mlp_probe`'s predictions for the training and the evaluation features."""
+    predict = mlp_probe(x, y, seed, **kw)
+    return predict(x), predict(x_eval)
 
 
 def subset(d: ProbeData, keep: np.ndarray) -> ProbeData:
@@ -250,10 +264,8 @@ def probe_rows(train: ProbeData, evals: dict[str, ProbeData], k: int, seed: int 
 
     for kind in ("pose", "pooled"):
         x = getattr(train, kind)
-        fits = {n: fit_mlp(x, train.gt, getattr(e, kind), seed) for n, e in evals.items()}
-        add(f"mlp on {kind} tokens", next(iter(fits.values()))[0], {n: f[1] for n, f in fits.items()})
-        add(f"ridge on {kind} tokens", fit_ridge(x, train.gt, x),
-            {n: fit_ridge(x, train.gt, getattr(e, kind)) for n, e in evals.items()})
+        for name, predict in (("mlp", mlp_probe(x, train.gt, seed)), ("ridge", ridge_probe(x, train.gt))):
+            add(f"{name} on {kind} tokens", predict(x), {n: predict(getattr(e, kind)) for n, e in evals.items()})
     # the teacher's head: its translation in the teacher's scale, one factor fitted on the training pairs
     s = float((train.head[:, :2] * train.gt[:, :2]).sum() / max((train.head[:, :2] ** 2).sum(), 1e-12))
     scale = np.array([s, s, 1.0])

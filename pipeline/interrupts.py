@@ -1,7 +1,7 @@
 """Stopping a long stage on purpose: ctrl-C (SIGINT) and SIGTERM become :class:`Interrupted`.
 
 A stage that can resume catches the stop where its state is whole (a trainer after its last completed
-step), keeps what it has (a checkpoint), and raises :class:`Interrupted` with a message that says where
+step; :func:`signals_held` defers a stop past an optimiser update or a checkpoint write), keeps what it has (a checkpoint), and raises :class:`Interrupted` with a message that says where
 it stopped and how to go on. The ``fr3d`` command prints that message as one line and exits with 2.
 """
 
@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+from collections.abc import Iterator
 
 
 class Interrupted(Exception):
@@ -32,3 +33,23 @@ def sigterm_as_interrupt():
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def signals_held() -> Iterator[None]:
+    """Within the block a ctrl-C (or a SIGTERM turned into one) waits for the block's end, so an optimiser
+    update, the record of its step or a checkpoint is never left half done."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {s: h for s in (signal.SIGINT, signal.SIGTERM) if callable(h := signal.getsignal(s))}
+    caught: list[int] = []
+    for s in held:
+        signal.signal(s, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        for s, h in held.items():
+            signal.signal(s, h)
+    if caught:
+        held[caught[0]](caught[0], None)  # the usual handler: raises KeyboardInterrupt

@@ -25,10 +25,8 @@ import csv
 import math
 import os
 import shutil
-import signal
-import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -38,7 +36,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from pipeline.atomic import atomic_path
-from pipeline.interrupts import Interrupted
+from pipeline.interrupts import Interrupted, signals_held
 from pipeline.schedules import LRSchedule
 from pipeline.token_windows import Prefetcher
 
@@ -209,26 +207,6 @@ def resume_checkpoint(run: Path, load_model: Callable[[Path], None], optimizer: 
     return state
 
 
-@contextlib.contextmanager
-def _signals_held() -> Iterator[None]:
-    """Within the block a ctrl-C (or a SIGTERM turned into one) waits for the block's end, so an optimiser
-    update, the record of its step or a checkpoint is never left half done."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    held = {s: h for s in (signal.SIGINT, signal.SIGTERM) if callable(h := signal.getsignal(s))}
-    caught: list[int] = []
-    for s in held:
-        signal.signal(s, lambda signum, frame: caught.append(signum))
-    try:
-        yield
-    finally:
-        for s, h in held.items():
-            signal.signal(s, h)
-    if caught:
-        held[caught[0]](caught[0], None)  # the usual handler: raises KeyboardInterrupt
-
-
 @dataclass
 class _Progress:
     """Where a run stands: its last completed and last saved step, and what a checkpoint of it holds."""
@@ -324,7 +302,7 @@ class TrainingLoop:
         if not math.isfinite(parts["loss"]):
             raise FloatingPointError(f"{self.metrics.desc}: non-finite loss at step {step}: {parts}")
         gn = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip))
-        with _signals_held():
+        with signals_held():
             self.optimizer.step()
             p.means.add({**parts, "grad_norm": gn, **(self.batch_stats(micro) if self.batch_stats else {})})
             p.done, p.extra = step + 1, self.extra_state()
@@ -365,7 +343,7 @@ class TrainingLoop:
             log(f"step {p.done}/{self.cfg.steps}: " + ", ".join(f"{k} {v:.4f}" for k, v in p.last.items()))
 
     def _checkpoint(self, p: _Progress) -> None:
-        with _signals_held():
+        with signals_held():
             if self.rank == 0:
                 state = {"optimizer": self.optimizer.state_dict(), "running": p.means.state(), **p.extra}
                 save_checkpoint(self.run, p.done, self.write_model, state, self.cfg.keep_checkpoints)
