@@ -157,8 +157,8 @@ def batch_loss(model: Teacher, batch: dict[str, torch.Tensor], cfg: TeacherTrain
 METRICS = MetricsSpec(
     desc="train-teacher", title="teacher training", digits=5,
     columns=("loss", "conf_self", "conf_world", "err_self", "err_world", "log_depth", "pose_t", "pose_q",
-             "rgb"),
-    plot=("loss", "err_self", "err_world", "log_depth", "pose_t", "pose_q"),
+             "rgb", "rel_t", "rel_r"),
+    plot=("loss", "err_self", "err_world", "log_depth", "pose_t", "pose_q", "rel_t"),
     bar=(("loss", "loss"), ("depth", "log_depth")),
 )
 

@@ -75,7 +75,7 @@ STAGES = [
     Stage(
         "train-teacher", "pipeline.train_teacher:TeacherTrainConfig", "train-teacher",
         "flows.teacher:train_teacher_flow",
-        cli_sets=PROGRAMMATIC,
+        cli_sets=frozenset({"model_overrides"}),  # the loss weights are --loss-* flags
         flow_sets=PROGRAMMATIC,
         cli_extra=DISPLAY,
         # evaluate: whether the flow scores the trained teacher afterwards (eval-teacher's own stage)

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from fr3d_core.teacher.heads import pose_to_matrix
+
 
 @dataclass(frozen=True)
 class TeacherLossWeights:
@@ -24,6 +26,11 @@ class TeacherLossWeights:
     pose_t: float = 1.0
     pose_q: float = 1.0
     rgb: float = 0.05
+    # Frame-to-frame motion (metres and rotation-matrix L1): the absolute pose terms above can be met by the
+    # average trajectory of the training windows (the shipped teacher decodes 10-11 m over every 40-frame
+    # sequence, whatever the car did); these only by telling the sequences' motions apart.
+    pose_rel_t: float = 0.0
+    pose_rel_r: float = 0.0
 
 
 def unproject_depth(depth: Tensor, K: Tensor) -> Tensor:
@@ -48,6 +55,23 @@ def matrix_to_quaternion(R: Tensor) -> Tensor:
     z = torch.copysign(z, m[..., 1, 0] - m[..., 0, 1])
     q = torch.stack([w, x, y, z], dim=-1)
     return q / q.norm(dim=-1, keepdim=True)
+
+
+def relative_motion_errors(pred_c2w: Tensor, gt_c2w: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean frame-to-frame motion errors of camera-to-first poses (B, T, 4, 4): translation L1 (metres) and
+    the L1 of the relative rotation matrices. Zero for single frames."""
+    if pred_c2w.shape[1] < 2:
+        return pred_c2w.new_zeros(()), pred_c2w.new_zeros(())
+
+    def steps(c2w):
+        R, t = c2w[..., :3, :3], c2w[..., :3, 3]
+        R0, t0, R1, t1 = R[:, :-1], t[:, :-1], R[:, 1:], t[:, 1:]
+        R0t = R0.transpose(-1, -2)
+        return R0t @ R1, torch.einsum("btij,btj->bti", R0t, t1 - t0)
+
+    R_p, t_p = steps(pred_c2w)
+    R_g, t_g = steps(gt_c2w)
+    return (t_p - t_g).abs().sum(-1).mean(), (R_p - R_g).abs().sum((-1, -2)).mean()
 
 
 def teacher_loss(out: dict[str, Tensor], gt: dict[str, Tensor], w: TeacherLossWeights = TeacherLossWeights()):
@@ -89,9 +113,10 @@ def teacher_loss(out: dict[str, Tensor], gt: dict[str, Tensor], w: TeacherLossWe
     q = pose[..., 3:]
     l_q = torch.minimum((q - q_gt).abs().sum(-1), (q + q_gt).abs().sum(-1)).mean()
     l_rgb = (out["rgb"] - gt["rgb"]).abs().mean()
+    l_rel_t, l_rel_r = relative_motion_errors(pose_to_matrix(pose), gt["rel_c2w"])
 
     total = (w.self_points * l_self + w.world_points * l_world + w.log_depth * l_logd + w.pose_t * l_t
-             + w.pose_q * l_q + w.rgb * l_rgb)
+             + w.pose_q * l_q + w.rgb * l_rgb + w.pose_rel_t * l_rel_t + w.pose_rel_r * l_rel_r)
     parts = {"loss": total, "conf_self": l_self, "conf_world": l_world, "err_self": e_self, "err_world": e_world,
-             "log_depth": l_logd, "pose_t": l_t, "pose_q": l_q, "rgb": l_rgb}
+             "log_depth": l_logd, "pose_t": l_t, "pose_q": l_q, "rgb": l_rgb, "rel_t": l_rel_t, "rel_r": l_rel_r}
     return total, {k: float(v.detach()) for k, v in parts.items()}

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import argparse
 
-# Set from Python only: a free dict of model sizes and a nested dataclass of loss weights (tests, ablations).
-PROGRAMMATIC = ("model_overrides", "loss")
+# Set from Python only: a free dict of model sizes (tests, ablations). The loss weights are --loss-* flags.
+PROGRAMMATIC = ("model_overrides",)
 
 
 def _train(args) -> int:
@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "learn to carry the scene. Rerunning with the same --out resumes from the last checkpoint.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    add_config_arguments(p, TeacherTrainConfig, skip=PROGRAMMATIC)
+    add_config_arguments(p, TeacherTrainConfig, skip=PROGRAMMATIC, nested=("loss",))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
     register_eval_teacher(sub)
