@@ -14,15 +14,18 @@ export PREFECT_SERVER_UI_ENABLED := false
 export PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW := ignore
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 90
 
-.PHONY: venv demo test bench lock render ingest train train-long eval eval-zeroshot clean-cache serve serve-stop
+.PHONY: venv demo test lint bench lock render ingest train train-long eval eval-zeroshot clean-cache serve serve-stop
+
+# The torch that CI tests; pyproject.toml allows a range (a user's own CUDA build), the lock pins this one.
+TORCH     := 2.13.0
 
 venv: $(STAMP)
 
 # torch first and exactly: the local CPU wheel; a looser spec pulls a multi-GB CUDA build.
-$(STAMP): pyproject.toml requirements.lock
+$(STAMP): pyproject.toml setup.py requirements.lock
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --disable-pip-version-check torch==2.13.0
-	$(BIN)/pip install -q --disable-pip-version-check -c requirements.lock -e '.[test]'
+	$(BIN)/pip install -q --disable-pip-version-check torch==$(TORCH)
+	$(BIN)/pip install -q --disable-pip-version-check -c requirements.lock -e '.[test,notebook]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -45,10 +48,14 @@ eval: $(STAMP)
 	$(FR3D) evaluate --splits val --tag val
 
 eval-zeroshot: $(STAMP)
-	$(FR3D) evaluate --splits zs-wide zs-12hz --tag zeroshot --no-runtime
+	$(FR3D) evaluate --zeroshot --tag zeroshot-all --no-runtime
 
-test: $(STAMP)
+test: lint
 	$(BIN)/python -m pytest -q tests
+
+# ruff's rule selection is in pyproject.toml ([tool.ruff.lint]); the version is the lock's.
+lint: $(STAMP)
+	$(BIN)/ruff check .
 
 bench: $(STAMP)
 	$(BIN)/python bench/render.py
@@ -56,10 +63,26 @@ bench: $(STAMP)
 	$(BIN)/python bench/train.py
 	$(BIN)/python bench/rollout.py
 
-# Re-resolve the pinned versions from the current environment.
+# Resolve requirements.lock from pyproject.toml (dependencies and the test and notebook extras) with uv.
+# Versions already in the lock are kept while they still satisfy pyproject.toml; to move them:
+#   make lock UPGRADE=--upgrade                      every package to its newest allowed version
+#   make lock UPGRADE='--upgrade-package zarr'       one package (repeat the flag for more)
+# torch resolves to the CPU build of $(TORCH) (--find-links: pip's, or the PyTorch CPU index), so the lock gets
+# none of the CUDA wheels a PyPI torch depends on; it is written as torch==$(TORCH), the Makefile's pin.
+# To move torch: change TORCH above, then `make lock`. Takes a few seconds (1.3 s for uv itself, its cache
+# warm); uv reads no pip.conf, so pip's PIP_FIND_LINKS (where the CPU wheel lies here) is passed on.
+UV_VERSION       ?= 0.13.15
+TORCH_FIND_LINKS ?= $(or $(PIP_FIND_LINKS),https://download.pytorch.org/whl/cpu/torch/)
+UPGRADE          ?=
 lock: $(STAMP)
-	{ echo "# Resolved versions that CI tested (pip constraints file; regenerate with 'make lock')."; \
-	  $(BIN)/pip freeze --exclude-editable | sed 's/^torch==\(.*\)+cpu/torch==\1/'; } > requirements.lock
+	test -x $(BIN)/uv || $(BIN)/pip install -q --disable-pip-version-check uv==$(UV_VERSION)
+	echo "torch==$(TORCH)+cpu" > $(VENV)/torch-cpu.txt
+	$(BIN)/uv pip compile pyproject.toml --extra test --extra notebook --python $(BIN)/python \
+	  -c $(VENV)/torch-cpu.txt --find-links $(TORCH_FIND_LINKS) $(UPGRADE) \
+	  --no-annotate --no-header --quiet -o requirements.lock
+	{ echo "# Versions that CI tests (a pip constraints file), resolved by 'make lock' from pyproject.toml."; \
+	  sed 's/^torch==\(.*\)+cpu$$/torch==\1/' requirements.lock; } > requirements.lock.tmp
+	mv requirements.lock.tmp requirements.lock
 
 clean-cache:
 	rm -rf $(FR3D_CACHE)
@@ -77,6 +100,25 @@ serve: $(STAMP)
 	@echo "export PREFECT_API_URL=http://127.0.0.1:$(PREFECT_PORT)/api, then e.g.:"
 	@echo "  prefect deployment run 'extract-tokens/default' --param split=val --watch"
 
+# The runner first, and the server only once the runner has exited: on SIGTERM the runner pauses its
+# deployments through the API, which takes about 4 s with the server up; with the server already gone it
+# retries for a minute or more (80 s measured after one deployment run). A pid counts as running while its
+# command line is still the one `make serve` started (a stale pid file may name another process by now, and
+# an exited process may linger as a zombie).
+SERVE_STOP_WAIT ?= 90
 serve-stop:
-	-test -f $(PREFECT_HOME)/serve.pid && kill $$(cat $(PREFECT_HOME)/serve.pid); rm -f $(PREFECT_HOME)/serve.pid
-	-test -f $(PREFECT_HOME)/server.pid && kill $$(cat $(PREFECT_HOME)/server.pid); rm -f $(PREFECT_HOME)/server.pid
+	@running() { ps -o args= -p $$1 2>/dev/null | grep -q "$$2"; }; \
+	for p in "serve:flows.serve" "server:server start"; do \
+	  name=$${p%%:*}; cmd=$${p#*:}; pidfile=$(PREFECT_HOME)/$$name.pid; \
+	  test -f $$pidfile || continue; pid=$$(cat $$pidfile); \
+	  if running $$pid "$$cmd"; then \
+	    kill $$pid; \
+	    for i in $$(seq $$(( $(SERVE_STOP_WAIT) * 5 ))); do running $$pid "$$cmd" || break; sleep 0.2; done; \
+	    if running $$pid "$$cmd"; then \
+	      echo "$$name (pid $$pid) is still stopping after $(SERVE_STOP_WAIT) s (log: $(PREFECT_HOME)/$$name.log);" \
+	        "run 'make serve-stop' again later"; exit 1; \
+	    fi; \
+	    echo "$$name (pid $$pid) stopped"; \
+	  fi; \
+	  rm -f $$pidfile; \
+	done

@@ -6,7 +6,7 @@ start and end markers catches the usual damage (truncated copies, zero-length fi
 
 from __future__ import annotations
 
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 from cache_schema.errors import ValidationError
 
@@ -48,3 +48,23 @@ def check_image_file(path: Path, where: str | None = None) -> None:
             raise ValidationError(where, "truncated JPEG (no EOI marker at the end)")
     else:
         raise ValidationError(where, f"unsupported image type {suffix!r} (expected .png, .jpg or .jpeg)")
+
+
+def join_under(root: Path, rel: str, where: str, what: str = "dataset root") -> Path:
+    """``root / rel``, refused unless ``rel`` stays under ``root`` by its spelling alone.
+
+    Manifest and derived paths are relative and never climb: an absolute path or a ``..`` part would
+    read another dataset's file (or write over one) without any error. The check is lexical on purpose:
+    datasets are often assembled from several disks with symlinks inside the root, and those are followed.
+
+    Args:
+        root: the folder ``rel`` must stay in.
+        rel: a POSIX-style relative path from a manifest or an adapter.
+        where: the name to put in the error (the frame, or the file the path came from).
+        what: how the error calls ``root``.
+    """
+    text = str(rel)
+    parts = PurePosixPath(text).parts
+    if not text or text.startswith("/") or ".." in parts:
+        raise ValidationError(where, f"path {text!r} leaves the {what} (absolute, or with '..')")
+    return Path(root) / text

@@ -7,10 +7,10 @@ column             type                        meaning
 =================  ==========================  ===============================================
 dataset            string                      adapter name (``synthetic``, ``kitti``, ...)
 split              string                      ``train``, ``val``, ``zs-wide``, ...
-sequence_id        string                      unique within (dataset, split)
+sequence_id        string                      unique within (dataset, split); a plain name
 frame_index        int32                       0..n-1 within the sequence, contiguous
 timestamp_ns       int64                       strictly increasing within the sequence
-image_path         string                      relative to the dataset root
+image_path         string                      relative to the dataset root (no ``..``)
 width, height      int32                       of the stored image, pixels
 fx, fy, cx, cy     float64                     pinhole intrinsics of the stored image, pixels
 cam_to_world       fixed_size_list<f64, 16>    4x4 row-major, OpenCV camera axes (x right,
@@ -38,7 +38,7 @@ import pyarrow as pa
 
 from cache_schema import constants as C
 from cache_schema.errors import ValidationError
-from cache_schema.files import check_image_file
+from cache_schema.files import check_image_file, join_under
 
 MANIFEST_SCHEMA_VERSION = "1.0"
 
@@ -170,15 +170,26 @@ def _check_record(r: FrameRecord) -> None:
         raise ValidationError(w, "depth_path must be null exactly when depth_kind is 'none'")
     if not isinstance(r.extras, dict):
         raise ValidationError(w, "extras must be a JSON object")
+    # Sequence ids name folders of derived files, token stores and results.
+    if not r.sequence_id or "/" in r.sequence_id or r.sequence_id in (".", ".."):
+        raise ValidationError(w, f"sequence_id {r.sequence_id!r} must be a plain name (no '/', not '.' or '..')")
+    for rel in (r.image_path, r.depth_path, r.motion_mask_path, r.instance_path):
+        if rel is not None:
+            resolve_path(rel, Path("."), Path("."), where=w)  # lexical: no file is touched
 
 
-def resolve_path(path: str, dataset_root: Path, derived_root: Path | None = None) -> Path:
-    """Turn a manifest path into a file path: ``derived://x`` -> derived_root/x, else dataset_root/path."""
+def resolve_path(path: str, dataset_root: Path, derived_root: Path | None = None, where: str | None = None) -> Path:
+    """Turn a manifest path into a file path: ``derived://x`` -> derived_root/x, else dataset_root/path.
+
+    A path that would leave its root (absolute, or with ``..``) is a ValidationError naming ``where``
+    (default: the path itself), never another dataset's file.
+    """
+    where = where or path
     if path.startswith(C.DERIVED_PREFIX):
         if derived_root is None:
             raise ValueError(f"{path}: a derived path needs derived_root")
-        return Path(derived_root) / path[len(C.DERIVED_PREFIX):]
-    return Path(dataset_root) / path
+        return join_under(derived_root, path[len(C.DERIVED_PREFIX):], where, "derived root")
+    return join_under(dataset_root, path, where)
 
 
 def validate_records(
@@ -190,8 +201,8 @@ def validate_records(
     """Validate manifest rows; raise :class:`ValidationError` naming the frame and rule broken.
 
     Rules: positive intrinsics and size, finite poses with orthonormal rotations, valid depth kind,
-    frame_index 0..n-1 contiguous and timestamps strictly increasing per sequence, unique sequence per
-    (dataset, split), and, with ``check_files``, every referenced file present under ``dataset_root``
+    plain sequence ids, paths that stay under their root (relative, no ``..``), frame_index 0..n-1
+    contiguous without duplicates and timestamps strictly increasing per sequence, and, with ``check_files``, every referenced file present under ``dataset_root``
     (images also checked for truncation; ``derived://`` paths under ``derived_root``).
     """
     by_seq: dict[tuple[str, str, str], list[FrameRecord]] = {}
@@ -201,6 +212,9 @@ def validate_records(
     for (ds, sp, seq), rows in by_seq.items():
         rows = sorted(rows, key=lambda r: r.frame_index)
         for i, r in enumerate(rows):
+            if i > 0 and r.frame_index == rows[i - 1].frame_index:
+                raise ValidationError(r.where(), f"duplicate frame_index {r.frame_index} in {ds}/{sp}/{seq} "
+                                                 f"(two rows for one frame)")
             if r.frame_index != i:
                 raise ValidationError(
                     r.where(), f"frame_index must run 0..n-1 without gaps in {ds}/{sp}/{seq}, expected {i}"
@@ -215,13 +229,12 @@ def validate_records(
         if dataset_root is None:
             raise ValueError("check_files needs dataset_root")
         for r in records:
-            check_image_file(
-                resolve_path(r.image_path, dataset_root, derived_root), where=f"{r.where()}: {r.image_path}"
-            )
+            check_image_file(resolve_path(r.image_path, dataset_root, derived_root),
+                             where=f"{r.where()}: {r.image_path}")
             for rel in (r.depth_path, r.motion_mask_path, r.instance_path):
                 if rel is None:
                     continue
-                path = resolve_path(rel, dataset_root, derived_root)
+                path = resolve_path(rel, dataset_root, derived_root, where=f"{r.where()}: {rel}")
                 if path.suffix.lower() in (".png", ".jpg", ".jpeg"):
                     check_image_file(path, where=f"{r.where()}: {rel}")
                 elif not path.is_file():

@@ -26,6 +26,7 @@ crop (the preprocessing record), normalisation, manifest_fingerprint, codec, cre
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -66,7 +67,8 @@ def store_mismatch(existing: dict, wanted: dict) -> list[str]:
 
 
 def validate_token_store(path: Path, require_complete: bool = True) -> dict:
-    """Check a token store's layout, attributes and frame index; return its attributes.
+    """Check a token store's layout, attributes, frame index and that no written token chunk is missing
+    (zarr would read it as zeros); return its attributes.
 
     Raises ValidationError naming the store and the rule broken.
     """
@@ -110,9 +112,31 @@ def validate_token_store(path: Path, require_complete: bool = True) -> dict:
     for o, L in zip(offs, lens):
         if not np.array_equal(fi[o : o + L], np.arange(L)):
             raise ValidationError(where, f"frame_index of the sequence at offset {o} is not 0..{L - 1}")
-    if require_complete:
-        done = arrays[SEQ_COMPLETE][:]
-        if not done.all():
-            todo = [str(s) for s in arrays[SEQ_ID][:][done == 0][:5]]
-            raise ValidationError(where, f"{int((done == 0).sum())} sequences not complete (e.g. {todo})")
+    done = arrays[SEQ_COMPLETE][:]
+    if require_complete and not done.all():
+        todo = [str(s) for s in arrays[SEQ_ID][:][done == 0][:5]]
+        raise ValidationError(where, f"{int((done == 0).sum())} sequences not complete (e.g. {todo})")
+    written = [f for o, L, d in zip(offs, lens, done) if d for f in range(int(o), int(o + L))]
+    _check_chunks(Path(path), SPATIAL, arrays[SPATIAL], written)
+    if attrs.get("complete"):  # the poses move from staging into their big chunks when the store is finalised
+        _check_chunks(Path(path), POSE, arrays[POSE], range(n))
     return attrs
+
+
+def _check_chunks(path: Path, name: str, arr, frames) -> None:
+    """Every chunk of ``arr`` holding ``frames`` must be in the store.
+
+    Zarr reads a missing chunk as its fill value, so a deleted chunk file would come back as zero tokens
+    without an error. Token chunks are never all zero (the teacher's tokens are normalised), so zarr
+    never leaves one out as empty: a missing one is damage.
+    """
+    grid = arr.cdata_shape
+    for c0 in sorted({int(f) // arr.chunks[0] for f in frames}):
+        for rest in itertools.product(*map(range, grid[1:])):
+            key = arr.metadata.encode_chunk_key((c0, *rest))
+            if not (path / name / key).is_file():
+                first = c0 * arr.chunks[0]
+                last = min(first + arr.chunks[0], arr.shape[0]) - 1
+                raise ValidationError(
+                    f"{path}/{name}", f"chunk {key} (frames {first}..{last}) is missing; "
+                                      "the store is damaged, rebuild it with `fr3d extract --overwrite`")

@@ -10,9 +10,14 @@ from pipeline import cli as stage_cli
 
 def _demo(args) -> int:
     from flows.demo import demo_flow
+    from flows.shutdown import stop_temporary_server
     from pipeline.ingest import IngestSummary, SplitIngest
 
-    result = demo_flow(scale=args.scale, workers=args.workers)
+    try:
+        result = demo_flow(scale=args.scale, workers=args.workers)
+    finally:
+        # Before the summary, not at exit: else Prefect's drain and stop notices are the demo's last lines.
+        stop_temporary_server()
     ing = result["ingest"]
     summary = IngestSummary(ing["dataset"], ing["root"], [SplitIngest(**s) for s in ing["splits"]])
     print("\nManifest summary")

@@ -7,7 +7,7 @@ from __future__ import annotations
 from prefect import flow, get_run_logger
 
 from flows.params import config_of
-from pipeline.evaluate import EvalConfig, evaluate_rollouts
+from pipeline.evaluate import EvalConfig, run_evaluation
 from pipeline.report import headline
 
 
@@ -23,6 +23,8 @@ def evaluate_rollouts_flow(
     teacher_weights: str | None = None,
     horizons: list[float] | str | None = None,
     stride: int = 4,
+    anchor: str | None = None,
+    depth_crop: str | None = None,
     frame_stride: int | None = None,
     max_windows: int | None = None,
     shape_instances: bool = True,
@@ -32,11 +34,21 @@ def evaluate_rollouts_flow(
     device: str = "cpu",
     tag: str = "val",
     out: str | None = None,
+    zeroshot: bool = False,
 ) -> dict:
-    """``students``: method id -> weights; default: every variant trained with ``schedule``."""
+    """``students``: method id -> weights; default: every variant trained with ``schedule``. ``zeroshot``:
+    every zero-shot dataset present, each by its protocol, and their combined table."""
     cfg = config_of(EvalConfig, locals())
     logger = get_run_logger()
-    r = evaluate_rollouts(cfg, log=logger.info)
-    for split in cfg.splits:
-        logger.info("%s AbsRel (scale & shift) by horizon: %s", split, headline(r["table"], split))
+    r = run_evaluation(cfg, log=logger.info)
+    for s in r.get("skipped", []):
+        logger.info(s.line())
+    for line in r["warnings"]:
+        logger.warning(line)
+    for run in r["runs"].values() if cfg.zeroshot else [r]:
+        for split in run["table"]["split"].unique():
+            logger.info("%s AbsRel (scale & shift) by horizon: %s", split, headline(run["table"], split))
+    if cfg.zeroshot:
+        return {"out": r["out"], "report": r["report"], "zeroshot": r["zeroshot"], "paired": r["paired"],
+                "skipped": [s.line() for s in r["skipped"]], "warnings": r["warnings"]}
     return {k: v for k, v in r.items() if k != "table"}

@@ -3,7 +3,9 @@
     prefect deployment run 'extract-tokens/default' --param split=val --watch
 
 Deployment names: ``<flow>/default`` for render-world, ingest-frames, extract-tokens, train-teacher,
-train-student, evaluate-rollouts.
+train-student, evaluate-rollouts. Prefect addresses a deployment as ``<flow name>/<deployment name>``;
+``default`` is the one deployment served of each flow. ``make serve-stop`` stops this process before the
+server (on SIGTERM it pauses its deployments through the API).
 """
 
 from __future__ import annotations

@@ -6,6 +6,12 @@ it makes the same store and returns the same summary as ``fr3d extract``. Its pa
 (``workers`` processes, one thread each) or, when ``scheduler`` is given, an existing Dask scheduler, which
 is how a user spreads extraction over many machines or GPUs. Tasks receive the store path and a sequence
 index, never tensors.
+
+One run at a time per store: the flow holds the store's lock (``pipeline.locks``) from planning to the end
+of finalising, like ``fr3d extract`` does, so a deployment run next to a CLI run (or a second deployment
+run) on the same split fails at once with one line naming the holder, or queues behind it for up to
+``lock_wait`` seconds (``--param lock_wait=3600``). A worker killed mid-sequence loses nothing: Dask
+retries the task elsewhere and the sequence is written again (it is complete only once its flag is set).
 """
 
 from __future__ import annotations
@@ -16,8 +22,14 @@ from dataclasses import asdict
 from prefect import flow, get_run_logger, task, unmapped
 from prefect_dask import DaskTaskRunner
 
-from pipeline.extract import ExtractConfig, extract_sequence, finalize_extraction, local_cluster_kwargs, \
-    plan_extraction, sequence_line
+from pipeline.extract import (
+    ExtractConfig,
+    extract_sequence,
+    finalize_extraction,
+    local_cluster_kwargs,
+    plan_extraction,
+    sequence_line,
+)
 
 
 @task(name="extract-sequence", retries=1, retry_delay_seconds=5)
@@ -46,22 +58,23 @@ def extract_tokens_flow(
     device: str = ExtractConfig.device,
     workers: int = ExtractConfig.workers,
     scheduler: str | None = ExtractConfig.scheduler,
+    lock_wait: float = ExtractConfig.lock_wait,
 ) -> dict:
     """Extract one split; the Dask cluster is made per run from ``workers`` / ``scheduler`` (even for one
     worker: the tasks run in worker processes). Returns ``ExtractSummary``'s fields and the config."""
     logger = get_run_logger()
     cfg = ExtractConfig(dataset=dataset, split=split, weights=weights, long_side=long_side, codec=codec,
                         overwrite=overwrite, threads=threads, device=device, workers=workers,
-                        scheduler=scheduler)
-    plan = plan_extraction(cfg)
-    logger.info(plan.line())
-    t0 = time.perf_counter()
-    results = []
-    if plan.todo:
-        parallel = _extract_parallel.with_options(task_runner=_runner(cfg))
-        results = parallel(str(plan.store), plan.todo, plan.worker_threads(on_dask=True), plan.device,
-                           plan.label)
-    summary = finalize_extraction(plan, results, time.perf_counter() - t0)
+                        scheduler=scheduler, lock_wait=lock_wait)
+    with plan_extraction(cfg) as plan:
+        logger.info(plan.line())
+        t0 = time.perf_counter()
+        results = []
+        if plan.todo:
+            parallel = _extract_parallel.with_options(task_runner=_runner(cfg))
+            results = parallel(str(plan.store), plan.todo, plan.worker_threads(on_dask=True), plan.device,
+                               plan.label)
+        summary = finalize_extraction(plan, results, time.perf_counter() - t0)
     logger.info(summary.line())
     return {**asdict(summary), "config": asdict(cfg)}
 

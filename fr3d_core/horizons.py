@@ -50,7 +50,8 @@ def horizon_steps(spec, timestamps_ns: np.ndarray, stride: int = 1) -> list[Hori
             raise ValueError(f"horizon spec {spec!r}: use seconds or 'frames:1,3,5'")
         return [Horizon(f"t+{int(k)}", int(k), None) for k in spec.split(":", 1)[1].split(",")]
     step = frame_interval_s(timestamps_ns) * stride
-    return [Horizon(f"{s:g}s", max(1, int(round(s / step))), float(s)) for s in spec]
+    # int(): a numpy horizon value rounds to a numpy float, not an int
+    return [Horizon(f"{s:g}s", max(1, int(round(s / step))), float(s)) for s in spec]  # noqa: RUF046
 
 
 def choose_stride(step_s: float | None, timestamps_ns: np.ndarray, spec=None, max_stride: int = 8) -> int:

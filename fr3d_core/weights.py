@@ -3,8 +3,10 @@ files (config JSON in the header metadata, written atomically, read back without
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import re
 from pathlib import Path
 
 from safetensors import SafetensorError, safe_open
@@ -44,8 +46,16 @@ def write_safetensors(model: nn.Module, path: str | os.PathLike, format_name: st
             "config": json.dumps(model.config.to_dict(), sort_keys=True), **metadata}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    save_file(sd, str(tmp), metadata=meta)
-    os.replace(tmp, path)
+    try:
+        save_file(sd, str(tmp), metadata=meta)
+        os.replace(tmp, path)
+    except (OSError, SafetensorError) as e:
+        # A full disk: the earlier file stays as it was, and no half-written temporary is left beside it.
+        # safetensors reports the OS error inside its own message ("... (os error 28)").
+        code = getattr(e, "errno", None) or int((re.search(r"os error (\d+)", str(e)) or [0, errno.EIO])[1])
+        raise OSError(code, f"cannot write {path}: {os.strerror(code)}", str(path)) from e
+    finally:
+        tmp.unlink(missing_ok=True)
     return sd
 
 
@@ -61,6 +71,10 @@ def read_safetensors_header(path: str | os.PathLike, format_name: str) -> tuple[
             shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 (not iterable)
     except (SafetensorError, OSError) as e:
         raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from e
-    if meta.get("format") != format_name or "config" not in meta:
+    found = meta.get("format")
+    if found and found != format_name:
+        # e.g. a student's weights handed where a teacher's are wanted
+        raise CheckpointError(path, f"is a {found} file, not a {format_name} file")
+    if found != format_name or "config" not in meta:
         raise CheckpointError(path, f"no {format_name} config in the safetensors metadata")
     return meta, shapes

@@ -10,8 +10,13 @@ Context tokens are the token store's: the teacher stepped causally through the s
 context frame, so nothing after it is read (tests/pipeline/test_evaluate.py corrupts future images to
 prove it). Depth is scored at the teacher's input resolution against GT up to 80 m, per frame, after
 least-squares scale-and-shift and after GT-median scaling, on all / static / dynamic pixels (motion
-masks; the alignment is the whole frame's, so a region gets no fit of its own); poses after Sim(3)
-alignment of [last context frame, forecasts up to the horizon] to GT (:mod:`fr3d_core.rollout.scoring`).
+masks; the alignment is the whole frame's, so a region gets no fit of its own; without masks only "all"),
+only where GT is valid (sparse LiDAR: pixels with a return) and, with ``depth_crop``, inside that crop of the
+original frame (KITTI: Garg's); poses after Sim(3) alignment of [last context frame, forecasts up to the
+horizon] to GT (:mod:`fr3d_core.rollout.scoring`). ``anchor`` limits the windows to those forecasting from
+flagged frames (KITTI's Eigen test frames). Every forecast's fraction of non-finite depth pixels is recorded
+(``nonfinite_frac``): a method with any is named in a warning line and marked diverged in the report. A
+store extracted from another version of the manifest is refused (its frame index holds the old row numbers).
 
 Outputs under ``<out>`` (default ``$FR3D_CACHE/results/rollouts/<tag>``): ``results.parquet`` and
 ``results.csv`` (dataset, split, method, label, role, horizon, seconds, steps, region, metric, value, n),
@@ -32,17 +37,29 @@ import torch
 import zarr
 
 import cache_schema.token_store as TS
+from cache_schema import constants as C
 from cache_schema.errors import ValidationError
 from fr3d_core import metrics as M
 from fr3d_core.horizons import Horizon, choose_stride, default_horizons, eval_window_starts, horizon_steps
-from fr3d_core.rollout.methods import BASELINE_IDS, BASELINES, FR3D, ORACLE, Forecast, Method, StudentMethod, \
-    Windows, assign_roles
+from fr3d_core.rollout.methods import (
+    BASELINE_IDS,
+    BASELINES,
+    FR3D,
+    ORACLE,
+    Forecast,
+    Method,
+    StudentMethod,
+    Windows,
+    assign_roles,
+)
 from fr3d_core.rollout.scoring import instance_clouds, score_window
 from fr3d_core.student.checkpoint import load_student
+from fr3d_core.teacher.preprocess import apply_crop
 from pipeline import paths
 from pipeline.devices import resolve_device
 from pipeline.frames import load_sequences, prepare_for_teacher, store_crop, teacher_images
-from pipeline.ingest import dataset_root_of, load_manifest
+from pipeline.ingest import dataset_root_of, load_manifest, manifest_path
+from pipeline.report import NONFINITE, diverged_methods
 from pipeline.stores import frozen_teacher, resolve_stores, store_teacher
 
 # The order methods run in (it decides the order of the per-window records, not any number).
@@ -64,6 +81,9 @@ class EvalConfig:
     teacher_weights: str | None = None  # which teacher's stores (None: the shipped one)
     horizons: tuple[float, ...] | str | None = None  # seconds, or "frames:1,3,5"; None: the paper's by frame rate
     stride: int = 4  # frames between evaluation windows
+    # only windows whose last context frame carries this extras flag (e.g. eigen_test_frame); None: every stride-th
+    anchor: str | None = None
+    depth_crop: str | None = None  # score depth only inside this crop of the original frame ("eigen"); None: all
     frame_stride: int | None = None  # frames per forecast step (None: matched to the students' trained step)
     max_windows: int | None = None  # at most this many windows per split (None: all)
     shape_instances: bool = True  # shape stability of dynamic instances (Oracle and students with poses)
@@ -73,6 +93,9 @@ class EvalConfig:
     device: str = "cpu"  # where the teacher and the students run: cpu, cuda or cuda:N
     tag: str = "val"  # results folder name
     out: str | None = None  # results folder (None: $FR3D_CACHE/results/rollouts/<tag>)
+    # every zero-shot dataset/split with a manifest and token stores, each by its dataset's protocol (which sets
+    # dataset, splits, horizons, anchor and depth_crop), and one table of them all (pipeline/zeroshot.py)
+    zeroshot: bool = False
 
     def out_dir(self) -> Path:
         return Path(self.out) if self.out else paths.results_dir() / "rollouts" / self.tag
@@ -91,7 +114,8 @@ def load_students(cfg: EvalConfig) -> list[StudentMethod]:
     students = []
     for sid, weights in named.items():
         model, info = load_student(weights)
-        students.append(StudentMethod(sid, student_label(sid), model.to(resolve_device(cfg.device)), info))
+        students.append(StudentMethod(sid, student_label(sid), model.to(resolve_device(cfg.device)),
+                                      {**info, "weights_path": str(weights)}))
     try:
         assign_roles(students, cfg.fr3d, cfg.foresight)
     except ValueError as e:
@@ -152,15 +176,27 @@ class SplitSource:
     def open(cls, cfg: EvalConfig, split: str) -> SplitSource:
         store = resolve_stores((f"{cfg.dataset}/{split}",), cfg.teacher_weights)[0]
         attrs = TS.validate_token_store(store)
+        table = load_manifest(cfg.dataset, split)
+        check_fingerprint(store, attrs, table, cfg.dataset, split)
         device = resolve_device(cfg.device)
-        return cls(cfg.dataset, split, store, attrs, zarr.open_group(str(store), mode="r"),
-                   load_manifest(cfg.dataset, split),
+        return cls(cfg.dataset, split, store, attrs, zarr.open_group(str(store), mode="r"), table,
                    frozen_teacher(store_teacher(attrs, cfg.teacher_weights, store), device), device)
 
     def sequences(self) -> list[tuple[str, int, int]]:
         """(id, offset, length) of every sequence in store order."""
         g = self.group
         return [(str(s), int(o), int(n)) for s, o, n in zip(g[TS.SEQ_ID][:], g[TS.SEQ_OFFSET][:], g[TS.SEQ_LENGTH][:])]
+
+
+def check_fingerprint(store: Path, attrs: dict, table, dataset: str, split: str) -> None:
+    """Refuse a store extracted from another version of the manifest: its frame index holds the old
+    manifest's row numbers, so reading the new manifest through it would pair tokens with the wrong frames."""
+    have = (table.schema.metadata or {}).get(C.META_FINGERPRINT, b"").decode()
+    if attrs.get("manifest_fingerprint") != have:
+        raise ValidationError(str(store), f"extracted from another version of {manifest_path(dataset, split)} "
+                                          f"(manifest fingerprint {str(attrs.get('manifest_fingerprint'))[:12]}, the "
+                                          f"manifest's {have[:12]}); re-extract with `fr3d extract --dataset "
+                                          f"{dataset} --splits {split} --overwrite`")
 
 
 @dataclass
@@ -174,7 +210,7 @@ class SequenceCase:
 
 
 def sequence_case(src: SplitSource, cfg: EvalConfig, seq: tuple[str, int, int], context: int,
-                  step_s: float | None, budget: int | None) -> SequenceCase | None:
+                  step_s: float | None, budget: int | None, log=print) -> SequenceCase | None:
     """The evaluation windows of one sequence (at most ``budget``), or None when none fits."""
     sid, o, L = seq
     rows = src.group[TS.MANIFEST_ROW][o : o + L]
@@ -183,16 +219,53 @@ def sequence_case(src: SplitSource, cfg: EvalConfig, seq: tuple[str, int, int], 
     stride = cfg.frame_stride or choose_stride(step_s, frames.timestamps_ns, cfg.horizons)
     horizons = horizon_steps(cfg.horizons or default_horizons(frames.timestamps_ns), frames.timestamps_ns, stride)
     steps = sorted({h.steps for h in horizons})
-    starts = eval_window_starts(L, context, max(steps), cfg.stride, stride)[:budget]
+    starts = window_starts(cfg, frames.extras, context, max(steps), stride, f"{src.dataset}/{src.split}/{sid}",
+                           log)[:budget]
     if not starts:
         return None
     crop = store_crop(src.attrs)
     gt = prepare_for_teacher(frames, 0, crop)
     gt["c2w"] = np.asarray(gt["c2w"], dtype=np.float64)
+    if cfg.depth_crop is not None and gt["depth"] is not None:
+        # pixels outside the crop become invalid GT: neither scored nor fitted by the alignment
+        gt["depth"] = np.where(depth_crop_mask(cfg.depth_crop, frames.rgb.shape[1:3], crop), gt["depth"], 0)
     windows = token_windows(src, sid, o, L, starts, steps, stride, context, gt,
                             images=lambda n: teacher_images(frames.rgb[:n], crop).to(src.device))
     static = bool(frames.extras and frames.extras[0].get("static_camera"))
     return SequenceCase(windows, gt, horizons, static)
+
+
+def window_starts(cfg: EvalConfig, extras: list[dict], context: int, max_steps: int, stride: int, where: str,
+                  log=print) -> list[int]:
+    """First context frames of a sequence's windows: every ``cfg.stride``-th, or with ``cfg.anchor`` every
+    window whose last context frame carries that flag (anchors without room for the context and the longest
+    horizon are counted in one line, not dropped silently)."""
+    if cfg.anchor is None:
+        return eval_window_starts(len(extras), context, max_steps, cfg.stride, stride)
+    anchors = [i for i, x in enumerate(extras) if x.get(cfg.anchor)]
+    fits = eval_window_starts(len(extras), context, max_steps, 1, stride)
+    starts = [s for s in fits if s + (context - 1) * stride in set(anchors)]
+    if len(starts) < len(anchors):
+        log(f"evaluate {where}: {len(anchors) - len(starts)} of {len(anchors)} {cfg.anchor} frames lack "
+            f"{context} context frames or {max_steps} forecast steps at stride {stride}; not scored")
+    return starts
+
+
+# Crops of the original frame, as fractions (top, bottom, left, right): Garg et al.'s crop of the KITTI Eigen
+# split, as monodepth2 and the depth literature apply it (rows 0.408-0.992 H, columns 0.036-0.964 W).
+DEPTH_CROPS = {"eigen": (0.40810811, 0.99189189, 0.03594771, 0.96405229)}
+
+
+def depth_crop_mask(name: str, size: tuple[int, int], crop) -> np.ndarray:
+    """(H', W') bool at the teacher's input: the named crop of an original frame of ``size`` (H, W), resized and
+    cropped as the store's frames were."""
+    if name not in DEPTH_CROPS:
+        raise ValidationError("evaluate --depth-crop", f"unknown crop {name!r}; known: {', '.join(DEPTH_CROPS)}")
+    H, W = size
+    t, b, l, r = DEPTH_CROPS[name]
+    m = np.zeros((1, 1, H, W), np.float32)
+    m[..., int(t * H) : int(b * H), int(l * W) : int(r * W)] = 1
+    return apply_crop(torch.from_numpy(m), crop, mode="nearest-exact")[0, 0].numpy() > 0.5
 
 
 def token_windows(src: SplitSource, sid: str, o: int, L: int, starts: list[int], steps: list[int], stride: int,
@@ -221,6 +294,7 @@ def window_records(m: Method, forecasts: list[Forecast], oracle: list[Forecast],
         key = {**base, "sequence": w.sequence, "start": s, "method": m.id, "label": m.label, "role": m.role or ""}
         out += [{**key, **r} for r in score_window(forecasts[b], case.gt, e, case.horizons, w.ctx_c2w[b],
                                                    oracle[b], case.static_camera, w.stride)]
+        out += [{**key, **r} for r in nonfinite_records(forecasts[b], case.horizons)]
         if cfg.shape_instances and forecasts[b].c2w is not None and forecasts[b].depth:
             for clouds in instance_clouds(forecasts[b], case.gt, e, case.horizons, cfg.min_instance_pixels,
                                           w.stride).values():
@@ -229,6 +303,23 @@ def window_records(m: Method, forecasts: list[Forecast], oracle: list[Forecast],
                     out.append({**key, "horizon": "all", "seconds": None, "steps": 0, "region": "dynamic",
                                 "metric": "shape_chamfer", "value": float(v)})
     return out
+
+
+def nonfinite_records(f: Forecast, horizons) -> list[dict]:
+    """Per horizon, the fraction of non-finite forecast depth pixels: the metrics skip such pixels (and a
+    wholly non-finite frame), so without this a diverged method would be scored on whatever is left of it."""
+    return [{"horizon": hz.label, "seconds": hz.seconds, "steps": hz.steps, "region": "all", "metric": NONFINITE,
+             "value": float(np.mean(~np.isfinite(f.depth[hz.steps])))} for hz in horizons if hz.steps in f.depth]
+
+
+def diverged(records: list[dict], students: list[StudentMethod], where: str) -> list[str]:
+    """One line per method with non-finite forecast pixels: the file it came from (a student's weights) and
+    the fraction."""
+    import pandas as pd
+
+    files = {s.id: s.info.get("weights_path", s.id) for s in students}
+    return [f"{files.get(m, m)}: method {m} forecast {100 * v:.1f} % non-finite depth pixels on {where}; "
+            "marked diverged in the report" for m, v in diverged_methods(pd.DataFrame.from_records(records)).items()]
 
 
 @dataclass
@@ -249,6 +340,7 @@ class PictureSample:
     forecasts: dict[str, Forecast]  # method id -> forecast
     labels: dict[str, str]  # method id -> display label
     roles: dict[str, str] = field(default_factory=dict)  # role -> method id
+    motion_last: np.ndarray | None = None  # (H, W) bool: moving pixels of the last context frame, if known
 
     @classmethod
     def of(cls, case: SequenceCase, methods: list[Method], forecasts: dict[str, list[Forecast]]) -> PictureSample:
@@ -259,7 +351,8 @@ class PictureSample:
                    gt["K"][e], {h.steps: gt["depth"][e + h.steps * w.stride] for h in case.horizons},
                    gt["c2w"][e : e + S * w.stride + 1 : w.stride], w.ctx_c2w[b], w.stride,
                    {m.id: forecasts[m.id][b] for m in methods}, {m.id: m.label for m in methods},
-                   {m.role: m.id for m in methods if m.role})
+                   {m.role: m.id for m in methods if m.role},
+                   gt["motion"][e] if "motion" in gt else None)
 
 
 @dataclass
@@ -269,6 +362,7 @@ class SplitResult:
     windows: int
     frame_strides: list[int]
     step_s: float | None
+    warnings: list[str] = field(default_factory=list)  # one line per diverged method
 
     @property
     def meta(self) -> dict:
@@ -286,7 +380,7 @@ def evaluate_split(cfg: EvalConfig, split: str, students: list[StudentMethod], l
         budget = None if cfg.max_windows is None else cfg.max_windows - n
         if budget is not None and budget <= 0:
             break
-        case = sequence_case(src, cfg, seq, context, step_s, budget)
+        case = sequence_case(src, cfg, seq, context, step_s, budget, log)
         if case is None:
             continue
         n, w = n + len(case.windows), case.windows
@@ -296,11 +390,11 @@ def evaluate_split(cfg: EvalConfig, split: str, students: list[StudentMethod], l
         base = {"dataset": cfg.dataset, "split": split}
         for m in methods:
             records += window_records(m, forecasts[m.id], oracle, case, cfg, base)
-        if sample is None or (not case.static_camera and sample.static_camera):  # prefer a moving camera
-            sample = PictureSample.of(case, methods, forecasts)
+        if case.gt["depth"] is not None and (sample is None or (not case.static_camera and sample.static_camera)):
+            sample = PictureSample.of(case, methods, forecasts)  # prefer a moving camera
         log(f"evaluate {cfg.dataset}/{split}/{w.sequence}: {len(w)} windows at stride {w.stride}, "
             f"{len(methods)} methods")
-    return SplitResult(records, sample, n, sorted(strides), step_s)
+    return SplitResult(records, sample, n, sorted(strides), step_s, diverged(records, students, f"{cfg.dataset}/{split}"))
 
 
 def aggregate(records: list[dict]):
@@ -363,7 +457,7 @@ def evaluate_rollouts(cfg: EvalConfig, log=print, command: str | None = None) ->
     paired, claims = paired_differences(raw), claim_checks(raw)
     write_tables(out, raw, table, paired, claims)
     samples = {split: res.sample for split, res in results.items() if res.sample is not None}
-    figures = write_figures(table, samples, out) if cfg.pictures else []
+    figures = write_figures(table, samples, out, windows=raw) if cfg.pictures else []
     report = render_report(table, cfg, figures=[f.relative_to(out) for f in figures], runtime=profile, command=command,
                            meta={k: v.meta for k, v in results.items()}, paired=paired, claims=claims)
     with atomic_path(out / "report.md") as tmp:
@@ -371,4 +465,15 @@ def evaluate_rollouts(cfg: EvalConfig, log=print, command: str | None = None) ->
     log(f"evaluate-rollouts: {len(raw)} window values, {len(table)} table rows in {time.perf_counter() - t0:.1f} s -> {out}")
     return {"out": str(out), "report": str(out / "report.md"), "results": str(out / "results.parquet"),
             "paired": str(out / "paired.csv"), "claims": str(out / "claims.csv"),
-            "figures": [str(f) for f in figures], "table": table, "runtime": profile, "seconds": time.perf_counter() - t0}
+            "figures": [str(f) for f in figures], "table": table, "runtime": profile, "seconds": time.perf_counter() - t0,
+            "warnings": [w for res in results.values() for w in res.warnings]}
+
+
+def run_evaluation(cfg: EvalConfig, log=print, command: str | None = None) -> dict:
+    """The stage the command and the flow run: one evaluation of ``cfg``'s splits, or with ``cfg.zeroshot``
+    every zero-shot dataset present, each by its protocol, and their combined table."""
+    if cfg.zeroshot:
+        from pipeline.zeroshot import evaluate_zeroshot
+
+        return evaluate_zeroshot(cfg, log=log, command=command)
+    return evaluate_rollouts(cfg, log=log, command=command)

@@ -4,32 +4,39 @@ Store: ``$FR3D_CACHE/tokens/<dataset>/<split>/<teacher preset>-<weights sha[:12]
 in ``cache_schema.token_store``). One orchestration in three steps, which the ``fr3d extract`` command
 (:func:`extract_tokens`) and the Prefect flow (``flows/tokens.py``) both call:
 
-* :func:`plan_extraction`: the store's path and attributes, the split's sequences, the store opened for
-  resuming or created, and the sequences still to do;
+* :func:`plan_extraction` (a context manager: the store's lock is held for the block, so one run writes a
+  store at a time): the store's path and attributes, the split's sequences, the store opened for resuming or
+  created (built beside its path and renamed into place, so no half-made store is ever seen), and the
+  sequences still to do;
 * :func:`extract_sequence`: a worker's unit of work. The teacher steps through one sequence's frames (state
   and pose memory carried), the spatial tokens go to their one-frame chunks, the pose tokens to a staging
   array with one-frame chunks (so concurrent writers of different sequences never share a chunk), and the
   sequence's completion flag is written last;
 * :func:`finalize_extraction`: once every sequence is complete, :func:`finalize_store` (one writer) copies
   the poses into their 1024-frame chunks and consolidates the metadata; then the summary with sizes and
-  the compression ratio.
+  the compression ratio. Finalising is safe to repeat after a kill at any point of it.
 
-A rerun skips complete sequences; a killed run resumes and ends with the same store. A store built with
-another teacher, weights, resolution, manifest or codec is refused (or rebuilt with ``overwrite``). The
-``device`` the teacher runs on is not part of the store's key: both devices compute in full fp32.
+A rerun skips complete sequences; a killed run resumes and ends with the same store (``tests/faults``
+kills it at each ``fault_point``). A second run on a store being written fails with one line naming the
+holder, or waits ``lock_wait`` seconds for it (``pipeline.locks``; ``overwrite`` too deletes only under the
+lock). A store built with another teacher, weights, resolution, manifest or codec is refused (or rebuilt
+with ``overwrite``). The ``device`` the teacher runs on is not part of the store's key: both devices
+compute in full fp32.
 Workers receive paths and sequence ids, never tensors.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
+import os
 import shutil
 import time
 import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -41,9 +48,12 @@ from cache_schema import constants as C
 from cache_schema.errors import ValidationError
 from fr3d_core.teacher.tokens import EncodedFrame
 from pipeline import paths
+from pipeline.atomic import TMP_SUFFIX, atomic_path
 from pipeline.devices import exact_fp32, resolve_device
+from pipeline.faults import fault_point
 from pipeline.frames import load_sequences, sequence_ids, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest, manifest_path
+from pipeline.locks import hold_lock
 from pipeline.stores import TeacherIdentity, frozen_teacher, input_crop, teacher_identity, weights_path
 
 POSE_STAGING = "_pose_staging"
@@ -80,6 +90,7 @@ class ExtractConfig:
     device: str = "cpu"  # "cpu", "cuda" or "cuda:N"; not part of the store's key
     workers: int = 1  # > 1: sequences in parallel on a local Dask cluster of that many processes
     scheduler: str | None = None  # address of an existing Dask scheduler (many machines / GPUs)
+    lock_wait: float = 0.0  # seconds to wait for another run writing the same store (0: fail at once, naming it)
 
     def weights_path(self) -> Path:
         return weights_path(self.weights)
@@ -155,7 +166,7 @@ def _code_version() -> str:
     import subprocess
 
     try:
-        return subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True,
+        return subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True, check=False,
                               cwd=Path(__file__).parent, timeout=5).stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -213,10 +224,27 @@ def plan_store(cfg: ExtractConfig) -> tuple[Path, dict, list[dict]]:
     return path, attrs, _sequences(table)
 
 
+def _existing_attrs(path: Path) -> dict | None:
+    """The attributes of the store at ``path``; None where it has none or cannot be read (half made)."""
+    try:
+        existing = dict(zarr.open_group(str(path), mode="r").attrs)
+    except Exception:  # noqa: BLE001 - any failure to open is a broken store, reported by the caller
+        return None
+    return existing if "schema_version" in existing else None
+
+
 def _reusable(path: Path, attrs: dict, overwrite: bool) -> bool:
-    """Whether the existing store at ``path`` has the wanted key attributes; a stale one is refused unless
-    ``overwrite`` (then it is not reusable and gets rebuilt)."""
-    diff = TS.store_mismatch(dict(zarr.open_group(str(path), mode="r").attrs), attrs)
+    """Whether the existing store at ``path`` has the wanted key attributes; a stale or half-made one is
+    refused unless ``overwrite`` (then it is not reusable and gets rebuilt)."""
+    existing = _existing_attrs(path)
+    if existing is None:
+        # Stores are now created beside their path and renamed into place: only older code, or a store
+        # damaged from outside, leaves one without attributes. Nothing in it can be trusted.
+        if not overwrite:
+            raise StaleStoreError(str(path), "half-made token store (no readable attributes: a run was stopped "
+                                             "while creating it); rerun with --overwrite to rebuild it")
+        return False
+    diff = TS.store_mismatch(existing, attrs)
     if diff and not overwrite:
         raise StaleStoreError(str(path), f"existing token store was made with other {', '.join(diff)}; "
                                          "rerun with --overwrite to rebuild it")
@@ -265,15 +293,33 @@ def _write_sequence_index(g: zarr.Group, seqs: list[dict]) -> None:
 
 
 def create_store(path: Path, attrs: dict, seqs: list[dict]) -> zarr.Group:
-    """A new, empty store: token arrays, frame and sequence index, attributes with ``complete`` False."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    g = zarr.open_group(str(path), mode="w")
-    _create_token_arrays(g, attrs, sum(s["length"] for s in seqs))
-    _write_frame_index(g, seqs)
-    _write_sequence_index(g, seqs)
-    g.attrs.update({**attrs, "created": dt.datetime.now(dt.timezone.utc).isoformat(),
-                    "code_version": _code_version(), "complete": False})
-    return g
+    """A new, empty store: token arrays, frame and sequence index, attributes with ``complete`` False.
+
+    Built in a temporary folder beside ``path`` and renamed into place: a kill while creating leaves only
+    the temporary (removed by the next run under the lock), never a store without attributes."""
+    with atomic_path(path) as tmp:
+        g = zarr.open_group(str(tmp), mode="w")
+        _create_token_arrays(g, attrs, sum(s["length"] for s in seqs))
+        _write_frame_index(g, seqs)
+        fault_point("extract:store-creating")
+        _write_sequence_index(g, seqs)
+        g.attrs.update({**attrs, "created": dt.datetime.now(dt.UTC).isoformat(),
+                        "code_version": _code_version(), "complete": False})
+    return zarr.open_group(str(path), mode="r+")
+
+
+def _staging_trash(store: Path) -> Path:
+    """Where finalising moves the pose staging array (beside the store, outside it) before deleting it."""
+    return store.with_name(f".{store.name}.pose-staging.trash")
+
+
+def _clear_leftovers(path: Path) -> None:
+    """Remove what a killed run left beside the store (a store being created, staged poses being deleted).
+    Called under the store's lock only, when no other run can be using them. Only this store's: the
+    folder holds the teacher's stores of other sizes, which other runs may be writing."""
+    for tmp in path.parent.glob(f".{path.name}.*{TMP_SUFFIX}"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    shutil.rmtree(_staging_trash(path), ignore_errors=True)
 
 
 def open_or_create_store(path: Path, attrs: dict, seqs: list[dict], overwrite: bool = False) -> zarr.Group:
@@ -285,15 +331,21 @@ def open_or_create_store(path: Path, attrs: dict, seqs: list[dict], overwrite: b
     return create_store(path, attrs, seqs)
 
 
-def plan_extraction(cfg: ExtractConfig) -> ExtractionPlan:
-    """Step 1: check the settings, open (or create) the store, and find the sequences still to do."""
+@contextlib.contextmanager
+def plan_extraction(cfg: ExtractConfig) -> Iterator[ExtractionPlan]:
+    """Step 1: check the settings, take the store's lock, open (or create) the store, and find the
+    sequences still to do. The lock is held until the ``with`` block ends, so extraction and finalising
+    run in it; another run on the same store fails with one line naming this one (or waits for it up to
+    ``cfg.lock_wait`` s: two runs started together both end well, the second finding the work done)."""
     device = str(resolve_device(cfg.device))  # first: an absent GPU is an error before any work
     if cfg.codec not in CODECS:
         raise ValidationError(f"codec {cfg.codec}", f"unknown codec; use one of {', '.join(sorted(CODECS))}")
     path, attrs, seqs = plan_store(cfg)
-    g = open_or_create_store(path, attrs, seqs, overwrite=cfg.overwrite)
-    todo = [i for i, done in enumerate(g[TS.SEQ_COMPLETE][:]) if not done]
-    return ExtractionPlan(config=cfg, store=path, attrs=attrs, sequences=seqs, todo=todo, device=device)
+    with hold_lock(path, "token store", wait=cfg.lock_wait):
+        _clear_leftovers(path)
+        g = open_or_create_store(path, attrs, seqs, overwrite=cfg.overwrite)
+        todo = [i for i, done in enumerate(g[TS.SEQ_COMPLETE][:]) if not done]
+        yield ExtractionPlan(config=cfg, store=path, attrs=attrs, sequences=seqs, todo=todo, device=device)
 
 
 # ----------------------------------------------------------------------------------------- extraction
@@ -356,26 +408,45 @@ def extract_sequence(store: str, seq_index: int, threads: int | None = None, dev
     images = teacher_images(seq.rgb, store_crop(attrs))  # on the CPU: the same crop numerics on every device
     pose, spatial = sequence_tokens(frozen_teacher(attrs["weights_path"], str(target)), images)
     g[TS.SPATIAL][offset : offset + length] = spatial.astype(np.float16)
+    fault_point("extract:after-spatial")
     g[POSE_STAGING][offset : offset + length] = pose.astype(np.float16)
     g[TS.SEQ_COMPLETE][seq_index] = 1  # last: the sequence is complete only once everything is written
+    fault_point("extract:after-sequence")
     return {"sequence": sid, "frames": length, "seconds": time.perf_counter() - t0, "skipped": False}
 
 
 def finalize_store(store: str) -> dict:
-    """Once every sequence is complete: poses into large chunks, metadata consolidated, store marked done."""
+    """Once every sequence is complete: poses into large chunks, metadata consolidated, store marked done.
+
+    Safe to repeat after a kill at any point (one writer: the extraction's lock holder). The staged poses
+    are copied while whole, then leave the store in one rename before they are deleted: a staging array
+    deleted in place and killed half way would still be found, read as zeros, and be copied over the good
+    poses of a store that validates."""
     g = zarr.open_group(store, mode="r+")
     done = g[TS.SEQ_COMPLETE][:]
     if not done.all():
         raise ValidationError(store, f"{int((done == 0).sum())} sequences are not complete; rerun the extraction")
     if POSE_STAGING in g:
         g[TS.POSE][:] = g[POSE_STAGING][:]
-        del g[POSE_STAGING]
+        fault_point("extract:poses-copied")
+        trash = _staging_trash(Path(store))
+        shutil.rmtree(trash, ignore_errors=True)
+        os.rename(Path(store) / POSE_STAGING, trash)
+        fault_point("extract:staging-moved")
+        shutil.rmtree(trash)
     g.attrs["complete"] = True
+    fault_point("extract:marked-complete")
     with warnings.catch_warnings():
         # zarr notes that consolidated metadata is not in the v3 spec yet; zarr-python reads it fine.
         warnings.filterwarnings("ignore", message="Consolidated metadata", category=UserWarning)
         zarr.consolidate_metadata(store)
     return TS.validate_token_store(Path(store))
+
+
+def _finalised(store: str) -> bool:
+    """Marked complete and consolidated (consolidating is the last step of :func:`finalize_store`)."""
+    g = zarr.open_group(store, mode="r")
+    return bool(g.attrs.get("complete")) and g.metadata.consolidated_metadata is not None
 
 
 def store_bytes(path: Path) -> int:
@@ -386,7 +457,7 @@ def finalize_extraction(plan: ExtractionPlan, results: list[dict], seconds: floa
     """Step 3: finalise the store if this run extracted anything (or an earlier run stopped before
     finalising), then the summary: frames, speed, sizes and compression ratio."""
     store = str(plan.store)
-    if plan.todo or not zarr.open_group(store, mode="r").attrs.get("complete"):
+    if plan.todo or not _finalised(store):
         finalize_store(store)
     g = zarr.open_group(store, mode="r")
     raw = int(g[TS.SPATIAL].nbytes + g[TS.POSE].nbytes)
@@ -430,19 +501,19 @@ def extract_tokens(cfg: ExtractConfig, progress: bool = True, log=print) -> Extr
     Sequences run in this process, or on Dask when ``cfg.workers`` > 1 or ``cfg.scheduler`` is set."""
     from tqdm import tqdm
 
-    plan = plan_extraction(cfg)
-    if not plan.todo:
-        log(f"extract {plan.label}: every sequence is complete, nothing to extract")
-    results: list[dict] = []
-    bar = tqdm(total=plan.frames_todo(), desc=f"extract {plan.label}", unit="frame", disable=not progress)
+    with plan_extraction(cfg) as plan:
+        if not plan.todo:
+            log(f"extract {plan.label}: every sequence is complete, nothing to extract")
+        results: list[dict] = []
+        bar = tqdm(total=plan.frames_todo(), desc=f"extract {plan.label}", unit="frame", disable=not progress)
 
-    def done(r: dict) -> None:
-        results.append(r)
-        bar.update(r["frames"])
-        log(sequence_line(plan.label, r))
+        def done(r: dict) -> None:
+            results.append(r)
+            bar.update(r["frames"])
+            log(sequence_line(plan.label, r))
 
-    t0 = time.perf_counter()
-    if plan.todo:
-        (_extract_on_dask if plan.on_dask else _extract_in_process)(plan, done)
-    bar.close()
-    return finalize_extraction(plan, results, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        if plan.todo:
+            (_extract_on_dask if plan.on_dask else _extract_in_process)(plan, done)
+        bar.close()
+        return finalize_extraction(plan, results, time.perf_counter() - t0)

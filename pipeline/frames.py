@@ -12,9 +12,10 @@ import pyarrow as pa
 import torch
 
 from cache_schema import constants as C
+from cache_schema.errors import ValidationError
 from cache_schema.manifest import resolve_path
 from fr3d_core.teacher.preprocess import CropRecord, apply_crop, plan_crop, transform_intrinsics
-from pipeline import images
+from pipeline import images, paths
 
 
 @dataclass
@@ -57,32 +58,30 @@ def load_sequences(
 ) -> list[SequenceFrames]:
     """Decode the frames of ``sequences`` (default all) of a manifest table.
 
+    Every decoded image must have the manifest's size and every depth map or mask its image's: a file
+    replaced after ingest is a ValidationError naming it, not a silently resampled or mis-stacked frame.
     PNG/JPEG decoding releases the GIL, so a small thread pool keeps both cores busy.
     """
+    if not str(dataset_root) or not Path(dataset_root).is_absolute():
+        # A relative root would resolve against whatever folder the reader runs in.
+        raise ValidationError(f"manifest of {_datasets(table)}",
+                              f"dataset root {str(dataset_root)!r} is not an absolute path; ingest again")
     wanted = sequences or sequence_ids(table)
-    rows = table.to_pylist()
     by_seq: dict[str, list[dict]] = {s: [] for s in wanted}
-    for r in rows:
+    for r in table.to_pylist():
         if r[C.COL_SEQUENCE] in by_seq:
             by_seq[r[C.COL_SEQUENCE]].append(r)
-
-    def path(p):
-        return resolve_path(p, dataset_root, derived_root)
-
     out = []
     with ThreadPoolExecutor(threads) as pool:
         for seq in wanted:
             rs = sorted(by_seq[seq], key=lambda r: r[C.COL_FRAME])
             if not rs:
                 raise KeyError(f"sequence {seq!r} is not in the manifest")
-            rgb = np.stack(list(pool.map(lambda r: images.read_rgb(path(r[C.COL_IMAGE])), rs)))
-            d = m = ins = None
-            if depth and rs[0][C.COL_DEPTH] is not None:
-                d = np.stack(list(pool.map(lambda r: images.read_depth(path(r[C.COL_DEPTH])), rs)))
-            if motion and rs[0][C.COL_MOTION] is not None:
-                m = np.stack(list(pool.map(lambda r: images.read_mask(path(r[C.COL_MOTION])), rs)))
-            if instance and rs[0][C.COL_INSTANCE] is not None:
-                ins = np.stack(list(pool.map(lambda r: images.read_instances(path(r[C.COL_INSTANCE])), rs)))
+            # derived:// files (projected LiDAR depth, masks, Waymo's extracted JPEGs) default to the cache's
+            # derived folder of the dataset, where ingest wrote them and load_manifest checks them
+            derived = derived_root or paths.cache_root() / C.DERIVED_DIR / rs[0][C.COL_DATASET]
+            files = _Files(pool, rs, Path(dataset_root), derived)
+            rgb = files.read(C.COL_IMAGE, images.read_rgb)
             out.append(
                 SequenceFrames(
                     dataset=rs[0][C.COL_DATASET],
@@ -92,13 +91,58 @@ def load_sequences(
                     K=np.stack([[[r["fx"], 0, r["cx"]], [0, r["fy"], r["cy"]], [0, 0, 1]] for r in rs]).astype(float),
                     c2w=np.stack([np.asarray(r[C.COL_C2W]).reshape(4, 4) for r in rs]),
                     timestamps_ns=np.asarray([r[C.COL_TIMESTAMP] for r in rs], dtype=np.int64),
-                    depth=d,
-                    motion=m,
-                    instance=ins,
+                    depth=files.read(C.COL_DEPTH, images.read_depth, missing=0.0) if depth else None,
+                    motion=files.read(C.COL_MOTION, images.read_mask) if motion else None,
+                    instance=files.read(C.COL_INSTANCE, images.read_instances) if instance else None,
                     extras=[json.loads(r[C.COL_EXTRAS]) for r in rs],
                 )
             )
     return out
+
+
+def _datasets(table: pa.Table) -> str:
+    pairs = {(r[C.COL_DATASET], r[C.COL_SPLIT]) for r in table.select([C.COL_DATASET, C.COL_SPLIT]).to_pylist()}
+    return ", ".join(f"{d}/{s}" for d, s in sorted(pairs)) or "an empty table"
+
+
+@dataclass
+class _Files:
+    """The files of one sequence's manifest rows, decoded in parallel and checked against the manifest."""
+
+    pool: ThreadPoolExecutor
+    rows: list[dict]
+    dataset_root: Path
+    derived_root: Path | None
+
+    def _where(self, r: dict, rel: str) -> str:
+        return f"{r[C.COL_DATASET]}/{r[C.COL_SPLIT]}/{r[C.COL_SEQUENCE]}/frame {r[C.COL_FRAME]}: {rel}"
+
+    def _read_one(self, r: dict, column: str, reader) -> np.ndarray:
+        rel = r[column]
+        where = self._where(r, rel)
+        img = reader(resolve_path(rel, self.dataset_root, self.derived_root, where=where))
+        size = (int(r[C.COL_WIDTH]), int(r[C.COL_HEIGHT]))
+        if (img.shape[1], img.shape[0]) != size:
+            what = "image" if column == C.COL_IMAGE else f"{column} file"
+            raise ValidationError(where, f"{what} is {img.shape[1]}x{img.shape[0]} but the manifest says "
+                                         f"{size[0]}x{size[1]} (file replaced after ingest?)")
+        return img
+
+    def read(self, column: str, reader, missing: float | None = None) -> np.ndarray | None:
+        """(T, H, W, ...) of ``column``'s files; None where no frame has one. Frames without one are
+        ``missing`` (depth: 0 = invalid) or, where there is no neutral value (a mask), an error."""
+        have = [r for r in self.rows if r[column] is not None]
+        if not have:
+            return None
+        if len(have) < len(self.rows) and missing is None:
+            gap = next(r for r in self.rows if r[column] is None)
+            raise ValidationError(self._where(gap, f"no {column}"),
+                                  f"{len(have)} of the sequence's {len(self.rows)} frames have a {column}; "
+                                  f"a sequence needs one on every frame or on none")
+        decoded = iter(self.pool.map(lambda r: self._read_one(r, column, reader), have))
+        frames = [next(decoded) if r[column] is not None else None for r in self.rows]
+        like = next(f for f in frames if f is not None)
+        return np.stack([f if f is not None else np.full_like(like, missing) for f in frames])
 
 
 def store_crop(attrs: dict) -> CropRecord:

@@ -13,6 +13,7 @@ import numpy as np
 
 from cache_schema import constants as C
 from cache_schema.errors import ValidationError
+from cache_schema.files import check_image_file
 
 # Fixed PNG compression so identical pixels give identical bytes across runs.
 _PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
@@ -27,8 +28,9 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 
 
 def _read(path: Path, flags: int) -> np.ndarray:
-    if not path.is_file():
-        raise ValidationError(str(path), "file does not exist")
+    # OpenCV decodes a truncated JPEG without an error (the missing rows come back grey), so the
+    # container is checked first; it costs two small reads.
+    check_image_file(path)
     img = cv2.imread(str(path), flags)
     if img is None:
         raise ValidationError(str(path), "cannot decode image (corrupt or truncated)")

@@ -6,7 +6,11 @@ Output: ``$FR3D_CACHE/manifests/dataset=<name>/split=<split>/part-0.parquet`` (h
 
 A split whose input fingerprint (adapter version + options + every input file's path, size and
 mtime) matches the recorded one is not rebuilt. Any bad input raises ``ValidationError`` naming the
-file and rule before anything is written, so the previous manifest stays intact.
+file and rule before anything is written, so the previous manifest stays intact. One run at a time
+ingests a dataset (the lock ``dataset=<name>/_ingest.json.lock``); a run killed at any point leaves whole
+files only, and the next run removes its temporaries and finishes the work. Kill points of the fault suite:
+``ingest:scanned``, ``ingest:manifest-before-rename``, ``ingest:manifest-renamed``,
+``ingest:record-before-rename``, ``ingest:after-split``.
 """
 
 from __future__ import annotations
@@ -24,10 +28,17 @@ import pyarrow.parquet as pq
 
 from cache_schema import constants as C
 from cache_schema.errors import ValidationError
-from cache_schema.manifest import MANIFEST_SCHEMA_VERSION, records_to_table, validate_manifest, validate_records
+from cache_schema.manifest import (
+    MANIFEST_SCHEMA_VERSION,
+    records_to_table,
+    validate_manifest,
+    validate_records,
+)
 from pipeline import paths
 from pipeline.adapters.base import DatasetAdapter, get_adapter
-from pipeline.atomic import atomic_path, read_json, write_json
+from pipeline.atomic import atomic_path, read_json, sweep_temporaries, write_json
+from pipeline.faults import fault_point
+from pipeline.locks import hold_lock
 
 PART_FILE = "part-0.parquet"
 
@@ -48,7 +59,7 @@ class IngestConfig:
 
     def root_dir(self) -> Path:
         # "" (an empty form field) means the default too
-        return Path(self.root) if self.root else paths.data_root() / self.dataset
+        return Path(self.root).absolute() if self.root else paths.data_root() / self.dataset
 
 
 @dataclass
@@ -151,8 +162,10 @@ def _build_split(target: _Target, split: str, fp: str, out: Path) -> SplitIngest
     meta[C.META_DATASET_ROOT] = str(target.root).encode()
     meta[C.META_FINGERPRINT] = fp.encode()
     table = table.replace_schema_metadata(meta)
-    with atomic_path(out) as tmp:
+    fault_point("ingest:scanned")
+    with atomic_path(out, fault="ingest:manifest") as tmp:
         pq.write_table(table, tmp, compression="zstd")
+    fault_point("ingest:manifest-renamed")
     n_seq, duration, fps = _split_stats(table)
     return SplitIngest(
         split=split,
@@ -185,7 +198,16 @@ def ingest_frames(
         raise TypeError(f"ingest_frames: settings {sorted(settings)} given beside a config")
     cache_dir = Path(cache) if cache is not None else paths.cache_root()
     target = _open_target(cfg, cache_dir)
+    with hold_lock(target.record_path, f"ingest of {cfg.dataset}"):
+        return _ingest_splits(cfg, target, cache_dir, log)
+
+
+def _ingest_splits(cfg: IngestConfig, target: _Target, cache_dir: Path, log) -> IngestSummary:
+    """Build each split whose inputs changed (the caller holds the dataset's lock)."""
     dataset = cfg.dataset
+    sweep_temporaries(target.record_path.parent)
+    for split in target.splits:
+        sweep_temporaries(manifest_path(dataset, split, cache_dir).parent)
     record = read_json(target.record_path) if target.record_path.is_file() else {"dataset": dataset, "splits": {}}
     summary = IngestSummary(dataset=dataset, root=str(target.root))
     for split in target.splits:
@@ -201,11 +223,24 @@ def ingest_frames(
         s = _build_split(target, split, fp, out)
         record["splits"][split] = asdict(s)
         # Record each finished split at once, so a crash later does not redo it.
-        write_json(target.record_path, record)
+        write_json(target.record_path, record, fault="ingest:record")
+        fault_point("ingest:after-split")
         log(f"ingest {dataset}/{split}: {s.frames} frames in {s.sequences} sequences "
             f"({time.perf_counter() - t0:.1f} s)")
         summary.splits.append(s)
     return summary
+
+
+def manifest_fingerprint(dataset: str, split: str, cache: Path | None = None) -> str:
+    """The input fingerprint a split's manifest was built from (what keys the runs trained on it), read from
+    its Parquet metadata without reading the rows."""
+    path = manifest_path(dataset, split, cache)
+    if not path.is_file():
+        raise ValidationError(str(path), f"no manifest for {dataset}/{split}; run `fr3d ingest --dataset {dataset}`")
+    fp = (pq.read_schema(path).metadata or {}).get(C.META_FINGERPRINT)
+    if fp is None:
+        raise ValidationError(str(path), "no input fingerprint in the manifest metadata; rerun `fr3d ingest --force`")
+    return fp.decode()
 
 
 def load_manifest(dataset: str, split: str, cache: Path | None = None, check_files: bool = False) -> pa.Table:
@@ -213,7 +248,11 @@ def load_manifest(dataset: str, split: str, cache: Path | None = None, check_fil
     path = manifest_path(dataset, split, cache)
     if not path.is_file():
         raise ValidationError(str(path), f"no manifest for {dataset}/{split}; run `fr3d ingest --dataset {dataset}`")
-    table = pq.read_table(path)
+    try:
+        table = pq.read_table(path)
+    except pa.ArrowInvalid:
+        raise ValidationError(str(path), "not a readable Parquet file (truncated or corrupt?); rebuild it with "
+                                         f"`fr3d ingest --dataset {dataset} --force`") from None
     root = (table.schema.metadata or {}).get(C.META_DATASET_ROOT, b"").decode()
     cache_dir = Path(cache) if cache is not None else paths.cache_root()
     try:

@@ -38,8 +38,11 @@ def results_dir(cache: Path | None = None) -> Path:
     return (cache or cache_root()) / C.RESULTS_DIR
 
 
-# The small teacher trained by the project on the synthetic world ships with the code.
-WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+# The small teacher trained by the project on the synthetic world ships with the code: in a checkout (and an
+# editable install) it is the folder weights/ beside the packages; a wheel carries the same files as the package
+# data of ``fr3d_weights`` (setup.py), installed beside ``pipeline`` in site-packages.
+_ROOT = Path(__file__).resolve().parents[1]
+WEIGHTS_DIR = next((d for d in (_ROOT / "weights", _ROOT / "fr3d_weights") if d.is_dir()), _ROOT / "weights")
 DEFAULT_TEACHER = "cut3r-tiny-synthetic.safetensors"
 
 

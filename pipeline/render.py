@@ -10,7 +10,11 @@ Layout under ``<out>`` (default ``$FR3D_DATA/synthetic``)::
     <split>/seq_0007/instance/frame_0012.png  uint16 instance ids, consistent over time, 0 = background
 
 Each sequence folder is written beside its target and renamed into place, so a crash leaves only
-complete sequences; a rerun renders what is missing or stale (its hash differs) and nothing else.
+complete sequences; a rerun removes the crash's temporaries and renders what is missing or stale (its hash
+differs) and nothing else. One run at a time writes ``<out>`` (the lock ``<out>.lock``). Kill points of the
+fault suite: ``render:after-frame``, ``render:sequence-before-rename``, ``render:sequence-moved-aside``
+(re-rendering a stale sequence), ``render:after-sequence``, ``render:before-record``,
+``render:record-before-rename``.
 """
 
 from __future__ import annotations
@@ -26,9 +30,17 @@ import numpy as np
 from tqdm import tqdm
 
 from fr3d_core.synthetic import WorldConfig, make_scenario, render_frame
-from fr3d_core.synthetic.config import default_world, full_world, teacher_mixed_world, teacher_world, tiny_world
+from fr3d_core.synthetic.config import (
+    default_world,
+    full_world,
+    teacher_mixed_world,
+    teacher_world,
+    tiny_world,
+)
 from pipeline import images, paths
-from pipeline.atomic import atomic_path, read_json, write_json
+from pipeline.atomic import atomic_path, read_json, sweep_temporaries, write_json
+from pipeline.faults import fault_point
+from pipeline.locks import hold_lock
 
 SPLIT_RECORD = "_split.json"
 META = "meta.json"
@@ -99,7 +111,7 @@ def _render_sequence(world: WorldConfig, split: str, index: int, split_dir: str)
     fx, fy, cx, cy = cam.intrinsics()
     target = Path(split_dir) / sequence_id(index)
     agents = []
-    with atomic_path(target) as tmp:
+    with atomic_path(target, fault="render:sequence") as tmp:
         for f in range(sc.n_frames):
             fr = render_frame(sc.boxes(f), sc.c2w[f], cam, sc.grid, spec.town_style)
             name = frame_name(f)
@@ -108,6 +120,7 @@ def _render_sequence(world: WorldConfig, split: str, index: int, split_dir: str)
             images.write_mask(tmp / "motion" / name, fr.moving)
             images.write_instances(tmp / "instance" / name, fr.instance)
             agents.append(sc.agent_states(f))
+            fault_point("render:after-frame")
         meta = {
             "split_hash": world.split_hash(split),
             "seed": world.seed,
@@ -126,6 +139,7 @@ def _render_sequence(world: WorldConfig, split: str, index: int, split_dir: str)
             "town": sc.meta,
         }
         write_json(tmp / META, meta)
+    fault_point("render:after-sequence")
     return sequence_id(index), sc.n_frames, time.perf_counter() - t0
 
 
@@ -140,55 +154,64 @@ def _is_current(seq_dir: Path, split_hash: str) -> bool:
 
 
 def render_world(cfg: RenderConfig, progress: bool = True, log=print) -> RenderSummary:
-    """Render (or bring up to date) the synthetic world. Returns what was done."""
+    """Render (or bring up to date) the synthetic world. Returns what was done.
+
+    Raises:
+        LockedError: another process is rendering into the same folder.
+    """
     world = cfg.world_config()
     out = cfg.out_dir()
     names = cfg.splits or tuple(s.name for s in world.splits)
     summary = RenderSummary(out=str(out))
-    for split in names:
-        spec = world.split(split)
-        split_dir = out / split
-        h = world.split_hash(split)
-        record = split_dir / SPLIT_RECORD
-        if record.is_file() and read_json(record).get("split_hash") == h:
-            log(f"render {split}: up to date ({spec.n_sequences} sequences)")
-            summary.splits.append(SplitSummary(split, spec.n_sequences, spec.n_sequences * spec.n_frames, 0, 0.0))
-            continue
-        if record.is_file():
-            record.unlink()  # the split is being rebuilt: it is not complete until the record is back
-        todo = [i for i in range(spec.n_sequences) if not _is_current(split_dir / sequence_id(i), h)]
-        # Sequences beyond the configured count belong to another configuration.
-        for stale in split_dir.glob("seq_*"):
-            if stale.is_dir() and int(stale.name[4:]) >= spec.n_sequences:
-                shutil.rmtree(stale)
-        split_dir.mkdir(parents=True, exist_ok=True)
-        t0 = time.perf_counter()
-        bar = tqdm(total=len(todo) * spec.n_frames, desc=f"render {split}", unit="frame", disable=not progress)
-        if cfg.workers > 1 and len(todo) > 1:
-            ctx = mp.get_context("spawn")  # no fork after threads (Prefect, zarr) may have started
-            with ProcessPoolExecutor(cfg.workers, mp_context=ctx) as pool:
-                futs = [pool.submit(_render_sequence, world, split, i, str(split_dir)) for i in todo]
-                for fut in as_completed(futs):
-                    _, n, _ = fut.result()
-                    bar.update(n)
-        else:
-            for i in todo:
-                _, n, _ = _render_sequence(world, split, i, str(split_dir))
-                bar.update(n)
-        bar.close()
-        dt = time.perf_counter() - t0
-        write_json(
-            record,
-            {
-                "split_hash": h,
-                "world": cfg.world,
-                "seed": world.seed,
-                "spec": asdict(spec),
-                "sequences": [sequence_id(i) for i in range(spec.n_sequences)],
-            },
-        )
-        frames = len(todo) * spec.n_frames
-        log(f"render {split}: {len(todo)} sequences, {frames} frames in {dt:.1f} s "
-            f"({frames / max(dt, 1e-9):.1f} frames/s)")
-        summary.splits.append(SplitSummary(split, spec.n_sequences, spec.n_sequences * spec.n_frames, frames, dt))
+    with hold_lock(out, "synthetic world rendering"):
+        for split in names:
+            summary.splits.append(_render_split(cfg, world, out / split, progress, log))
     return summary
+
+
+def _render_split(cfg: RenderConfig, world: WorldConfig, split_dir: Path, progress: bool, log) -> SplitSummary:
+    """Bring one split up to date: render its missing or stale sequences, then write its record."""
+    split = split_dir.name
+    spec = world.split(split)
+    h = world.split_hash(split)
+    record = split_dir / SPLIT_RECORD
+    sweep_temporaries(split_dir)
+    if record.is_file() and read_json(record).get("split_hash") == h:
+        log(f"render {split}: up to date ({spec.n_sequences} sequences)")
+        return SplitSummary(split, spec.n_sequences, spec.n_sequences * spec.n_frames, 0, 0.0)
+    if record.is_file():
+        record.unlink()  # the split is being rebuilt: it is not complete until the record is back
+    todo = [i for i in range(spec.n_sequences) if not _is_current(split_dir / sequence_id(i), h)]
+    # Sequences beyond the configured count belong to another configuration.
+    for stale in split_dir.glob("seq_*"):
+        if stale.is_dir() and int(stale.name[4:]) >= spec.n_sequences:
+            shutil.rmtree(stale)
+    split_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(todo) * spec.n_frames, desc=f"render {split}", unit="frame", disable=not progress)
+    _render_sequences(world, split, todo, split_dir, cfg.workers, bar)
+    bar.close()
+    dt = time.perf_counter() - t0
+    fault_point("render:before-record")
+    write_json(record, {"split_hash": h, "world": cfg.world, "seed": world.seed, "spec": asdict(spec),
+                        "sequences": [sequence_id(i) for i in range(spec.n_sequences)]}, fault="render:record")
+    frames = len(todo) * spec.n_frames
+    log(f"render {split}: {len(todo)} sequences, {frames} frames in {dt:.1f} s "
+        f"({frames / max(dt, 1e-9):.1f} frames/s)")
+    return SplitSummary(split, spec.n_sequences, spec.n_sequences * spec.n_frames, frames, dt)
+
+
+def _render_sequences(world: WorldConfig, split: str, todo: list[int], split_dir: Path, workers: int,
+                      bar: tqdm) -> None:
+    """Render the ``todo`` sequences of ``split``, in ``workers`` processes where there is more than one."""
+    if workers > 1 and len(todo) > 1:
+        ctx = mp.get_context("spawn")  # no fork after threads (Prefect, zarr) may have started
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            futs = [pool.submit(_render_sequence, world, split, i, str(split_dir)) for i in todo]
+            for fut in as_completed(futs):
+                _, n, _ = fut.result()
+                bar.update(n)
+    else:
+        for i in todo:
+            _, n, _ = _render_sequence(world, split, i, str(split_dir))
+            bar.update(n)

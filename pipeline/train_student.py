@@ -1,11 +1,12 @@
 """The ``train-student`` stage: distil the teacher's token dynamics into the FR3D forecaster.
 
-Run folder (default ``$FR3D_CACHE/students/<variant>/<preset>-<key>``, ``key`` a hash of the training
-config and of the token stores' identities, so another config or another teacher never reuses a run)::
+Run folder ``<out>/<variant>/<preset>-<key>`` (``out`` default ``$FR3D_CACHE/students``; ``key`` a hash of the
+training config and of the token stores' identities, so another config or another teacher never reuses a
+run, and the variants of one ``--out`` get a folder each)::
 
     config.json         the resolved StudentTrainConfig, the stores and their identities
     loss.csv, loss.png  step, lr, horizon, loss parts (training_run layout)
-    checkpoints/        resumable: model.safetensors + training_state.pt (optimiser, step, RNG, running means)
+    checkpoints/        resumable: model.safetensors + training_state.pt (optimiser, step, RNGs, running means)
     student.safetensors the final weights (config, variant and teacher hash in the metadata)
 
 Every step draws its global batch of windows from a generator seeded by (seed, step) and its horizon
@@ -17,13 +18,15 @@ Autoregressive variants (A4, A6) train on windows of context + k frames, k drawn
 student first rolls k - 1 steps from the teacher's context without gradients, so the context of the
 graded step holds k - 1 of its own predictions, as at test time.
 
-The loop (schedule, accumulation, logging, checkpoints, ctrl-C / SIGTERM) is ``pipeline.training_run``'s;
+The loop (schedule, accumulation, logging, checkpoints, RNG states, ctrl-C / SIGTERM) is
+``pipeline.training_run``'s; one process at a time writes a run folder (``pipeline.locks``, rank 0);
 ``device`` ("cpu", "cuda", "cuda:N") is not part of the key. Multi-process: ``torchrun --nproc_per_node N -m
 pipeline.train_student --config run.json`` (gloo on CPU; nccl on CUDA, one GPU per rank).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -45,11 +48,19 @@ from fr3d_core.student.model import Forecaster
 from pipeline import paths
 from pipeline.atomic import write_json
 from pipeline.devices import resolve_device
+from pipeline.locks import hold_lock
 from pipeline.schedules import Schedule
 from pipeline.stores import resolve_stores
 from pipeline.token_windows import TokenWindows, batch_indices, token_statistics
-from pipeline.training_run import (MetricsLog, MetricsSpec, TrainingLoop, configure_torch, last_checkpoint,
-                                   resume_checkpoint)
+from pipeline.training_run import (
+    seed_rngs,
+    MetricsLog,
+    MetricsSpec,
+    TrainingLoop,
+    configure_torch,
+    last_checkpoint,
+    resume_checkpoint,
+)
 
 
 @dataclass
@@ -88,7 +99,7 @@ class StudentTrainConfig:
     prefetch: int = 2  # batches read ahead on a background thread
     threads: int | None = None  # torch threads (None: torch's default)
     device: str = "cpu"  # cpu, cuda or cuda:N (under torchrun each rank takes GPU LOCAL_RANK)
-    out: str | None = None  # run folder (None: $FR3D_CACHE/students/<variant>/<preset>-<key>)
+    out: str | None = None  # where run folders <variant>/<preset>-<key> go (None: $FR3D_CACHE/students)
 
 
 # ------------------------------------------------------------------------------------------- planning
@@ -108,10 +119,9 @@ def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
 
 
 def run_dir(cfg: StudentTrainConfig, store_attrs: list[dict]) -> Path:
-    if cfg.out:
-        return Path(cfg.out)
-    v = get_variant(cfg.variant)
-    return paths.cache_root() / "students" / v.name / f"{cfg.preset}-{run_key(cfg, store_attrs)}"
+    """This config's run folder: ``<out>/<variant>/<preset>-<key>`` (:func:`run_key`)."""
+    root = Path(cfg.out) if cfg.out else paths.cache_root() / "students"
+    return root / get_variant(cfg.variant).name / f"{cfg.preset}-{run_key(cfg, store_attrs)}"
 
 
 def horizons_at(step: int, cfg: StudentTrainConfig, n: int | None = None) -> np.ndarray:
@@ -178,14 +188,31 @@ def _setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
     if world > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        if os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True":
+            dist.init_process_group(backend=backend, store=_attempt_store(world), rank=int(os.environ["RANK"]),
+                                    world_size=world)
+        else:
+            dist.init_process_group(backend=backend)
     return (dist.get_rank() if dist.is_initialized() else 0), world, device
+
+
+def _attempt_store(world: int) -> dist.Store:
+    """torchrun's store, its keys prefixed with the restart count. Under ``--max-restarts`` with the plain
+    store, restarted gloo ranks tried a peer address that no longer listened ("Gloo connectFullMesh failed
+    ... Connection refused", or a hang) in 4 of 9 runs of tests/student/test_torchrun_restart.py here, as
+    if reading the killed attempt's keys; with the keys kept apart per attempt, 0 of 5."""
+    from torch.distributed.constants import default_pg_timeout  # what torchrun's own rendezvous waits
+
+    store = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), world, is_master=False,
+                          timeout=default_pg_timeout)
+    return dist.PrefixStore(f"fr3d-attempt-{os.environ.get('TORCHELASTIC_RESTART_COUNT', '0')}", store)
 
 
 def build_model(cfg: StudentTrainConfig, windows: TokenWindows, log=print) -> Forecaster:
     """The forecaster sized to the stores, initialised (seeded) or from ``cfg.init``, with token statistics."""
     variant = get_variant(cfg.variant)
-    torch.manual_seed(cfg.seed)
+    seed_rngs(cfg.seed)
     mcfg = for_tokens(cfg.preset, windows.token_attrs, variant, **cfg.model_overrides)
     model = Forecaster(mcfg)
     if cfg.init:
@@ -199,20 +226,6 @@ def build_model(cfg: StudentTrainConfig, windows: TokenWindows, log=print) -> Fo
     elif cfg.standardise:
         model.set_token_stats(**{k: torch.from_numpy(v) for k, v in token_statistics(windows).items()})
     return model
-
-
-def _rng_state(device: torch.device) -> dict:
-    """The RNG states dropout draws from, for a checkpoint."""
-    state = {"torch_rng": torch.get_rng_state()}
-    if device.type == "cuda":
-        state["cuda_rng"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def _restore_rng(state: dict, device: torch.device) -> None:
-    torch.set_rng_state(state["torch_rng"])
-    if device.type == "cuda" and "cuda_rng" in state:
-        torch.cuda.set_rng_state(state["cuda_rng"], device)
 
 
 def _context(cfg: StudentTrainConfig) -> int:
@@ -272,6 +285,7 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
 
     Raises:
         Interrupted: on ctrl-C / SIGTERM, with a checkpoint of the last completed step kept.
+        LockedError: another process is training the same run.
     """
     rank, world, device = _setup_distributed(cfg.device)
     if cfg.batch % (world * cfg.accum):
@@ -281,11 +295,17 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
     stores = resolve_stores(cfg.train, cfg.teacher_weights)
     windows = TokenWindows(stores, max_length=_context(cfg) + cfg.max_horizon, stride=cfg.frame_stride)
     run = run_dir(cfg, windows.attrs)
+    # Rank 0 writes the run folder for all ranks (the others only read the checkpoint it resumes from).
+    with hold_lock(run, "student training run") if rank == 0 else contextlib.nullcontext():
+        return _train_in(run, cfg, windows, rank, world, device, progress, log)
+
+
+def _train_in(run: Path, cfg: StudentTrainConfig, windows: TokenWindows, rank: int, world: int,
+              device: torch.device, progress: bool, log) -> dict:
+    """Build, resume and run the loop of one student in its run folder."""
     model = build_model(cfg, windows, log).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
     state = resume_checkpoint(run, lambda p: model.load_state_dict(load_student(p)[0].state_dict()), opt, log)
-    if state:
-        _restore_rng(state, device)
     if rank == 0:
         _write_config(run, cfg, windows, model)
     info = _weights_info(cfg, windows)
@@ -301,8 +321,7 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
                            cfg.loss, forward, depth_of)
 
     loop = TrainingLoop(cfg, run, model, opt, partial(_micro_batches, windows, cfg, rank, world), micro_loss,
-                        lambda p: save_student(model, p, info), _metrics(cfg),
-                        extra_state=partial(_rng_state, device), batch_stats=_mean_horizon,
+                        lambda p: save_student(model, p, info), _metrics(cfg), batch_stats=_mean_horizon,
                         prefetch=cfg.prefetch, ddp=forward if world > 1 else None, rank=rank)
     r = loop.train(state, run / "student.safetensors", progress, log)
     return {**r, "variant": get_variant(cfg.variant).name, "rank": rank, "world": world}
@@ -359,7 +378,8 @@ def launch_torchrun(cfg: StudentTrainConfig, nproc: int, log=print) -> dict:
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
            "-m", "pipeline.train_student", "--config", f.name]
     log("launching: " + " ".join(cmd))
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    proc = subprocess.run(cmd, check=False, capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[1])
     os.unlink(f.name)
     if proc.returncode:
         raise RuntimeError(f"torchrun failed ({proc.returncode}):\n{proc.stderr[-4000:]}")

@@ -1,6 +1,8 @@
 """The ``train-teacher`` stage: train the small CUT3R-architecture teacher on the synthetic world.
 
-Run layout under ``<out>`` (default ``$FR3D_CACHE/teacher/<preset>``)::
+Run folder ``<out>/<preset>-<key>`` (``out`` default ``$FR3D_CACHE/teacher``; ``key`` a hash of the config
+fields that decide the result, of the init weights' hash and of the training manifests' fingerprints, so a
+rerun of the same config resumes and another config never reuses a run)::
 
     config.json                    the resolved TeacherTrainConfig
     loss.csv                       step, lr, loss parts (one row per logged step)
@@ -11,12 +13,19 @@ Run layout under ``<out>`` (default ``$FR3D_CACHE/teacher/<preset>``)::
 
 Windows of consecutive frames (lengths drawn from ``window_lengths``, ``frames_per_step`` frames per
 step) are drawn from a generator seeded by (seed, step), so a resumed run sees exactly the batches an
-uninterrupted one would. The loop (schedule, logging, checkpoints, ctrl-C) is ``pipeline.training_run``'s.
+uninterrupted one would. The loop (schedule, logging, checkpoints, ctrl-C, RNG states) is
+``pipeline.training_run``'s; one process at a time writes a run folder (``pipeline.locks``).
+
+Besides ``fr3d train-teacher``: ``python -m pipeline.train_teacher --config run.json`` (a JSON
+TeacherTrainConfig, as in a run's config.json; what the fault suite kills).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,8 +42,9 @@ from pipeline import paths
 from pipeline.atomic import write_json
 from pipeline.devices import autocast, resolve_device
 from pipeline.frames import load_sequences, prepare_for_teacher
-from pipeline.ingest import dataset_root_of, load_manifest
-from pipeline.training_run import MetricsSpec, TrainingLoop, configure_torch, resume_checkpoint
+from pipeline.ingest import dataset_root_of, load_manifest, manifest_fingerprint
+from pipeline.locks import hold_lock
+from pipeline.training_run import MetricsSpec, TrainingLoop, configure_torch, resume_checkpoint, seed_rngs
 
 
 @dataclass
@@ -65,11 +75,30 @@ class TeacherTrainConfig:
     keep_checkpoints: int = 2  # newest checkpoints kept
     threads: int | None = None  # torch threads (None: torch's default)
     device: str = "cpu"  # where to train: cpu, cuda or cuda:N
-    out: str | None = None  # run folder (None: $FR3D_CACHE/teacher/<preset>)
+    out: str | None = None  # where run folders <preset>-<key> go (None: $FR3D_CACHE/teacher)
     loss: TeacherLossWeights = field(default_factory=TeacherLossWeights)
 
-    def out_dir(self) -> Path:
-        return Path(self.out) if self.out else paths.cache_root() / "teacher" / self.preset
+    def run_dir(self) -> Path:
+        """This config's run folder: ``<out>/<preset>-<key>`` (:func:`run_key`)."""
+        root = Path(self.out) if self.out else paths.cache_root() / "teacher"
+        return root / f"{self.preset}-{run_key(self)}"
+
+
+# Where a run goes, how it is logged and where it runs: not what it computes, so not part of the key.
+UNKEYED = ("out", "log_every", "checkpoint_every", "keep_checkpoints", "threads", "device")
+
+
+def run_key(cfg: TeacherTrainConfig) -> str:
+    """Hash of what decides the trained weights: the config but ``UNKEYED``, the init weights by their hash
+    (not their path) and each training manifest by its input fingerprint."""
+    from pipeline.stores import teacher_identity
+
+    d = dataclasses.asdict(cfg)
+    for k in UNKEYED:
+        d.pop(k)
+    d["init"] = teacher_identity(cfg.init).sha256 if cfg.init else None
+    d["data"] = [[spec, manifest_fingerprint(*spec.split("/", 1))] for spec in cfg.data]
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def load_training_sequences(specs: tuple[str, ...], long_side: int, log=print) -> list[dict]:
@@ -136,7 +165,7 @@ def make_batch(seqs: list[dict], cfg: TeacherTrainConfig, step: int) -> dict[str
 def build_teacher(cfg: TeacherTrainConfig, log=print) -> Teacher:
     """The teacher to train: the preset (with ``model_overrides``) initialised from ``cfg.seed``, or the
     ``init`` weights, unfrozen."""
-    torch.manual_seed(cfg.seed)
+    seed_rngs(cfg.seed)
     if not cfg.init:
         return Teacher(dataclasses.replace(get_preset(cfg.preset), **cfg.model_overrides))
     model = load_teacher(cfg.init, frozen=False)
@@ -168,21 +197,50 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
 
     Raises:
         Interrupted: on ctrl-C / SIGTERM, with a checkpoint of the last completed step kept.
+        LockedError: another process is training the same run.
     """
     device = resolve_device(cfg.device)
-    run = cfg.out_dir()
+    run = cfg.run_dir()
     run.mkdir(parents=True, exist_ok=True)
     configure_torch(cfg.threads)
-    write_json(run / "config.json", asdict(cfg))
-    model = build_teacher(cfg, log).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
-    state = resume_checkpoint(run, lambda p: model.load_state_dict(load_teacher(p).state_dict()), opt, log)
-    if state.get("step", 0) >= cfg.steps:
-        log("already trained")
-        seqs = []
-    else:
-        seqs = load_training_sequences(cfg.data, model.config.long_side, log)
-    loop = TrainingLoop(cfg, run, model, opt, make_batch=lambda step: [make_batch(seqs, cfg, step)],
-                        micro_loss=lambda batch: batch_loss(model, batch, cfg, device),
-                        write_model=lambda p: save_teacher(model, p), metrics=METRICS)
-    return loop.train(state, run / "teacher.safetensors", progress, log)
+    with hold_lock(run, "teacher training run"):
+        write_json(run / "config.json", asdict(cfg))
+        model = build_teacher(cfg, log).to(device)
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
+        state = resume_checkpoint(run, lambda p: model.load_state_dict(load_teacher(p).state_dict()), opt, log)
+        if state.get("step", 0) >= cfg.steps:
+            log(f"already trained ({run})")
+            seqs = []
+        else:
+            seqs = load_training_sequences(cfg.data, model.config.long_side, log)
+        loop = TrainingLoop(cfg, run, model, opt, make_batch=lambda step: [make_batch(seqs, cfg, step)],
+                            micro_loss=lambda batch: batch_loss(model, batch, cfg, device),
+                            write_model=lambda p: save_teacher(model, p), metrics=METRICS)
+        return loop.train(state, run / "teacher.safetensors", progress, log)
+
+
+def config_from_json(path: str | Path) -> TeacherTrainConfig:
+    """The TeacherTrainConfig of a JSON file of its fields (a run's config.json is one)."""
+    d = json.loads(Path(path).read_text())
+    for k in ("data", "window_lengths"):
+        if k in d:
+            d[k] = tuple(d[k])
+    d["loss"] = TeacherLossWeights(**d.get("loss", {}))
+    return TeacherTrainConfig(**d)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pipeline.train_teacher --config run.json``: train one teacher from a JSON config."""
+    import argparse
+
+    p = argparse.ArgumentParser(description="train the teacher from a JSON TeacherTrainConfig")
+    p.add_argument("--config", required=True, help="JSON file with TeacherTrainConfig fields")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    r = train_teacher(config_from_json(args.config), progress=not args.no_progress)
+    print(json.dumps({k: v for k, v in r.items() if k != "last"}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

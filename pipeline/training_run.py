@@ -5,17 +5,22 @@
     <run>/loss.csv, <run>/loss.png
 
 ``training_state.pt`` holds only tensors and plain containers (optimiser, step, the running means of the
-metrics since the last logged row, and what the trainer adds, e.g. RNG states) and is read with
-``torch.load(weights_only=True)``.
+metrics since the last logged row, every RNG state: torch CPU, CUDA, numpy, python; and what the trainer
+adds) and is read with ``torch.load(weights_only=True)``. A run resumes from its newest complete checkpoint
+by step number; ``last`` is a pointer for people, so a copy of a run without symlinks resumes as well.
 
-A trainer builds its data, model and optimiser, then hands the loop callables::
+A trainer builds its data, model and optimiser, then, holding the run folder's lock
+(:func:`pipeline.locks.hold_lock`), hands the loop callables::
 
     state = resume_checkpoint(run, load_model, optimizer)          # {} for a fresh run
     TrainingLoop(cfg, run, model, optimizer, make_batch, micro_loss, write_model, metrics).train(state, final)
 
 The loop sets the learning rate (:class:`pipeline.schedules.LRSchedule`), accumulates gradients over the
 step's micro-batches, clips, steps AdamW, logs, checkpoints, and on ctrl-C / SIGTERM keeps a checkpoint of
-the last completed step and raises :class:`pipeline.interrupts.Interrupted`.
+the last completed step and raises :class:`pipeline.interrupts.Interrupted`. Its fault-suite kill points
+(``pipeline.faults``) are ``<stage>:after-step``, ``<stage>:checkpoint-before-rename``,
+``<stage>:checkpoint-renamed``, ``<stage>:checkpoint-linked``, ``<stage>:loss-log-before-rename`` and
+``<stage>:final-before-rename``, ``<stage>`` being ``train-teacher`` or ``train-student``.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import contextlib
 import csv
 import math
 import os
+import random
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -31,42 +37,118 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from pipeline.atomic import atomic_path
+from pipeline.atomic import atomic_path, sweep_temporaries
+from pipeline.faults import fault_point
 from pipeline.interrupts import Interrupted, signals_held
 from pipeline.schedules import LRSchedule
 from pipeline.token_windows import Prefetcher
 
+CHECKPOINTS = "checkpoints"
+LAST = "last"
+WEIGHTS_FILE = "model.safetensors"
+STATE_FILE = "training_state.pt"
 
-def save_checkpoint(run: Path, step: int, write_model: Callable[[Path], None], state: dict, keep: int) -> Path:
+
+def save_checkpoint(run: Path, step: int, write_model: Callable[[Path], None], state: dict, keep: int,
+                    stage: str = "train") -> Path:
     """Write ``checkpoints/<step>`` (model via ``write_model(path)``, ``state`` via torch.save), point
-    ``last`` at it, and keep only the newest ``keep`` checkpoints."""
-    ck_root = run / "checkpoints"
+    ``last`` at it, and keep only the newest ``keep`` checkpoints (by step number). ``stage`` names the
+    kill points."""
+    ck_root = run / CHECKPOINTS
     target = ck_root / f"{step:06d}"
-    with atomic_path(target) as tmp:
+    with atomic_path(target, fault=f"{stage}:checkpoint") as tmp:
         tmp.mkdir()
-        write_model(tmp / "model.safetensors")
-        torch.save({**state, "step": step}, tmp / "training_state.pt")
-    link = ck_root / "last"
+        write_model(tmp / WEIGHTS_FILE)
+        torch.save({**state, "step": step}, tmp / STATE_FILE)
+    fault_point(f"{stage}:checkpoint-renamed")
+    point_last(run)
+    fault_point(f"{stage}:checkpoint-linked")
+    prune_checkpoints(run, keep)
+    return target
+
+
+def point_last(run: Path) -> None:
+    """Switch ``checkpoints/last`` atomically to the newest complete checkpoint (if there is one)."""
+    found = checkpoints(run)
+    if not found:
+        return
+    ck_root, name = run / CHECKPOINTS, found[-1][1].name
+    link = ck_root / LAST
+    if link.is_symlink() and os.readlink(link) == name:
+        return
+    if link.is_dir() and not link.is_symlink():
+        shutil.rmtree(link)  # a copy without symlinks turned the pointer into a folder
     tmp_link = ck_root / ".last.tmp"
     if tmp_link.is_symlink():
         tmp_link.unlink()
-    os.symlink(target.name, tmp_link)
+    os.symlink(name, tmp_link)
     os.replace(tmp_link, link)
-    for old in sorted(p for p in ck_root.iterdir() if p.name.isdigit())[:-keep]:
+
+
+def checkpoints(run: Path) -> list[tuple[int, Path]]:
+    """(step, folder) of the complete checkpoints of ``run``, oldest first. A checkpoint folder appears by
+    rename once whole, so every numbered folder holding both files is complete."""
+    ck_root = run / CHECKPOINTS
+    if not ck_root.is_dir():
+        return []
+    found = [(int(p.name), p) for p in ck_root.iterdir()
+             if p.name.isdigit() and (p / WEIGHTS_FILE).is_file() and (p / STATE_FILE).is_file()]
+    return sorted(found)
+
+
+def prune_checkpoints(run: Path, keep: int) -> None:
+    """Keep the ``keep`` newest checkpoints by step number (a name sort would misorder steps past 999999)."""
+    for _, old in checkpoints(run)[:-keep]:
         shutil.rmtree(old)
-    return target
 
 
 def last_checkpoint(run: Path) -> tuple[Path, dict] | None:
     """(folder, training state) of the newest complete checkpoint, or None."""
-    last = run / "checkpoints" / "last"
-    if not last.exists():
+    found = checkpoints(run)
+    if not found:
         return None
-    return last.resolve(), torch.load(last / "training_state.pt", weights_only=True)
+    folder = found[-1][1]
+    return folder, torch.load(folder / STATE_FILE, weights_only=True)
+
+
+def seed_rngs(seed: int) -> None:
+    """Seed every RNG a run may draw from (torch on CPU and CUDA, numpy, python), so its checkpoints hold the
+    same states whichever process writes them."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def rng_state(device: torch.device) -> dict:
+    """Every RNG state a training step may draw from (dropout on CPU or GPU, numpy, python), for a
+    checkpoint; plain tensors and containers, so ``torch.load(weights_only=True)`` reads them."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {"torch_rng": torch.get_rng_state(), "python_rng": random.getstate(),
+             "numpy_rng": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                           "has_gauss": int(has_gauss), "cached": float(cached)}}
+    if device.type == "cuda":
+        state["cuda_rng"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def restore_rng(state: dict, device: torch.device) -> None:
+    """Set the RNG states :func:`rng_state` took (those a checkpoint lacks are left as they are)."""
+    if "torch_rng" in state:
+        torch.set_rng_state(state["torch_rng"])
+    if "python_rng" in state:
+        version, internal, gauss = state["python_rng"]
+        random.setstate((version, tuple(internal), gauss))
+    if "numpy_rng" in state:
+        n = state["numpy_rng"]
+        np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                             n["cached"]))
+    if device.type == "cuda" and "cuda_rng" in state:
+        torch.cuda.set_rng_state(state["cuda_rng"], device)
 
 
 class RunningMeans:
@@ -101,12 +183,14 @@ class RunningMeans:
 class MetricsLog:
     """Append-only CSV of logged steps; on resume, rows after the checkpoint's step are dropped."""
 
-    def __init__(self, path: Path, fields: Sequence[str], resume_step: int):
+    def __init__(self, path: Path, fields: Sequence[str], resume_step: int, fault: str | None = None):
         self.path, self.fields = path, list(fields)
         rows = []
         if resume_step and path.exists():
-            rows = [r for r in csv.DictReader(open(path)) if int(r["step"]) <= resume_step]
-        with open(path, "w", newline="") as f:
+            # A row cut short by a crash has empty trailing fields: it is dropped with the later ones.
+            rows = [r for r in MetricsLog.read(path)
+                    if None not in r.values() and r["step"].isdigit() and int(r["step"]) <= resume_step]
+        with atomic_path(path, fault) as tmp, open(tmp, "w", newline="") as f:  # never a truncated log
             wr = csv.DictWriter(f, self.fields)
             wr.writeheader()
             wr.writerows(rows)
@@ -118,7 +202,10 @@ class MetricsLog:
     @staticmethod
     def read(path: Path) -> list[dict]:
         """The rows of a metrics CSV ([] if there is none)."""
-        return list(csv.DictReader(open(path))) if Path(path).exists() else []
+        if not Path(path).exists():
+            return []
+        with open(path, newline="") as f:
+            return list(csv.DictReader(f))
 
 
 def plot_loss(csv_path: Path, png_path: Path, keys: Sequence[str], title: str, log_y: bool = True) -> None:
@@ -128,7 +215,7 @@ def plot_loss(csv_path: Path, png_path: Path, keys: Sequence[str], title: str, l
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = list(csv.DictReader(open(csv_path)))
+    rows = MetricsLog.read(csv_path)
     if not rows:
         return
     steps = [int(r["step"]) for r in rows]
@@ -173,7 +260,7 @@ class MetricsSpec:
     curves.
     """
 
-    desc: str  # progress bar and messages, e.g. "train-teacher"
+    desc: str  # progress bar and messages, e.g. "train-teacher" or "train-student A6"
     title: str  # of the loss plot
     columns: tuple[str, ...]
     plot: tuple[str, ...]
@@ -183,6 +270,11 @@ class MetricsSpec:
 
     def fields(self) -> list[str]:
         return ["step", "lr", "seconds", *self.columns, *([self.rate[0]] if self.rate else [])]
+
+    @property
+    def stage(self) -> str:
+        """The stage name (``desc``'s first word): the prefix of the loop's kill points."""
+        return self.desc.split(" ", 1)[0]
 
 
 def configure_torch(threads: int | None) -> None:
@@ -195,13 +287,13 @@ def configure_torch(threads: int | None) -> None:
 
 def resume_checkpoint(run: Path, load_model: Callable[[Path], None], optimizer: torch.optim.Optimizer,
                       log=print) -> dict:
-    """Load the newest checkpoint of ``run`` into the model (``load_model(weights_path)``) and the optimiser;
-    returns its training state, {} when there is none."""
+    """Load the newest complete checkpoint of ``run`` into the model (``load_model(weights_path)``) and the
+    optimiser; returns its training state, {} when there is none. The loop restores the RNG states."""
     ck = last_checkpoint(run)
     if ck is None:
         return {}
     folder, state = ck
-    load_model(folder / "model.safetensors")
+    load_model(folder / WEIGHTS_FILE)
     optimizer.load_state_dict(state["optimizer"])
     log(f"resuming from step {int(state['step'])}")
     return state
@@ -236,7 +328,8 @@ class TrainingLoop:
             sees the batches an uninterrupted one would).
         micro_loss: micro-batch -> (loss tensor, float parts with "loss"); the loop calls backward.
         write_model: writes the weights to a path (checkpoints and the final file).
-        extra_state: more checkpoint state (e.g. RNG), taken at the end of each step; the trainer restores it.
+        extra_state: more checkpoint state, taken at the end of each step (the loop itself saves and restores
+            every RNG state, :func:`rng_state`).
         batch_stats: the step's micro-batches -> more metrics (e.g. the mean rollout horizon).
         prefetch: batches made ahead on a background thread (0: made in the loop).
         ddp: the DistributedDataParallel wrapper of ``model`` when data-parallel (gradients all-reduced with
@@ -268,7 +361,13 @@ class TrainingLoop:
             Interrupted: on ctrl-C / SIGTERM, after keeping a checkpoint of the last completed step.
         """
         start = int(state.get("step", 0))
-        csv_log = MetricsLog(self.run / "loss.csv", self.metrics.fields(), start) if self.rank == 0 else None
+        stage = self.metrics.stage
+        if self.rank == 0:
+            self._tidy()
+        if state:
+            restore_rng(state, self._device())
+        csv_log = (MetricsLog(self.run / "loss.csv", self.metrics.fields(), start, fault=f"{stage}:loss-log")
+                   if self.rank == 0 else None)
         p = _Progress(start, RunningMeans.from_state(state.get("running")), csv_log,
                       tqdm(total=self.cfg.steps, initial=start, desc=self.metrics.desc, unit="step",
                            disable=not progress or self.rank != 0), done=start, saved=start)
@@ -283,10 +382,23 @@ class TrainingLoop:
             batches.close()
             p.bar.close()
         if self.rank == 0:
-            self.write_model(final)
+            with atomic_path(final, fault=f"{stage}:final") as tmp:
+                self.write_model(tmp)
             plot_loss(self.run / "loss.csv", self.run / "loss.png", self.metrics.plot, self.metrics.title)
         return {"run": str(self.run), "weights": str(final), "steps": self.cfg.steps, "last": p.last,
                 "seconds": time.perf_counter() - p.t0}
+
+    def _tidy(self) -> None:
+        """Finish what a killed run may have left half done: remove temporaries, point ``last`` at the newest
+        checkpoint (a kill before the switch), remove checkpoints beyond ``keep`` (a kill before the
+        pruning). The caller holds the run folder's lock."""
+        sweep_temporaries(self.run)
+        sweep_temporaries(self.run / CHECKPOINTS)
+        point_last(self.run)
+        prune_checkpoints(self.run, self.cfg.keep_checkpoints)
+
+    def _device(self) -> torch.device:
+        return next(self.model.parameters()).device
 
     def _batches(self, start: int):
         steps = range(start, self.cfg.steps)
@@ -305,8 +417,9 @@ class TrainingLoop:
         with signals_held():
             self.optimizer.step()
             p.means.add({**parts, "grad_norm": gn, **(self.batch_stats(micro) if self.batch_stats else {})})
-            p.done, p.extra = step + 1, self.extra_state()
+            p.done, p.extra = step + 1, {**rng_state(self._device()), **self.extra_state()}
             self._log(p, log)
+        fault_point(f"{self.metrics.stage}:after-step")
         if p.done % self.cfg.checkpoint_every == 0 or p.done == self.cfg.steps:
             self._checkpoint(p)
             if dist.is_available() and dist.is_initialized():
@@ -346,14 +459,15 @@ class TrainingLoop:
         with signals_held():
             if self.rank == 0:
                 state = {"optimizer": self.optimizer.state_dict(), "running": p.means.state(), **p.extra}
-                save_checkpoint(self.run, p.done, self.write_model, state, self.cfg.keep_checkpoints)
+                save_checkpoint(self.run, p.done, self.write_model, state, self.cfg.keep_checkpoints,
+                                self.metrics.stage)
             p.saved = p.done
 
     def _stopped(self, p: _Progress) -> Interrupted:
         """Keep the last completed step (unless a checkpoint has it already) and say how to go on."""
         if p.done > p.saved:
             self._checkpoint(p)
-        kept = self.run / "checkpoints" / f"{p.saved:06d}"
+        kept = self.run / CHECKPOINTS / f"{p.saved:06d}"
         where = (f"checkpoint kept at {kept}; resume with the same command" if p.saved
                  else "no step completed, nothing kept; rerun the same command")
         return Interrupted(f"{self.metrics.desc} stopped after step {p.done} of {self.cfg.steps}; {where}")

@@ -40,3 +40,17 @@ def tiny_world_copy(tiny_world_dir, roots) -> Path:
     dst = roots[0] / "synthetic"
     shutil.copytree(tiny_world_dir, dst)
     return dst
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Stop the temporary Prefect server of flows run outside a harness while pytest's streams are open.
+
+    Left to Prefect's ``atexit`` hook, its stop notice goes to a closed capture stream and the run ends with a
+    ``--- Logging error ---`` traceback (``flows/shutdown.py``; .ci/run fails on that line).
+    """
+    import sys
+
+    if "prefect" in sys.modules:
+        from flows.shutdown import stop_temporary_server
+
+        stop_temporary_server()

@@ -1,22 +1,27 @@
-"""End to end: a local Prefect server serves the deployments; `prefect deployment run` extracts tokens."""
+"""End to end as a user runs it: `make serve` serves the deployments, `prefect deployment run` extracts tokens,
+`make serve-stop` returns once both processes have exited."""
 
 from __future__ import annotations
 
 import os
+import re
+import signal
 import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from pathlib import Path
 
+import psutil
 import pytest
 
 import cache_schema.token_store as TS
 from pipeline.ingest import ingest_frames
 from tests.factories import micro_teacher_file
 
-BIN = Path(sys.executable).parent
+REPO = Path(__file__).resolve().parents[1]
+VENV = Path(sys.prefix)
+BIN = VENV / "bin"
 
 
 def _free_port() -> int:
@@ -25,57 +30,77 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _wait_health(url: str, timeout: float = 90.0) -> None:
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        try:
-            with urllib.request.urlopen(url, timeout=2) as r:
-                if r.status == 200:
-                    return
-        except OSError:
-            time.sleep(0.5)
-    raise TimeoutError(f"Prefect server at {url} not healthy after {timeout} s")
+def _make(target: str, env: dict, timeout: float, **make_vars: str) -> subprocess.CompletedProcess:
+    """``make TARGET`` in the repository with this interpreter's venv, never rebuilding it (``-o`` its stamp)."""
+    stamp = f"{VENV}/.installed"
+    args = ["make", "-s", "-C", str(REPO), "-o", stamp, f"VENV={VENV}", *(f"{k}={v}" for k, v in make_vars.items())]
+    return subprocess.run([*args, target], env=env, capture_output=True, text=True, timeout=timeout, check=False)
+
+
+def _running(pid: int) -> bool:
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
+
+
+def _served_names() -> set[str]:
+    from flows.serve import deployments
+
+    return {f"{d.flow_name}/{d.name}" for d in deployments()}
+
+
+def test_readme_lists_the_deployments_as_served():
+    readme = (REPO / "README.md").read_text()
+    section = readme.split("### Deployments", 1)[1].split("\n### ", 1)[0]
+    listed = set(re.findall(r"`([a-z-]+/default)`", section.split("Then:", 1)[0]))
+    assert listed == _served_names()
 
 
 @pytest.mark.slow
 def test_extract_tokens_deployment_end_to_end(tiny_world_copy, roots, tmp_path):
     ingest_frames("synthetic", splits=["val"], log=lambda *_: None)
     weights = micro_teacher_file(tmp_path / "micro.safetensors")
-    port = _free_port()
+    home, port = tmp_path / "prefect", _free_port()
     api = f"http://127.0.0.1:{port}/api"
-    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect"), "PREFECT_SERVER_UI_ENABLED": "false",
-           "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1", "PYTHONPATH": os.getcwd()}
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("PREFECT_API_URL", None)
-    server = subprocess.Popen([str(BIN / "prefect"), "server", "start", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-ui"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    served = None
+    env_api = {**env, "PREFECT_API_URL": api}
+    pids: list[int] = []
     try:
-        _wait_health(f"{api}/health")
-        env_api = {**env, "PREFECT_API_URL": api, "PREFECT_RUNNER_POLL_FREQUENCY": "1"}
-        served = subprocess.Popen([sys.executable, "-m", "flows.serve"], env=env_api,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        # the deployment exists once the runner has registered it
-        for _ in range(60):
-            ls = subprocess.run([str(BIN / "prefect"), "deployment", "ls"], env=env_api, capture_output=True, text=True)
-            if "extract-tokens/default" in ls.stdout:
+        serve = _make("serve", env, timeout=180, PREFECT_HOME=home, PREFECT_PORT=port)
+        pids = [int((home / f"{name}.pid").read_text()) for name in ("serve", "server")]
+        assert serve.returncode == 0, serve.stdout + serve.stderr
+        # every deployment exists once the runner has registered them
+        wanted, ls = _served_names(), None
+        for _ in range(90):
+            ls = subprocess.run([str(BIN / "prefect"), "deployment", "ls"], env=env_api, capture_output=True,
+                                text=True, check=False)
+            if all(name in ls.stdout for name in wanted):
                 break
             time.sleep(1)
+        assert all(name in ls.stdout for name in wanted), ls.stdout + ls.stderr
         run = subprocess.run(
             [str(BIN / "prefect"), "deployment", "run", "extract-tokens/default", "--param", "split=val",
              "--param", f"weights={weights}", "--param", "workers=1", "--watch", "--watch-interval", "1",
              "--watch-timeout", "240"],
-            env=env_api, capture_output=True, text=True, timeout=300,
+            env=env_api, capture_output=True, text=True, timeout=300, check=False,
         )
         assert run.returncode == 0, run.stdout + run.stderr
         stores = list((roots[1] / "tokens" / "synthetic" / "val").glob("*/*.zarr"))
         assert len(stores) == 1
         attrs = TS.validate_token_store(stores[0])
         assert attrs["teacher_preset"] == "cut3r-micro"
+
+        # After a run, stopping the server before the runner has exited left the runner retrying its
+        # "pause deployments" calls for over a minute, while serve-stop had long returned.
+        t0 = time.monotonic()
+        stop = _make("serve-stop", env, timeout=240, PREFECT_HOME=home)
+        print(f"make serve-stop: {time.monotonic() - t0:.1f} s")
+        assert stop.returncode == 0, stop.stdout + stop.stderr
+        assert [pid for pid in pids if _running(pid)] == []
+        assert not (home / "serve.pid").exists() and not (home / "server.pid").exists()
     finally:
-        for p in (served, server):
-            if p is not None:
-                p.terminate()
-                try:
-                    p.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        for pid in pids:
+            if _running(pid):
+                os.kill(pid, signal.SIGKILL)

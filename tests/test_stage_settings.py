@@ -86,6 +86,8 @@ STAGES = [
     # No flow of its own: a diagnosis is read at a terminal. what: which diagnosis; out: where its rows go
     Stage("diagnose", "pipeline.diagnose:DiagnoseConfig", "diagnose", None, argv=("probe",),
           cli_extra=frozenset({"what", "out", "verbose"})),
+    # No flow of its own: an export is one window's files for a viewer, made at a terminal or in a notebook.
+    Stage("export", "pipeline.export:ExportConfig", "export", None),
     # No flow of its own: the train-teacher flow scores the teacher it has just trained.
     Stage("eval-teacher", "pipeline.eval_teacher:EvalTeacherConfig", "eval-teacher", None,
           argv=("teacher.safetensors",), argv_fields={"weights": "teacher.safetensors"}),

@@ -25,9 +25,10 @@ def score_window(f: Forecast, gt: dict, e: int, horizons, c2w_context_last: np.n
     """Metric records (horizon, region, metric, value) of one method's forecast of one window whose last
     context frame is ``e``; forecast step k is frame e + k * stride."""
     recs = []
+    has_depth = gt.get("depth") is not None  # RE10K-style data: poses only
     for hz in horizons:
         k, t = hz.steps, e + hz.steps * stride
-        if k in f.depth:
+        if k in f.depth and has_depth:
             regions = _region_masks(gt["motion"][t] if "motion" in gt else None)
             for region, mask in regions.items():
                 for short, align in ALIGNS.items():
@@ -44,7 +45,7 @@ def score_window(f: Forecast, gt: dict, e: int, horizons, c2w_context_last: np.n
             pred = np.concatenate([c2w_context_last[None], f.c2w[:k]])
             p = M.pose_errors(pred, gt["c2w"][e : t + 1 : stride])
             recs += [(hz, "all", "ate", p["ate"]), (hz, "all", "rpe_t", p["rpe_t"]), (hz, "all", "rpe_r", p["rpe_r"])]
-    if static_camera and len(horizons) > 1 and "motion" in gt:
+    if static_camera and len(horizons) > 1 and "motion" in gt and has_depth:
         first = horizons[0]
         for hz in horizons[1:]:
             if hz.steps not in f.depth or first.steps not in f.depth:
@@ -67,7 +68,7 @@ def instance_clouds(f: Forecast, gt: dict, e: int, horizons, min_pixels: int,
                     stride: int = 1) -> dict[int, list[np.ndarray]]:
     """Per dynamic instance, its forecast points at each horizon in world coordinates of the forecast
     trajectory, with the global scale fixed on the static background (GT median ratio)."""
-    if f.c2w is None or "instance" not in gt or "motion" not in gt:
+    if f.c2w is None or "instance" not in gt or "motion" not in gt or gt.get("depth") is None:
         return {}
     clouds: dict[int, list[np.ndarray]] = {}
     for hz in horizons:

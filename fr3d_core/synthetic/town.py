@@ -111,12 +111,13 @@ def make_town(grid: RoadGrid, region: tuple[float, float, float, float], rng: np
     for fixed, axis, lo, hi in along_roads():
         crossings = cross[axis]
         for side in (-1.0, 1.0):
+            # Both helpers are called only within this iteration, so the loop variables they read are current.
 
             def place(a, lat):
-                return (a, fixed + side * lat) if axis == 0 else (fixed + side * lat, a)
+                return (a, fixed + side * lat) if axis == 0 else (fixed + side * lat, a)  # noqa: B023
 
             def near_crossing(a, margin):
-                return np.min(np.abs(crossings - a)) < k + margin
+                return np.min(np.abs(crossings - a)) < k + margin  # noqa: B023
 
             yaw_road = 0.0 if axis == 0 else np.pi / 2
             # trees

@@ -40,6 +40,7 @@ FORMAT_NAME = "fr3d-teacher"
 FORMAT_VERSION = "1"
 _ALIAS = re.compile(r"^(downstream_head\.dpt_(?:self|cross|rgb)\.scratch)\.layer_rn\.([0-3])\.weight$")
 _LIST_LIMIT = 12  # keys listed per kind of problem in an error message
+_PICKLE_PROTO = b"\x80"  # first byte of a pickle of protocol 2 or later; torch zip checkpoints start "PK"
 
 
 class OpaqueObject:
@@ -77,6 +78,12 @@ def safe_torch_load(path: str | os.PathLike) -> object:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "no such file")
+    with open(path, "rb") as f:
+        head = f.read(2)
+    if head[:1] == _PICKLE_PROTO:
+        # A plain pickle (or a pre-1.6 torch.save) can only be read by running its pickle unrestricted.
+        raise CheckpointError(path, "not a torch zip checkpoint (a plain pickle or a legacy torch.save file?); "
+                                    "refused unread, since only zip checkpoints load without running code")
     try:
         unknown = torch.serialization.get_unsafe_globals_in_checkpoint(str(path))
         with torch.serialization.safe_globals([(_stand_in(name), name) for name in unknown]):
@@ -192,8 +199,16 @@ def read_official_state_dict(
     return map_official_state_dict(raw, config, str(path))
 
 
-def _build(config: TeacherConfig, sd: Mapping[str, Tensor], frozen: bool) -> Teacher:
+def check_finite(sd: Mapping[str, Tensor], where: str) -> None:
+    """A NaN or inf weight makes every token NaN without an error anywhere near the file: refuse it."""
+    bad = [k for k, v in sd.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CheckpointError(where, f"{len(bad)} tensor(s) hold NaN or inf: {_listing(bad)}")
+
+
+def _build(config: TeacherConfig, sd: Mapping[str, Tensor], frozen: bool, where: str) -> Teacher:
     """A Teacher holding exactly these tensors (cast to the model's dtype), without a random init first."""
+    check_finite(sd, where)
     with torch.device("meta"):
         model = Teacher(config)
     dtypes = {k: v.dtype for k, v in model.state_dict().items()}
@@ -205,7 +220,7 @@ def load_official(
     path: str | os.PathLike, config: TeacherConfig = CUT3R_512_DPT, frozen: bool = True
 ) -> Teacher:
     """The official checkpoint as a Teacher (frozen: eval mode, no gradients, unless ``frozen=False``)."""
-    return _build(config, read_official_state_dict(path, config), frozen)
+    return _build(config, read_official_state_dict(path, config), frozen, str(path))
 
 
 def save_teacher(model: Teacher, path: str | os.PathLike) -> str:
@@ -231,7 +246,7 @@ def load_teacher(path: str | os.PathLike, frozen: bool = True) -> Teacher:
         sd = load_file(str(path))
     except (SafetensorError, OSError) as e:
         raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from e
-    return _build(config, sd, frozen)
+    return _build(config, sd, frozen, str(path))
 
 
 def load_checkpoint(

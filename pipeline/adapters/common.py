@@ -17,6 +17,7 @@ import numpy as np
 
 from cache_schema import constants as C
 from cache_schema.errors import ValidationError
+from cache_schema.files import join_under
 from cache_schema.manifest import FrameRecord
 from pipeline.adapters.base import SkipRecord
 from pipeline.atomic import atomic_path
@@ -86,15 +87,21 @@ def write_mask_png(path: Path, mask: np.ndarray) -> None:
     write_bytes(path, buf.tobytes())
 
 
+def derived_file(adapter, rel: str) -> Path:
+    """Where a derived file goes. ``rel`` is built from names in the source data (scene names, camera
+    channels), so one holding ``..`` or a leading ``/`` is refused before anything is written."""
+    return join_under(require_derived_root(adapter), rel, f"{adapter.name}: derived file {rel!r}", "derived root")
+
+
 def write_derived_depth(adapter, rel: str, depth_m: np.ndarray) -> str:
     """Write a depth image under the adapter's derived root; return its manifest path."""
-    write_depth_png(require_derived_root(adapter) / rel, depth_m)
+    write_depth_png(derived_file(adapter, rel), depth_m)
     return derived_uri(rel)
 
 
 def write_derived_mask(adapter, rel: str, mask: np.ndarray) -> str:
     """Write a motion mask under the adapter's derived root; return its manifest path."""
-    write_mask_png(require_derived_root(adapter) / rel, mask)
+    write_mask_png(derived_file(adapter, rel), mask)
     return derived_uri(rel)
 
 

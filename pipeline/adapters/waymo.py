@@ -52,6 +52,7 @@ from pipeline.adapters.common import (
     DEFAULT_SPEED_THRESHOLD_MPS,
     check_jpeg_bytes,
     clock_gaps,
+    derived_file,
     derived_uri,
     frame_record,
     jpeg_size,
@@ -268,7 +269,7 @@ class WaymoAdapter(DatasetAdapter):
         path = self._path(split, wp.CAMERA_IMAGE, seg)
         cols = [wp.KEY_TS, wp.KEY_CAMERA, wp.IMG_POSE, wp.IMG_POSE_TS, wp.IMG_JPEG]
         pf = wp.open_component(path, cols, "camera_image")
-        derived = require_derived_root(self)
+        require_derived_root(self)
         out: dict[int, dict[int, _Image]] = {c: {} for c in self.cameras}
         # Small batches: a segment's camera_image file is ~1 GB of JPEGs.
         for batch in pf.iter_batches(columns=cols, batch_size=16):
@@ -294,7 +295,7 @@ class WaymoAdapter(DatasetAdapter):
                         f"JPEG is {jpeg_size(jpeg, here)}, calibration says {(cams[c].width, cams[c].height)}",
                     )
                 rel = f"{_camera_dir(split, seg, c)}/{ts}.jpg"
-                target = derived / rel
+                target = derived_file(self, rel)
                 if not (target.is_file() and target.stat().st_size == len(jpeg)):
                     write_bytes(target, jpeg)
                 out[c][ts] = _Image(ts, poses[j], float(pose_ts[j]), rel)

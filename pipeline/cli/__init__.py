@@ -6,6 +6,7 @@ Each module in ``COMMAND_MODULES`` exposes ``register(subparsers)``; add a stage
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
 
@@ -20,6 +21,7 @@ COMMAND_MODULES = [
     "pipeline.cli.student",
     "pipeline.cli.evaluate",
     "pipeline.cli.diagnose",
+    "pipeline.cli.export",
 ]
 
 
@@ -52,6 +54,15 @@ def run(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> int:
         return 2
     except Interrupted as e:  # a resumable stage kept its work and says how to go on
         print(f"fr3d {args.command}: interrupted: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        # A full disk is not a bug: outputs are written beside their target and renamed, so what was
+        # there before is intact and one line says so.
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"fr3d {args.command}: error: {where}no space left on device; earlier outputs are intact, "
+              "free some space and rerun", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # stopped outside a resumable stage's loop: whatever was written is whole
         print(f"fr3d {args.command}: interrupted; finished work is kept, rerun the same command to go on",

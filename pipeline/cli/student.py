@@ -36,8 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="train FR3D forecasters (ablation variants A2-A6) on teacher token stores (resumable)",
         description="Autoregressive distillation: SmoothL1 (beta 0.1) on the next frame's teacher tokens, "
         "spatial + 10 x pose, AdamW (0.9, 0.99) with a cosine schedule. Each variant gets its own run folder "
-        "under $FR3D_CACHE/students/<variant>/, keyed by a hash of the config and the stores; rerunning "
-        "resumes from the last checkpoint or skips a finished run.",
+        "<out>/<variant>/<preset>-<key> (out: $FR3D_CACHE/students unless --out), keyed by a hash of the config "
+        "and the stores; rerunning resumes from the newest checkpoint or skips a finished run.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--variants", nargs="+", default=["A6"],

@@ -29,7 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="train the small CUT3R-architecture teacher on synthetic ground truth (resumable)",
         description="Supervised training of the teacher: confidence-aware self/world pointmap regression, "
         "log-depth, pose and RGB losses over windows of consecutive frames, so the state and pose memory "
-        "learn to carry the scene. Rerunning with the same --out resumes from the last checkpoint.",
+        "learn to carry the scene. Each config trains in a run folder of its own, <out>/<preset>-<key> (key: a "
+        "hash of the settings that change the result, the init weights and the data); rerunning the same "
+        "command resumes from its newest checkpoint, or reports the finished run's weights.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     add_config_arguments(p, TeacherTrainConfig, skip=PROGRAMMATIC, nested=("loss",))

@@ -21,7 +21,8 @@ def _extract(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline.extract import CODECS, ExtractConfig as D
+    from pipeline.extract import CODECS
+    from pipeline.extract import ExtractConfig as D
 
     p = sub.add_parser(
         "extract",
@@ -48,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scheduler", default=D.scheduler,
                    help="address of an existing Dask scheduler, e.g. tcp://host:8786 (overrides --workers)")
     p.add_argument("--threads", type=int, default=D.threads, help="torch threads per worker")
+    p.add_argument("--lock-wait", type=float, default=D.lock_wait,
+                   help="seconds to wait for another run writing the same store (0: fail at once, naming it)")
     p.add_argument("--overwrite", action="store_true", default=D.overwrite,
                    help="rebuild a store made with other settings")
     p.add_argument("--verbose", action="store_true", help="a line per sequence")

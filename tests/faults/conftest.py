@@ -49,6 +49,8 @@ def pytest_terminal_summary(terminalreporter):
             by_outcome[outcome] += n
             if outcome == "passed":
                 by_stage[stage] += n
-        stages = ", ".join(f"{s} {n}" for s, n in sorted(by_stage.items()))
+        # kill points are counted per stage; bad inputs are each their own case, so only their number
+        stages = f" (passed per stage: {', '.join(f'{s} {n}' for s, n in sorted(by_stage.items()))})" \
+            if kind == "kill_point" and by_stage else ""
         tr.write_line(f"{kind}: {by_outcome['passed']} passed, {by_outcome['failed']} failed, "
-                      f"{by_outcome['skipped']} skipped ({stages})")
+                      f"{by_outcome['skipped']} skipped{stages}")

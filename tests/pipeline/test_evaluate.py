@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -313,7 +315,7 @@ def test_training_with_the_output_space_term_logs_it(trained, tmp_path):
                 model_overrides=TINY, frame_stride=1, log_every=1)
     r = train_student(StudentTrainConfig(**base, loss=DistillLossWeights(depth_weight=1.0), out=str(tmp_path / "d")),
                       **quiet)
-    rows = MetricsLog.read(tmp_path / "d" / "loss.csv")
+    rows = MetricsLog.read(Path(r["run"]) / "loss.csv")
     assert len(rows) == 2 and all(float(x["depth"]) > 0 for x in rows)
     assert float(rows[0]["loss"]) > float(rows[0]["spatial"]) + 10 * float(rows[0]["pose"])  # the term is added
     # a run without the term keeps the key it had before the term existed; with it, another key

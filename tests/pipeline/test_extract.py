@@ -167,7 +167,8 @@ def test_every_setting_has_one_default_for_the_command_and_the_flow():
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a CUDA device")
 def test_cuda_without_a_gpu_is_a_one_line_error_before_any_work(setup, roots, capsys):
     with pytest.raises(ValidationError, match="no CUDA device"):
-        plan_extraction(ExtractConfig(split="val", weights=str(setup), device="cuda"))
+        with plan_extraction(ExtractConfig(split="val", weights=str(setup), device="cuda")):
+            pass
     assert not (roots[1] / "tokens").exists()  # refused before a store was made
     from pipeline.cli import main
 

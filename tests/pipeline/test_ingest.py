@@ -11,10 +11,10 @@ import pytest
 
 from cache_schema import ValidationError
 from cache_schema import constants as C
-from pipeline.atomic import read_json
+from pipeline.atomic import atomic_path, read_json, sweep_temporaries
 from pipeline.ingest import ingest_frames, load_manifest, manifest_path
 
-quiet = dict(log=lambda *_: None)
+quiet = {"log": lambda *_: None}
 
 
 def test_manifest_matches_the_rendered_world(tiny_world_copy, roots):
@@ -115,3 +115,36 @@ def test_manifest_records_fingerprint_and_root(tiny_world_copy, roots):
     assert meta[C.META_DATASET_ROOT].decode() == str(tiny_world_copy)
     rec = read_json(roots[1] / "manifests" / "dataset=synthetic" / C.INGEST_RECORD)
     assert rec["splits"]["train"]["fingerprint"] == meta[C.META_FINGERPRINT].decode()
+
+
+def test_a_rerun_removes_what_a_killed_run_left_even_when_up_to_date(tiny_world_copy, roots):
+    """A kill -9 inside an atomic write leaves a temporary beside its target (no ``finally`` runs); the next
+    run, holding the dataset's lock, removes it although nothing needs rebuilding."""
+    ingest_frames("synthetic", splits=["val"], **quiet)
+    path = manifest_path("synthetic", "val")
+    record = path.parent.parent / C.INGEST_RECORD
+    left = [path.with_name(f".{path.name}.x1y2.tmp"), record.with_name(f".{record.name}.a3b4.tmp")]
+    for f in left:
+        f.write_bytes(b"half")
+    again = ingest_frames("synthetic", splits=["val"], **quiet)
+    assert [s.status for s in again.splits] == ["up to date"]
+    assert not any(f.exists() for f in left)
+    assert sorted(p.name for p in path.parent.iterdir()) == [path.name]
+    assert not (record.parent / f"{C.INGEST_RECORD}.lock").exists()
+
+
+def test_sweeping_puts_back_a_folder_whose_replacement_never_arrived(tmp_path):
+    """The two renames of a folder replacement: killed between them, the old folder (whole) is put back;
+    killed after them, the old one goes."""
+    target = tmp_path / "seq_0000"
+    with atomic_path(target) as tmp:
+        tmp.mkdir()
+        (tmp / "a").write_text("old")
+    old = tmp_path / ".seq_0000.old"
+    target.rename(old)  # what a kill between the renames leaves (beside the new folder's temporary)
+    (tmp_path / ".seq_0000.k9.tmp").mkdir()
+    assert sorted(sweep_temporaries(tmp_path)) == [".seq_0000.k9.tmp", ".seq_0000.old"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["seq_0000"] and (target / "a").read_text() == "old"
+    old.mkdir()  # a replacement that did arrive: the folder aside is only left over
+    sweep_temporaries(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["seq_0000"] and (target / "a").read_text() == "old"

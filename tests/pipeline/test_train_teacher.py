@@ -1,8 +1,11 @@
-"""Teacher training: batches follow the data, the loss goes down, a stopped run resumes exactly, devices."""
+"""Teacher training: batches follow the data, the loss goes down, a stopped run resumes exactly, run folders
+keyed by config and locked, devices."""
 
 from __future__ import annotations
 
-import csv
+import os
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +17,11 @@ from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline import train_teacher as tt
 from pipeline.ingest import ingest_frames
 from pipeline.interrupts import Interrupted
+from pipeline.locks import LockedError, hold_lock
+from pipeline.training_run import MetricsLog
 from tests.factories import MICRO
+
+quiet = {"progress": False, "log": lambda *_: None}
 
 
 @pytest.fixture
@@ -24,10 +31,32 @@ def ingested(tiny_world_copy, roots):
 
 
 def _cfg(out, **kw):
-    base = dict(model_overrides=MICRO, data=("synthetic/train",), steps=4, frames_per_step=4, window_lengths=(2, 4),
-                warmup_steps=1, log_every=1, checkpoint_every=2, out=str(out), lr=3e-3)
-    base.update(kw)
-    return tt.TeacherTrainConfig(**base)
+    base = {"model_overrides": MICRO, "data": ("synthetic/train",), "steps": 4, "frames_per_step": 4,
+            "window_lengths": (2, 4), "warmup_steps": 1, "log_every": 1, "checkpoint_every": 2, "out": str(out),
+            "lr": 3e-3}
+    return tt.TeacherTrainConfig(**{**base, **kw})
+
+
+def _losses(run) -> list[tuple]:
+    return [(r["step"], r["loss"], r["log_depth"]) for r in MetricsLog.read(Path(run) / "loss.csv")]
+
+
+def _same_weights(a, b) -> bool:
+    a, b = load_teacher(a).state_dict(), load_teacher(b).state_dict()
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _stop_at(monkeypatch, at: int):
+    """Make the batch of step ``at`` raise what ctrl-C (or SIGTERM under `fr3d`) raises."""
+    real = tt.make_batch
+
+    def stopped(seqs, cfg, step):
+        if step == at:
+            raise KeyboardInterrupt
+        return real(seqs, cfg, step)
+
+    monkeypatch.setattr(tt, "make_batch", stopped)
+    return lambda: monkeypatch.setattr(tt, "make_batch", real)
 
 
 def test_batches_are_windows_of_the_data_with_consistent_flips(ingested, tmp_path):
@@ -62,32 +91,78 @@ def test_batches_are_windows_of_the_data_with_consistent_flips(ingested, tmp_pat
 
 def test_an_interrupted_run_keeps_its_last_step_and_resumes_exactly(ingested, tmp_path, monkeypatch):
     # rows every 2 steps: the stop at step 3 falls between rows, so the resumed row 4 must still average 3-4
-    full = tt.train_teacher(_cfg(tmp_path / "full", log_every=2), progress=False, log=lambda *_: None)
-
-    real = tt.make_batch
-
-    def stopped_at_step_3(seqs, cfg, step):
-        if step == 3:
-            raise KeyboardInterrupt  # what ctrl-C (or SIGTERM under `fr3d`) raises
-        return real(seqs, cfg, step)
-
-    monkeypatch.setattr(tt, "make_batch", stopped_at_step_3)
+    full = tt.train_teacher(_cfg(tmp_path / "full", log_every=2), **quiet)
+    restore = _stop_at(monkeypatch, 3)
     with pytest.raises(Interrupted, match=r"train-teacher stopped after step 3 of 4; checkpoint kept at .*000003"):
-        tt.train_teacher(_cfg(tmp_path / "resumed", log_every=2), progress=False, log=lambda *_: None)
-    assert (tmp_path / "resumed" / "checkpoints" / "last").resolve().name == "000003"
-    monkeypatch.setattr(tt, "make_batch", real)
+        tt.train_teacher(_cfg(tmp_path / "resumed", log_every=2), **quiet)
+    run = _cfg(tmp_path / "resumed", log_every=2).run_dir()
+    assert (run / "checkpoints" / "last").resolve().name == "000003"
+    restore()
     lines = []
     resumed = tt.train_teacher(_cfg(tmp_path / "resumed", log_every=2), progress=False, log=lines.append)
+    assert "resuming from step 3" in lines and resumed["run"] == str(run)
+    assert _same_weights(full["weights"], resumed["weights"])
+    assert _losses(full["run"]) == _losses(resumed["run"]) and [r[0] for r in _losses(full["run"])] == ["2", "4"]
+    assert (run / "checkpoints" / "last").resolve().name == "000004"
+    assert Path(full["run"], "loss.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("copy", ["link-removed", "link-dereferenced"])
+def test_a_run_copied_without_symlinks_resumes_from_its_newest_checkpoint(ingested, tmp_path, monkeypatch, copy):
+    """Without ``last`` (or with ``last`` copied as a folder) the run resumes from its newest checkpoint,
+    not from step 0 (which rewrote loss.csv and left pruning to delete the new checkpoints)."""
+    full = tt.train_teacher(_cfg(tmp_path / "full"), **quiet)
+    restore = _stop_at(monkeypatch, 3)
+    with pytest.raises(Interrupted):
+        tt.train_teacher(_cfg(tmp_path / "copy"), **quiet)
+    restore()
+    run = _cfg(tmp_path / "copy").run_dir()
+    if copy == "link-removed":
+        (run / "checkpoints" / "last").unlink()
+    else:  # what copying with symlinks followed gives: `last` a folder of its own
+        shutil.move(run, tmp_path / "aside")
+        shutil.copytree(tmp_path / "aside", run, symlinks=False)
+        assert (run / "checkpoints" / "last").is_dir() and not (run / "checkpoints" / "last").is_symlink()
+    lines = []
+    resumed = tt.train_teacher(_cfg(tmp_path / "copy"), progress=False, log=lines.append)
     assert "resuming from step 3" in lines
-    a, b = load_teacher(full["weights"]).state_dict(), load_teacher(resumed["weights"]).state_dict()
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert _same_weights(full["weights"], resumed["weights"]) and _losses(full["run"]) == _losses(resumed["run"])
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000003", "000004", "last"]
+    assert (run / "checkpoints" / "last").resolve().name == "000004"
 
-    def losses(run):
-        return [(r["step"], r["loss"], r["log_depth"]) for r in csv.DictReader(open(f"{run}/loss.csv"))]
 
-    assert losses(full["run"]) == losses(resumed["run"]) and [r[0] for r in losses(full["run"])] == ["2", "4"]
-    assert (tmp_path / "resumed" / "checkpoints" / "last").resolve().name == "000004"
-    assert (tmp_path / "full" / "loss.png").stat().st_size > 1000
+def test_run_folders_are_keyed_by_config(ingested, tmp_path):
+    """A run with other settings (fewer steps, a fine-tuning init) never ships an earlier run's weights; the
+    same settings find their run again, whatever the logging and placement settings."""
+    from tests.factories import micro_teacher_file
+
+    first = tt.train_teacher(_cfg(tmp_path / "runs"), **quiet)
+    lines = []
+    again = tt.train_teacher(_cfg(tmp_path / "runs", log_every=2, threads=1), progress=False, log=lines.append)
+    assert again["run"] == first["run"] and any(line.startswith("already trained") for line in lines)
+    assert Path(first["run"]).parent == tmp_path / "runs" and Path(first["run"]).name.startswith("cut3r-tiny-")
+    shorter = tt.train_teacher(_cfg(tmp_path / "runs", steps=2), **quiet)
+    alone = tt.train_teacher(_cfg(tmp_path / "alone", steps=2), **quiet)
+    assert shorter["run"] != first["run"] and not _same_weights(shorter["weights"], first["weights"])
+    assert _same_weights(shorter["weights"], alone["weights"])
+    init = micro_teacher_file(tmp_path / "init.safetensors", seed=5)
+    tuned = tt.train_teacher(_cfg(tmp_path / "runs", init=str(init), model_overrides={}, steps=2), **quiet)
+    assert tuned["run"] not in (first["run"], shorter["run"])
+    # the init weights count by their content, not their path
+    shutil.copy(init, tmp_path / "init-copy.safetensors")
+    copied = _cfg(tmp_path / "runs", init=str(tmp_path / "init-copy.safetensors"), model_overrides={}, steps=2)
+    assert str(copied.run_dir()) == tuned["run"]
+
+
+def test_a_second_writer_of_a_run_fails_with_one_line_naming_the_holder(ingested, tmp_path):
+    cfg = _cfg(tmp_path / "runs")
+    with hold_lock(cfg.run_dir(), "teacher training run"), pytest.raises(LockedError) as e:
+        tt.train_teacher(cfg, **quiet)
+    msg = str(e.value)
+    assert "\n" not in msg and str(cfg.run_dir()) in msg
+    assert f"teacher training run is being written by pid {os.getpid()}" in msg
+    assert not (cfg.run_dir() / "checkpoints").exists()
+    assert tt.train_teacher(cfg, **quiet)["steps"] == 4  # and once the holder is gone, it runs
 
 
 def test_an_absent_or_unknown_device_is_one_line_before_any_work(tmp_path):
@@ -103,10 +178,9 @@ def test_an_absent_or_unknown_device_is_one_line_before_any_work(tmp_path):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("bf16", [False, True])
 def test_training_on_cuda_follows_the_cpu_run(ingested, tmp_path, bf16):
-    quiet = dict(progress=False, log=lambda *_: None)
     cpu = tt.train_teacher(_cfg(tmp_path / "cpu", steps=2), **quiet)
     gpu = tt.train_teacher(_cfg(tmp_path / "gpu", steps=2, device="cuda", bf16=bf16), **quiet)
-    rows = [list(csv.DictReader(open(f"{r['run']}/loss.csv"))) for r in (cpu, gpu)]
+    rows = [MetricsLog.read(Path(r["run"]) / "loss.csv") for r in (cpu, gpu)]
     assert [r["step"] for r in rows[1]] == ["1", "2"]
     for a, b in zip(*rows):  # bf16 rounds the forward to ~3 significant digits
         assert float(b["loss"]) == pytest.approx(float(a["loss"]), rel=5e-2 if bf16 else 1e-3)

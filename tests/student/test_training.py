@@ -1,8 +1,9 @@
-"""Student training: loader windows, autoregressive windows, stop and resume, 2-process DDP, devices."""
+"""Student training: loader windows, autoregressive windows, stop and resume (every RNG, without the ``last``
+link), run folders keyed by config, 2-process DDP, devices."""
 
 from __future__ import annotations
 
-import csv
+import random
 import re
 import signal
 import subprocess
@@ -16,7 +17,9 @@ import numpy as np
 import pytest
 import torch
 import zarr
+from safetensors.torch import load_file, save_file
 
+import cache_schema.token_store as TS
 from cache_schema.errors import ValidationError
 from fr3d_core.losses.distill import DistillLossWeights, distill_loss
 from fr3d_core.student.checkpoint import load_student
@@ -24,8 +27,10 @@ from pipeline import train_student as ts
 from pipeline.interrupts import Interrupted
 from pipeline.schedules import LRSchedule, Schedule
 from pipeline.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
-from pipeline.training_run import MetricsLog
+from pipeline.training_run import MetricsLog, MetricsSpec, TrainingLoop, resume_checkpoint
 from tests.factories import fake_token_store
+
+quiet = {"progress": False, "log": lambda *_: None}
 
 TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
         "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
@@ -37,10 +42,38 @@ def stores(tmp_path):
 
 
 def _cfg(stores, out, **kw):
-    base = dict(train=tuple(str(s) for s in stores), variant="A6", steps=6, batch=4, lr=1e-3, warmup_steps=2,
-                log_every=1, checkpoint_every=2, model_overrides=TINY, out=str(out), max_horizon=3,
-                horizon_ramp=0.3, frame_stride=1)
+    base = {"train": tuple(str(s) for s in stores), "variant": "A6", "steps": 6, "batch": 4, "lr": 1e-3,
+            "warmup_steps": 2, "log_every": 1, "checkpoint_every": 2, "model_overrides": TINY, "out": str(out),
+            "max_horizon": 3, "horizon_ramp": 0.3, "frame_stride": 1}
     return ts.StudentTrainConfig(**{**base, **kw})
+
+
+def _run_of(cfg: ts.StudentTrainConfig) -> Path:
+    return ts.run_dir(cfg, [TS.validate_token_store(s) for s in cfg.train])
+
+
+def _losses(run) -> list[tuple]:
+    return [(r["step"], r["loss"], r["horizon"]) for r in MetricsLog.read(Path(run) / "loss.csv")]
+
+
+def _same_weights(a, b) -> bool:
+    a, b = load_student(a)[0].state_dict(), load_student(b)[0].state_dict()
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _stop_at_read(monkeypatch, n: int):
+    """ctrl-C at the ``n``-th window read (read ``n`` belongs to step n - 1 with prefetch 1)."""
+    real = TokenWindows.read
+    calls = {"n": 0}
+
+    def stopped(self, idx, length):
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise KeyboardInterrupt
+        return real(self, idx, length)
+
+    monkeypatch.setattr(TokenWindows, "read", stopped)
+    return lambda: monkeypatch.setattr(TokenWindows, "read", real)
 
 
 def test_windows_match_the_store_and_stay_within_sequences(stores):
@@ -94,7 +127,7 @@ def test_autoregressive_windows_use_the_students_own_predictions(stores):
             p.add_(torch.randn_like(p) * 0.05)
     pose, spatial = (torch.from_numpy(a) for a in w.read([0, 5], 7))
     k, N = 3, 4
-    loss, parts = ts.window_loss(model, pose, spatial, k, DistillLossWeights())
+    loss, _parts = ts.window_loss(model, pose, spatial, k, DistillLossWeights())
     # by hand: two ungraded steps from the teacher's frames 0-3, then predict frame N + k - 1 = 6
     zp, sp = model.normalise(pose, spatial)
     cz, cs = zp[:, :N], sp[:, :N]
@@ -142,35 +175,96 @@ def test_per_window_horizons_equal_each_window_on_its_own(stores):
     assert parts["spatial"] != pytest.approx(ts.window_loss(model, pose, spatial, 1, DistillLossWeights())[1]["spatial"], rel=1e-3)
 
 
-def test_an_interrupted_run_keeps_its_last_step_and_resumes_exactly(stores, tmp_path, monkeypatch):
-    quiet = dict(progress=False, log=lambda *_: None)
+@pytest.mark.parametrize("dropout", [0.0, 0.3])
+def test_an_interrupted_run_keeps_its_last_step_and_resumes_exactly(stores, tmp_path, monkeypatch, dropout):
+    over = {**TINY, "dropout": dropout}
     # rows every 2 steps: the stop at step 3 falls between rows, so the resumed row 4 must still average 3-4
-    full = ts.train_student(_cfg(stores, tmp_path / "full", log_every=2), **quiet)
-    real = TokenWindows.read
-    calls = {"n": 0}
-
-    def stopped(self, idx, length):
-        calls["n"] += 1
-        if calls["n"] == 4:  # ctrl-C while reading the batch of step 3: steps 0-2 done, checkpoint at step 2
-            raise KeyboardInterrupt
-        return real(self, idx, length)
-
-    monkeypatch.setattr(TokenWindows, "read", stopped)
+    full = ts.train_student(_cfg(stores, tmp_path / "full", log_every=2, model_overrides=over), **quiet)
+    restore = _stop_at_read(monkeypatch, 4)  # steps 0-2 done, checkpoint at step 2, stop kept at step 3
+    cfg = _cfg(stores, tmp_path / "resumed", prefetch=1, log_every=2, model_overrides=over)
     with pytest.raises(Interrupted, match=r"stopped after step 3 of 6; checkpoint kept at .*000003; resume"):
-        ts.train_student(_cfg(stores, tmp_path / "resumed", prefetch=1, log_every=2), **quiet)
-    assert (tmp_path / "resumed" / "checkpoints" / "last").resolve().name == "000003"
-    monkeypatch.setattr(TokenWindows, "read", real)
+        ts.train_student(cfg, **quiet)
+    assert (_run_of(cfg) / "checkpoints" / "last").resolve().name == "000003"
+    restore()
     lines = []
-    resumed = ts.train_student(_cfg(stores, tmp_path / "resumed", log_every=2), progress=False, log=lines.append)
+    resumed = ts.train_student(_cfg(stores, tmp_path / "resumed", log_every=2, model_overrides=over), progress=False,
+                               log=lines.append)
     assert "resuming from step 3" in lines
-    a, b = load_student(full["weights"])[0].state_dict(), load_student(resumed["weights"])[0].state_dict()
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert _same_weights(full["weights"], resumed["weights"])
+    assert _losses(full["run"]) == _losses(resumed["run"]) and [r[0] for r in _losses(full["run"])] == ["2", "4", "6"]
+    assert (Path(full["run"]) / "loss.png").stat().st_size > 1000
 
-    def losses(run):
-        return [(r["step"], r["loss"], r["horizon"]) for r in csv.DictReader(open(f"{run}/loss.csv"))]
 
-    assert losses(full["run"]) == losses(resumed["run"]) and [r[0] for r in losses(full["run"])] == ["2", "4", "6"]
-    assert (tmp_path / "full" / "loss.png").stat().st_size > 1000
+def test_a_run_without_its_last_link_resumes_from_its_newest_checkpoint(stores, tmp_path, monkeypatch):
+    full = ts.train_student(_cfg(stores, tmp_path / "full"), **quiet)
+    restore = _stop_at_read(monkeypatch, 4)
+    with pytest.raises(Interrupted):
+        ts.train_student(_cfg(stores, tmp_path / "copy", prefetch=0), **quiet)
+    restore()
+    run = _run_of(_cfg(stores, tmp_path / "copy"))
+    (run / "checkpoints" / "last").unlink()
+    lines = []
+    resumed = ts.train_student(_cfg(stores, tmp_path / "copy"), progress=False, log=lines.append)
+    assert "resuming from step 3" in lines
+    assert _same_weights(full["weights"], resumed["weights"]) and _losses(full["run"]) == _losses(resumed["run"])
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000004", "000006", "last"]
+
+
+class _Noisy(torch.nn.Module):
+    """A model whose training draws from every RNG: torch (dropout, on its device), numpy and python."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.a, self.b = torch.nn.Linear(8, 16), torch.nn.Linear(16, 1)
+
+    def forward(self, x):
+        return self.b(torch.nn.functional.dropout(torch.relu(self.a(x)), 0.5, training=self.training))
+
+
+def _noisy_run(run: Path, device: str, stop_at: int | None = None) -> Path:
+    from types import SimpleNamespace
+
+    cfg = SimpleNamespace(steps=6, lr=1e-2, warmup_steps=0, min_lr_ratio=0.0, grad_clip=1.0, log_every=1,
+                          checkpoint_every=2, keep_checkpoints=2)
+    np.random.seed(0)
+    random.seed(0)
+    model = _Noisy().to(device)  # seeds torch
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
+    x = torch.linspace(-1, 1, 32 * 8).reshape(32, 8)
+
+    def make_batch(step):
+        if step == stop_at:
+            raise KeyboardInterrupt
+        return [x[step % 4 * 8:][:8]]
+
+    def micro_loss(batch):
+        noise = float(np.random.standard_normal()) + random.random()
+        loss = (model(batch.to(device)) - noise).pow(2).mean()
+        return loss, {"loss": float(loss.detach())}
+
+    def write_model(path):
+        save_file(model.state_dict(), str(path))
+
+    state = resume_checkpoint(run, lambda p: model.load_state_dict(load_file(str(p))), opt, log=lambda *_: None)
+    spec = MetricsSpec(desc="noisy", title="noisy", columns=("loss",), plot=("loss",))
+    final = run / "final.safetensors"
+    TrainingLoop(cfg, run, model, opt, make_batch, micro_loss, write_model, spec).train(state, final, **quiet)
+    return final
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=[pytest.mark.gpu, pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs a CUDA device")])])
+def test_the_loop_saves_and_restores_every_rng_state(tmp_path, device):
+    """Dropout (CPU or CUDA generator), numpy and python draws continue after a resume as if never stopped."""
+    full = load_file(str(_noisy_run(tmp_path / "full", device)))
+    with pytest.raises(Interrupted):
+        _noisy_run(tmp_path / "resumed", device, stop_at=3)
+    # the resumed run starts from the seeds again: only restored states put its draws where they were at step 3
+    resumed = load_file(str(_noisy_run(tmp_path / "resumed", device)))
+    assert all(torch.equal(full[k], resumed[k]) for k in full)
+    assert MetricsLog.read(tmp_path / "full" / "loss.csv")[-1]["loss"] == \
+        MetricsLog.read(tmp_path / "resumed" / "loss.csv")[-1]["loss"]
 
 
 def test_a_stop_before_the_first_step_keeps_nothing(stores, tmp_path, monkeypatch):
@@ -206,8 +300,10 @@ def test_sigterm_stops_the_cli_with_a_checkpoint_of_the_last_step(tmp_path):
                      r"checkpoint kept at (\S+); resume with the same command", last)
     assert m, last
     step, kept = int(m[1]), Path(m[2])
-    assert step >= 1 and kept == out / "checkpoints" / f"{step:06d}"
-    assert (out / "checkpoints" / "last").resolve() == kept and (kept / "model.safetensors").exists()
+    run = kept.parent.parent  # --out holds <variant>/<preset>-<key> run folders
+    assert run.parent == out / "A2" and run.name.startswith("fr3d-tiny-")
+    assert step >= 1 and kept == run / "checkpoints" / f"{step:06d}"
+    assert (run / "checkpoints" / "last").resolve() == kept and (kept / "model.safetensors").exists()
 
 
 def test_the_device_is_checked_and_not_part_of_the_run_key(stores, tmp_path):
@@ -244,7 +340,7 @@ def test_schedules_are_typed_recipes():
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_training_on_cuda_follows_the_cpu_run(stores, tmp_path):
-    quiet = dict(progress=False, log=lambda *_: None)
+    quiet = {"progress": False, "log": lambda *_: None}
     cpu = ts.train_student(_cfg(stores, tmp_path / "cpu", steps=3, accum=2), **quiet)
     gpu = ts.train_student(_cfg(stores, tmp_path / "gpu", steps=3, accum=2, device="cuda"), **quiet)
     rows = [MetricsLog.read(Path(r["run"]) / "loss.csv") for r in (cpu, gpu)]
@@ -269,8 +365,8 @@ def test_two_process_ddp_step_equals_single_process_with_the_doubled_batch(store
 
 def test_run_folders_are_keyed_by_config_and_finished_runs_are_skipped(stores, tmp_path, monkeypatch):
     monkeypatch.setenv("FR3D_CACHE", str(tmp_path / "cache"))
-    fields = dict(train=tuple(str(s) for s in stores), model_overrides=TINY, steps=2, batch=4, max_horizon=3,
-                  frame_stride=1)
+    fields = {"train": tuple(str(s) for s in stores), "model_overrides": TINY, "steps": 2, "batch": 4, "max_horizon": 3,
+                  "frame_stride": 1}
     r1 = ts.train_variants(["A2", "fr3d"], "demo", overrides=fields, progress=False, log=lambda *_: None)
     assert [r["variant"] for r in r1] == ["A2", "A6"]
     assert "students/A2/fr3d-tiny-" in r1[0]["run"]
@@ -279,6 +375,30 @@ def test_run_folders_are_keyed_by_config_and_finished_runs_are_skipped(stores, t
     assert r2[0]["skipped"] and r2[0]["weights"] == r1[0]["weights"] and "already trained" in lines[0]
     r3 = ts.train_variants(["A2"], "demo", overrides={**fields, "lr": 5e-4}, progress=False, log=lambda *_: None)
     assert r3[0]["run"] != r1[0]["run"]
+
+
+def test_variants_sharing_one_out_folder_get_a_run_folder_each(stores, tmp_path):
+    """``--variants all --out X``: each variant trains in X/<variant>/<preset>-<key>, none ships another's."""
+    fields = {"train": tuple(str(s) for s in stores), "model_overrides": TINY, "steps": 2, "batch": 4,
+              "max_horizon": 3, "frame_stride": 1, "out": str(tmp_path / "X")}
+    runs = ts.train_variants(["A2", "A6"], "demo", overrides=fields, **quiet)
+    assert [r.get("skipped", False) for r in runs] == [False, False]
+    assert [Path(r["run"]).relative_to(tmp_path / "X").parts[0] for r in runs] == ["A2", "A6"]
+    assert [load_student(r["weights"])[1]["variant"] for r in runs] == ["A2", "A6"]
+    again = ts.train_variants(["A6"], "demo", overrides=fields, **quiet)
+    assert again[0]["skipped"] and again[0]["weights"] == runs[1]["weights"]
+
+
+def test_a_second_writer_of_a_run_fails_with_one_line_naming_the_holder(stores, tmp_path):
+    import os
+
+    from pipeline.locks import LockedError, hold_lock
+
+    cfg = _cfg(stores, tmp_path / "runs", steps=2)
+    with hold_lock(_run_of(cfg), "student training run"), pytest.raises(LockedError) as e:
+        ts.train_student(cfg, **quiet)
+    assert str(e.value).startswith(f"{_run_of(cfg)}: student training run is being written by pid {os.getpid()}")
+    assert not (_run_of(cfg) / "checkpoints").exists()
 
 
 def test_finetuning_at_another_resolution_starts_from_the_pretrained_weights(stores, tmp_path):
