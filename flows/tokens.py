@@ -39,11 +39,25 @@ def extract_sequence_task(store: str, seq_index: int, threads: int | None, devic
     return r
 
 
+def _worker_env() -> dict[str, str]:
+    """The Prefect API of this process, for the local workers: without it each worker process starts a
+    temporary Prefect server of its own (two per split, ~10 s before its first task, as many to stop)."""
+    from prefect.settings import PREFECT_API_URL
+
+    url = PREFECT_API_URL.value()
+    if not url:
+        from prefect.server.api.server import SubprocessASGIServer
+
+        server = SubprocessASGIServer()  # the running temporary server of this process, if any
+        url = server.api_url if server.server_process is not None else None
+    return {"PREFECT_API_URL": url} if url else {}
+
+
 def _runner(cfg: ExtractConfig) -> DaskTaskRunner:
     if cfg.scheduler:
         return DaskTaskRunner(address=cfg.scheduler)
     return DaskTaskRunner(cluster_class="distributed.LocalCluster",
-                          cluster_kwargs=local_cluster_kwargs(cfg.workers))
+                          cluster_kwargs={**local_cluster_kwargs(cfg.workers), "env": _worker_env()})
 
 
 @flow(name="extract-tokens")
