@@ -56,6 +56,7 @@ from fr3d_core.rollout.scoring import instance_clouds, score_window
 from fr3d_core.student.checkpoint import load_student
 from fr3d_core.teacher.preprocess import apply_crop
 from pipeline import paths
+from pipeline.faults import fault_point
 from pipeline.devices import resolve_device
 from pipeline.frames import load_sequences, prepare_for_teacher, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest, manifest_path
@@ -369,14 +370,18 @@ class SplitResult:
         return {"windows": self.windows, "frame_strides": self.frame_strides, "step_s": self.step_s}
 
 
-def evaluate_split(cfg: EvalConfig, split: str, students: list[StudentMethod], log=print) -> SplitResult:
-    """Per-window metric records of every method on one split, and a sample window for the pictures."""
+def evaluate_split(cfg: EvalConfig, split: str, students: list[StudentMethod], log=print,
+                   progress: bool = False) -> SplitResult:
+    """Per-window metric records of every method on one split, and a sample window for the pictures
+    (``progress``: a bar over the split's sequences)."""
+    from tqdm import tqdm
+
     src = SplitSource.open(cfg, split)
     step_s = check_students(students, cfg, src.attrs, src.store)
     methods = methods_in_run_order(cfg, students)
     context = students[0].model.config.context if students else 4
     records, sample, strides, n = [], None, set(), 0
-    for seq in src.sequences():
+    for seq in tqdm(src.sequences(), desc=f"evaluate {cfg.dataset}/{split}", unit="seq", disable=not progress):
         budget = None if cfg.max_windows is None else cfg.max_windows - n
         if budget is not None and budget <= 0:
             break
@@ -431,36 +436,43 @@ def write_tables(out: Path, raw, table, paired, claims) -> None:
     from pipeline.atomic import atomic_path
 
     for name, df in (("windows.parquet", raw), ("results.parquet", table)):
-        with atomic_path(out / name) as tmp:
+        with atomic_path(out / name, fault="evaluate:table") as tmp:
             df.to_parquet(tmp, index=False)
     for name, df in (("results.csv", table), ("paired.csv", paired), ("claims.csv", claims)):
-        with atomic_path(out / name) as tmp:
+        with atomic_path(out / name, fault="evaluate:table") as tmp:
             df.to_csv(tmp, index=False)
 
 
-def evaluate_rollouts(cfg: EvalConfig, log=print, command: str | None = None) -> dict:
-    """Evaluate every split; write the tables, report and pictures. Returns paths and the aggregated table."""
+def evaluate_rollouts(cfg: EvalConfig, log=print, command: str | None = None, progress: bool = False) -> dict:
+    """Evaluate every split; write the tables, report and pictures. Returns paths and the aggregated table.
+    ``progress``: a bar per split over its sequences (the command's default; quiet for library calls)."""
     import pandas as pd
 
-    from pipeline.atomic import atomic_path
+    from pipeline.atomic import atomic_path, sweep_temporaries
     from pipeline.report import claim_checks, paired_differences, render_report
     from pipeline.rollout_figures import write_figures
 
     t0 = time.perf_counter()
     out = cfg.out_dir()
     out.mkdir(parents=True, exist_ok=True)
+    sweep_temporaries(out)  # what a killed evaluation left unrenamed (outputs are rewritten whole below)
     students = load_students(cfg)
-    results = {split: evaluate_split(cfg, split, students, log) for split in cfg.splits}
+    results = {}
+    for split in cfg.splits:
+        results[split] = evaluate_split(cfg, split, students, log, progress)
+        fault_point("evaluate:after-split")
     profile = runtime_of(cfg, students)
     records = [r for res in results.values() for r in res.records]
     raw, table = pd.DataFrame.from_records(records), aggregate(records)
     paired, claims = paired_differences(raw), claim_checks(raw)
     write_tables(out, raw, table, paired, claims)
+    fault_point("evaluate:tables-written")
     samples = {split: res.sample for split, res in results.items() if res.sample is not None}
     figures = write_figures(table, samples, out, windows=raw) if cfg.pictures else []
     report = render_report(table, cfg, figures=[f.relative_to(out) for f in figures], runtime=profile, command=command,
                            meta={k: v.meta for k, v in results.items()}, paired=paired, claims=claims)
-    with atomic_path(out / "report.md") as tmp:
+    fault_point("evaluate:figures-written")
+    with atomic_path(out / "report.md", fault="evaluate:report") as tmp:  # written last: the run is whole
         tmp.write_text(report)
     log(f"evaluate-rollouts: {len(raw)} window values, {len(table)} table rows in {time.perf_counter() - t0:.1f} s -> {out}")
     return {"out": str(out), "report": str(out / "report.md"), "results": str(out / "results.parquet"),
@@ -469,11 +481,11 @@ def evaluate_rollouts(cfg: EvalConfig, log=print, command: str | None = None) ->
             "warnings": [w for res in results.values() for w in res.warnings]}
 
 
-def run_evaluation(cfg: EvalConfig, log=print, command: str | None = None) -> dict:
+def run_evaluation(cfg: EvalConfig, log=print, command: str | None = None, progress: bool = False) -> dict:
     """The stage the command and the flow run: one evaluation of ``cfg``'s splits, or with ``cfg.zeroshot``
     every zero-shot dataset present, each by its protocol, and their combined table."""
     if cfg.zeroshot:
         from pipeline.zeroshot import evaluate_zeroshot
 
-        return evaluate_zeroshot(cfg, log=log, command=command)
-    return evaluate_rollouts(cfg, log=log, command=command)
+        return evaluate_zeroshot(cfg, log=log, command=command, progress=progress)
+    return evaluate_rollouts(cfg, log=log, command=command, progress=progress)

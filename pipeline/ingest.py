@@ -220,6 +220,7 @@ def _ingest_splits(cfg: IngestConfig, target: _Target, cache_dir: Path, log) -> 
             log(f"ingest {dataset}/{split}: up to date, no work ({s.frames} frames)")
             summary.splits.append(s)
             continue
+        log(f"ingest {dataset}/{split}: scanning {target.root} ...")  # a large split takes minutes
         s = _build_split(target, split, fp, out)
         record["splits"][split] = asdict(s)
         # Record each finished split at once, so a crash later does not redo it.

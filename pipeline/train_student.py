@@ -378,11 +378,13 @@ def launch_torchrun(cfg: StudentTrainConfig, nproc: int, log=print) -> dict:
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
            "-m", "pipeline.train_student", "--config", f.name]
     log("launching: " + " ".join(cmd))
-    proc = subprocess.run(cmd, check=False, capture_output=True, text=True,
+    # The ranks' stderr (rank 0's progress bar, torchrun's messages, tracebacks) goes straight to ours as it is
+    # written; stdout is kept for the summary line rank 0 prints last.
+    proc = subprocess.run(cmd, check=False, stdout=subprocess.PIPE, text=True,
                           cwd=Path(__file__).resolve().parents[1])
     os.unlink(f.name)
     if proc.returncode:
-        raise RuntimeError(f"torchrun failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+        raise RuntimeError(f"torchrun failed ({proc.returncode}); its ranks' messages are above")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -425,7 +427,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="train one student from a JSON StudentTrainConfig (torchrun-ready)")
     p.add_argument("--config", required=True, help="JSON file with StudentTrainConfig fields")
     args = p.parse_args(argv)
-    r = train_student(config_from_json(args.config), progress=os.environ.get("RANK", "0") == "0")
+    rank0 = os.environ.get("RANK", "0") == "0"
+    # Messages to stderr, which the launcher passes through as they come; stdout holds only the summary line.
+    r = train_student(config_from_json(args.config), progress=rank0,
+                      log=(lambda *a: print(*a, file=sys.stderr, flush=True)) if rank0 else (lambda *_: None))
     if dist.is_initialized():
         dist.destroy_process_group()
     if r["rank"] == 0:

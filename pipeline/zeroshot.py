@@ -94,7 +94,7 @@ def protocol_config(cfg: EvalConfig, p: Protocol, out: Path) -> EvalConfig:
                                out=str(out / f"{p.dataset}-{p.split}"))
 
 
-def evaluate_zeroshot(cfg: EvalConfig, log=print, command: str | None = None) -> dict:
+def evaluate_zeroshot(cfg: EvalConfig, log=print, command: str | None = None, progress: bool = False) -> dict:
     """Evaluate every zero-shot split present (``cfg.dataset`` / ``splits`` / ``horizons`` / ``anchor`` /
     ``depth_crop`` are the protocols'); write the combined tables and report. Returns their paths, the
     per-split results and the skipped candidates."""
@@ -112,7 +112,8 @@ def evaluate_zeroshot(cfg: EvalConfig, log=print, command: str | None = None) ->
                               f"token store of teacher {weights_path(cfg.teacher_weights).name}; ingest and "
                               "extract one of " + ", ".join(f"{p.dataset}/{p.split}" for p in PROTOCOLS))
     out.mkdir(parents=True, exist_ok=True)
-    runs = {(p.dataset, p.split): evaluate_rollouts(protocol_config(cfg, p, out), log=log) for p in found}
+    runs = {(p.dataset, p.split): evaluate_rollouts(protocol_config(cfg, p, out), log=log, progress=progress)
+            for p in found}
     windows = pd.concat([pd.read_parquet(Path(r["out"]) / "windows.parquet") for r in runs.values()],
                         ignore_index=True)
     paired = pd.concat([pd.read_csv(r["paired"]) for r in runs.values()], ignore_index=True)

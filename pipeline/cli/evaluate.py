@@ -26,7 +26,8 @@ def _evaluate(args) -> int:
     if cfg.zeroshot:  # the protocols choose the splits; the default tag names no folder of a zero-shot run
         given = (("zeroshot", ""),) + ((("tag", cfg.tag),) if cfg.tag != EvalConfig.tag else ())
     cmd = "fr3d evaluate " + " ".join(f"--{k} {v}".strip() for k, v in given)
-    r = run_evaluation(cfg, log=print if args.verbose else (lambda *_: None), command=cmd)
+    r = run_evaluation(cfg, log=print if args.verbose else (lambda *_: None), command=cmd,
+                       progress=not args.no_progress)
     for s in r.get("skipped", []):  # a zero-shot candidate that is absent: one line each, always
         print(s.line())
     for line in r["warnings"]:  # a diverged method: always said, whatever the verbosity
@@ -62,4 +63,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizons", nargs="+", default=None,
                    help="seconds (e.g. 0.2 1.0 2.0) or frames:1,3,5 (default: the paper's by frame rate)")
     p.add_argument("--verbose", action="store_true", help="a line per sequence")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (one per split, over its sequences)")
     p.set_defaults(func=_evaluate)

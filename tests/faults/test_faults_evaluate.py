@@ -8,6 +8,10 @@ vanished), so a diverged method was scored on whatever was left of it.
 from __future__ import annotations
 
 import os
+import shutil
+import signal
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -20,6 +24,7 @@ from cache_schema.errors import ValidationError
 from fr3d_core.student.checkpoint import save_student
 from fr3d_core.student.config import StudentConfig
 from fr3d_core.student.model import Forecaster
+from pipeline.atomic import TMP_SUFFIX
 from pipeline.evaluate import EvalConfig, evaluate_rollouts
 from pipeline.extract import ExtractConfig, extract_tokens
 from pipeline.ingest import ingest_frames, manifest_path
@@ -100,3 +105,69 @@ def test_a_diverged_student_is_marked_not_quietly_scored(waymo_store, tmp_path, 
     err = [x for x in capsys.readouterr().err.splitlines() if "fr3d evaluate" in x]
     assert len(err) == 1 and str(nan) in err[0] and "non-finite" in err[0] and "Traceback" not in err[0]
     assert np.isfinite(frac.values).all()
+
+
+# ------------------------------------------------------------------------------------------ kill points
+
+EVAL_TIMEOUT_S = 300  # a child evaluation of the 6-frame segment takes seconds; this only bounds a hang
+EVAL_KILLS = ["evaluate:after-split", "evaluate:table-before-rename:3", "evaluate:tables-written",
+              "evaluate:figures-written", "evaluate:report-before-rename"]
+
+
+def _evaluate_child(weights, student, out, fault: str | None = None) -> subprocess.CompletedProcess:
+    """``fr3d evaluate`` of the segment and a tiny student in a child process (this test's $FR3D_DATA /
+    $FR3D_CACHE), killed at ``fault`` if given; pictures on, so the PNGs are compared too."""
+    env = {**os.environ, "FR3D_FAULT_AT": fault or ""}
+    args = ["evaluate", "--dataset", "waymo", "--splits", "validation", "--teacher-weights", str(weights),
+            "--student", f"A6={student}",
+            "--horizons", "frames:1", "--stride", "1", "--no-runtime", "--no-progress", "--out", str(out)]
+    return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], env=env, capture_output=True, text=True,
+                          timeout=EVAL_TIMEOUT_S, check=False)
+
+
+def _outputs(out) -> dict[str, bytes]:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def evaluate_reference(waymo_store, tmp_path):
+    """(teacher weights, student, output folder, the files of an uninterrupted evaluation), the folder emptied
+    again."""
+    weights, _ = waymo_store
+    attrs = TS.validate_token_store(resolve_stores(("waymo/validation",), str(weights))[0])
+    tc, (H, W) = attrs["teacher_config"], attrs["input_size"]
+    torch.manual_seed(0)
+    model = Forecaster(StudentConfig(pose_dim=tc["dec_dim"], spatial_dim=tc["enc_dim"] + 3 * tc["dec_dim"],
+                                     grid=(H // 16, W // 16), **TINY))
+    student = tmp_path / "student.safetensors"
+    save_student(model, student, {"variant": "A6", "teacher_weights_sha256": attrs["weights_sha256"]})
+    out = tmp_path / "eval-kill"
+    done = _evaluate_child(weights, student, out)
+    assert done.returncode == 0, done.stderr[-2000:]
+    reference = _outputs(out)
+    assert {"report.md", "results.csv", "windows.parquet", "paired.csv", "claims.csv"} <= set(reference)
+    assert any(name.endswith(".png") for name in reference)
+    shutil.rmtree(out)
+    return weights, student, out, reference
+
+
+@pytest.mark.parametrize("fault", EVAL_KILLS, ids=[f.split(":", 1)[1] for f in EVAL_KILLS])
+def test_a_killed_evaluation_then_a_rerun_equals_an_uninterrupted_one(evaluate_reference, fault, request):
+    """Killed (SIGKILL) at each point, an evaluation leaves no half-written file under a final name and no
+    report.md before everything else is written; the rerun's files equal an uninterrupted run's byte for
+    byte."""
+    request.applymarker(pytest.mark.kill_point("evaluate", fault.split(":", 1)[1]))
+    if fault != EVAL_KILLS[-1]:
+        request.applymarker(pytest.mark.exhaustive)
+        if os.environ.get("FR3D_FAULTS") != "full":
+            pytest.skip("exhaustive fault case: run with FR3D_FAULTS=full")
+    weights, student, out, reference = evaluate_reference
+    killed = _evaluate_child(weights, student, out, fault)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    left = _outputs(out) if out.exists() else {}
+    assert "report.md" not in left  # the report is written last: a folder without it is an unfinished run
+    for name, data in left.items():
+        if not name.endswith(TMP_SUFFIX):  # a temporary the kill left is swept by the rerun (checked below)
+            assert data == reference[name], name  # whatever has its final name is whole
+    assert _evaluate_child(weights, student, out).returncode == 0
+    assert _outputs(out) == reference

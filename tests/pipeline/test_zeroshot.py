@@ -63,7 +63,10 @@ def test_zeroshot_on_real_layout_datasets_end_to_end(real_datasets, tmp_path, ca
     out = tmp_path / "zs"
     assert main(["evaluate", "--zeroshot", "--student", f"A6={student}", "--teacher-weights", str(weights),
                  "--no-runtime", "--no-pictures", "--out", str(out)]) == 0
-    stdout = capsys.readouterr().out.splitlines()
+    captured = capsys.readouterr()
+    stdout = captured.out.splitlines()
+    for dataset, split in EXPECTED:  # without --verbose, a progress bar per split says what is running
+        assert f"evaluate {dataset}/{split}:" in captured.err, (dataset, split)
     skipped = [x for x in stdout if x.startswith("zero-shot: skipped")]
     absent = {(p.dataset, p.split) for p in PROTOCOLS} - set(EXPECTED)
     assert len(skipped) == len(absent) == 5

@@ -41,8 +41,9 @@ def test_a_killed_rank_restarts_and_resumes_from_the_last_checkpoint(stores, tmp
             os.killpg(proc.pid, signal.SIGKILL)
             proc.communicate()
     assert proc.returncode == 0, err[-3000:]
-    assert "resuming from step 4" in out  # the restarted ranks resumed from the last checkpoint
-    summary = json.loads(out.strip().splitlines()[-1])
+    assert "resuming from step 4" in err  # the restarted ranks resumed from the last checkpoint
+    summary = json.loads(out.strip().splitlines()[-1])  # stdout holds only rank 0's summary line
+    assert len(out.strip().splitlines()) == 1
     assert summary["world"] == 2
     single = ts.train_student(_cfg(stores, tmp_path / "single", steps=6, batch=4, checkpoint_every=2),
                               progress=False, log=lambda *_: None)
