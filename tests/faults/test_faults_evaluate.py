@@ -52,6 +52,21 @@ def _cfg(weights, tmp_path, **kw):
                       stride=1, pictures=False, runtime=False, out=str(tmp_path / "eval"), **kw)
 
 
+def _tiny_student(weights, path, nan: bool = False):
+    """A tiny A6 sized for the segment's store (seeded; every weight NaN with ``nan``), saved at ``path``."""
+    attrs = TS.validate_token_store(resolve_stores(("waymo/validation",), str(weights))[0])
+    tc, (H, W) = attrs["teacher_config"], attrs["input_size"]
+    torch.manual_seed(0)
+    model = Forecaster(StudentConfig(pose_dim=tc["dec_dim"], spatial_dim=tc["enc_dim"] + 3 * tc["dec_dim"],
+                                     grid=(H // 16, W // 16), **TINY))
+    if nan:
+        with torch.no_grad():
+            for p in model.parameters():
+                p.fill_(float("nan"))
+    save_student(model, path, {"variant": "A6", "teacher_weights_sha256": attrs["weights_sha256"]})
+    return path
+
+
 @pytest.mark.bad_input("token store of an older manifest")
 def test_a_store_of_an_older_manifest_is_refused(waymo_store, tmp_path):
     weights, root = waymo_store
@@ -75,16 +90,7 @@ def test_a_diverged_student_is_marked_not_quietly_scored(waymo_store, tmp_path, 
     from flows.cli import main
 
     weights, _ = waymo_store
-    attrs = TS.validate_token_store(resolve_stores(("waymo/validation",), str(weights))[0])
-    tc, (H, W) = attrs["teacher_config"], attrs["input_size"]
-    torch.manual_seed(0)
-    model = Forecaster(StudentConfig(pose_dim=tc["dec_dim"], spatial_dim=tc["enc_dim"] + 3 * tc["dec_dim"],
-                                     grid=(H // 16, W // 16), **TINY))
-    with torch.no_grad():
-        for p in model.parameters():
-            p.fill_(float("nan"))
-    nan = tmp_path / "nan-student.safetensors"
-    save_student(model, nan, {"variant": "A6", "teacher_weights_sha256": attrs["weights_sha256"]})
+    nan = _tiny_student(weights, tmp_path / "nan-student.safetensors", nan=True)
 
     r = evaluate_rollouts(_cfg(weights, tmp_path, students={"A6": str(nan)}, baselines=("oracle", "copy-last")),
                           log=lambda *_: None)
@@ -134,13 +140,7 @@ def evaluate_reference(waymo_store, tmp_path):
     """(teacher weights, student, output folder, the files of an uninterrupted evaluation), the folder emptied
     again."""
     weights, _ = waymo_store
-    attrs = TS.validate_token_store(resolve_stores(("waymo/validation",), str(weights))[0])
-    tc, (H, W) = attrs["teacher_config"], attrs["input_size"]
-    torch.manual_seed(0)
-    model = Forecaster(StudentConfig(pose_dim=tc["dec_dim"], spatial_dim=tc["enc_dim"] + 3 * tc["dec_dim"],
-                                     grid=(H // 16, W // 16), **TINY))
-    student = tmp_path / "student.safetensors"
-    save_student(model, student, {"variant": "A6", "teacher_weights_sha256": attrs["weights_sha256"]})
+    student = _tiny_student(weights, tmp_path / "student.safetensors")
     out = tmp_path / "eval-kill"
     done = _evaluate_child(weights, student, out)
     assert done.returncode == 0, done.stderr[-2000:]
