@@ -7,6 +7,12 @@ from __future__ import annotations
 import argparse
 
 
+def add_horizons_argument(p: argparse.ArgumentParser) -> None:
+    """``--horizons``, which :func:`parse_horizons` reads (the configs' ``horizons`` field has no plain flag)."""
+    p.add_argument("--horizons", nargs="+", default=None,
+                   help="seconds (e.g. 0.2 1.0 2.0) or frames:1,3,5 (default: the paper's by frame rate)")
+
+
 def parse_horizons(values: list[str] | None):
     """``--horizons 0.2 1.0`` -> seconds; ``--horizons frames:1,3,5`` -> the frame spec; none -> None."""
     if not values:
@@ -60,8 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_config_arguments(p, EvalConfig, skip=("horizons",), metavars={"students": "NAME=WEIGHTS"},
                          aliases={"students": ["--student"]}, choices={"depth_crop": DEPTH_CROPS})
-    p.add_argument("--horizons", nargs="+", default=None,
-                   help="seconds (e.g. 0.2 1.0 2.0) or frames:1,3,5 (default: the paper's by frame rate)")
+    add_horizons_argument(p)
     p.add_argument("--verbose", action="store_true", help="a line per sequence")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (one per split, over its sequences)")
     p.set_defaults(func=_evaluate)

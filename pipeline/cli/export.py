@@ -23,6 +23,7 @@ def _export(args) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline import export
     from pipeline.cli.config_args import add_config_arguments
+    from pipeline.cli.evaluate import add_horizons_argument
 
     p = sub.add_parser(
         "export",
@@ -31,6 +32,5 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_config_arguments(p, export.ExportConfig, skip=("horizons",))
-    p.add_argument("--horizons", nargs="+", default=None,
-                   help="seconds (e.g. 0.2 1.0 2.0) or frames:1,3,5 (default: the paper's by frame rate)")
+    add_horizons_argument(p)
     p.set_defaults(func=_export)
