@@ -58,10 +58,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 bench: $(STAMP)
-	$(BIN)/python bench/render.py
-	$(BIN)/python bench/extract.py
-	$(BIN)/python bench/train.py
-	$(BIN)/python bench/rollout.py
+	$(BIN)/python bench/run.py
+
+bench-full: $(STAMP)
+	$(BIN)/python bench/run.py --full
 
 # Resolve requirements.lock from pyproject.toml (dependencies and the test and notebook extras) with uv.
 # Versions already in the lock are kept while they still satisfy pyproject.toml; to move them:

@@ -1,17 +1,22 @@
 """Renderer throughput at the default resolution: frames/s of render_frame alone and of the full stage.
 
-Run: ``make bench`` or ``.venv/bin/python bench/render.py [--frames N]``. Prints measured figures only.
+Run: ``make bench`` or ``.venv/bin/python bench/render.py [--frames N]``. Prints a table of measured figures
+(bench/report.py; the rows are appended to ``$FR3D_CACHE/bench/bench.csv``).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from fr3d_core.synthetic import default_world, make_scenario, render_frame
-from pipeline.render import RenderConfig, render_world
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.report import Report  # noqa: E402
+from fr3d_core.synthetic import default_world, make_scenario, render_frame  # noqa: E402
+from pipeline.render import RenderConfig, render_world  # noqa: E402
 
 
 def main() -> None:
@@ -34,8 +39,12 @@ def main() -> None:
             t_render += time.perf_counter() - t0
             n += 1
         i += 1
-    print(f"render_frame {spec.camera.width}x{spec.camera.height}, 1 process: {n / t_render:.1f} frames/s "
-          f"({1000 * t_render / n:.1f} ms/frame; scenario setup {1000 * t_scene / i:.1f} ms/sequence)")
+    size = f"{spec.camera.width}x{spec.camera.height}"
+    rep = Report("render", f"synthetic renderer at {size}")
+    alone = n / t_render
+    rep.row("render_frame, 1 process", alone, "frames/s",
+            note=f"{1000 * t_render / n:.1f} ms/frame; scenario setup {1000 * t_scene / i:.1f} ms/sequence")
+    stage = {}
 
     with tempfile.TemporaryDirectory() as tmp:
         for workers in (1, 2):
@@ -44,8 +53,11 @@ def main() -> None:
             s = render_world(RenderConfig(world="default", scale=args.scale, splits=("train",), workers=workers,
                                           out=out), progress=False, log=lambda *_: None)
             dt = time.perf_counter() - t0
-            print(f"render stage (PNG writing included), {workers} worker(s): {s.frames_rendered / dt:.1f} frames/s "
-                  f"({s.frames_rendered} frames in {dt:.1f} s)")
+            stage[workers] = s.frames_rendered / dt
+            vs = ("render_frame alone", alone) if workers == 1 else ("1 worker", stage[1])
+            rep.row(f"render stage (PNG writing included), {workers} worker(s)", stage[workers], "frames/s",
+                    vs=vs, note=f"{s.frames_rendered} frames in {dt:.1f} s")
+    rep.finish()
 
 
 if __name__ == "__main__":

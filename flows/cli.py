@@ -12,7 +12,11 @@ def _demo(args) -> int:
     from flows.demo import demo_flow
     from flows.shutdown import stop_temporary_server
     from pipeline.ingest import IngestSummary, SplitIngest
+    from pipeline.machine import machine_description, matmul_gflops
 
+    # These machines vary ~1.7x from day to day: the yardstick first, so every wall time below can be read
+    # against it (docs/performance.md).
+    print(f"machine: {machine_description()['summary']}; dense fp32 matmul {matmul_gflops():.0f} GFLOP/s", flush=True)
     try:
         result = demo_flow(scale=args.scale, workers=args.workers)
     finally:

@@ -1,8 +1,9 @@
 """Flow ``fr3d-demo``: the main job on the embedded default, stage after stage.
 
 render the default synthetic world -> ingest it -> extract teacher tokens of every split with the shipped
-small teacher -> train the demo students (CUT3R-Foresight A2 and FR3D A6) -> evaluate rollouts on val
-(``make eval``) and on the zero-shot splits (``make eval-zeroshot``) -> one combined report.
+small teacher (every split on one local Dask cluster: its workers start once, not once per split) -> train
+the demo students (CUT3R-Foresight A2 and FR3D A6) -> evaluate rollouts on val (``make eval``) and on the
+zero-shot splits (``make eval-zeroshot``) -> one combined report.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from prefect import flow, get_run_logger
 from flows.data import ingest_frames_flow, render_world_flow
 from flows.evaluate import evaluate_rollouts_flow
 from flows.student import train_student_flow
-from flows.tokens import extract_tokens_flow
+from flows.tokens import extract_tokens_flow, local_cluster
 from pipeline.report import combine_reports
 
 DEMO_SPLITS = ("train", "val", "zs-wide", "zs-12hz")
@@ -25,7 +26,11 @@ def demo_flow(scale: float = 1.0, workers: int = 2, variants: list[str] | None =
     logger = get_run_logger()
     render = render_world_flow(world="default", scale=scale, workers=workers)
     ingest = ingest_frames_flow(dataset="synthetic", root=render["out"], splits=list(DEMO_SPLITS))
-    stores = [extract_tokens_flow(dataset="synthetic", split=s, workers=workers) for s in DEMO_SPLITS]
+    # overwrite: the demo owns its cache, so a store an older version left (another codec or teacher) is
+    # rebuilt rather than refused; a store of the current settings is still reused or resumed.
+    with local_cluster(workers) as scheduler:  # one cluster for every split, closed before training
+        stores = [extract_tokens_flow(dataset="synthetic", split=s, workers=workers, scheduler=scheduler,
+                                      overwrite=True) for s in DEMO_SPLITS]
     students = train_student_flow(variants=list(variants or DEMO_VARIANTS), schedule="demo")
     val = evaluate_rollouts_flow(splits=["val"], tag="val")
     zs = evaluate_rollouts_flow(splits=list(ZERO_SHOT), tag="zeroshot", runtime=False)

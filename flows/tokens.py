@@ -5,7 +5,11 @@ it makes the same store and returns the same summary as ``fr3d extract``. Its pa
 ``ExtractConfig`` with the same defaults. The task runner is a ``DaskTaskRunner`` over a LocalCluster
 (``workers`` processes, one thread each) or, when ``scheduler`` is given, an existing Dask scheduler, which
 is how a user spreads extraction over many machines or GPUs. Tasks receive the store path and a sequence
-index, never tensors.
+index, never tensors. A worker runs one task at a time with one torch thread (or a GPU), so the task
+decodes its frames ahead of the teacher and writes its tokens behind it in threads of its own
+(``extract_sequence``) where a core is left free, instead of leaving the teacher idle meanwhile. Several
+runs can share one cluster: ``local_cluster`` gives the address for their ``scheduler`` (the demo extracts
+its four splits on one, instead of starting workers four times).
 
 One run at a time per store: the flow holds the store's lock (``pipeline.locks``) from planning to the end
 of finalising, like ``fr3d extract`` does, so a deployment run next to a CLI run (or a second deployment
@@ -16,7 +20,9 @@ retries the task elsewhere and the sequence is written again (it is complete onl
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import asdict
 
 from prefect import flow, get_run_logger, task, unmapped
@@ -51,6 +57,21 @@ def _worker_env() -> dict[str, str]:
         server = SubprocessASGIServer()  # the running temporary server of this process, if any
         url = server.api_url if server.server_process is not None else None
     return {"PREFECT_API_URL": url} if url else {}
+
+
+@contextlib.contextmanager
+def local_cluster(workers: int) -> Iterator[str]:
+    """One local Dask cluster for several runs of the flow (the demo's splits), as ``extract_tokens_flow``
+    would make per run: yields its scheduler's address for their ``scheduler``, closed on exit (also on an
+    error). Its workers start (and import torch) once instead of once per split, and use this process's
+    Prefect API; enter it inside a flow, where that API is known."""
+    from distributed import LocalCluster
+
+    cluster = LocalCluster(**local_cluster_kwargs(workers), env=_worker_env())
+    try:
+        yield cluster.scheduler_address
+    finally:
+        cluster.close()
 
 
 def _runner(cfg: ExtractConfig) -> DaskTaskRunner:

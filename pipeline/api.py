@@ -8,7 +8,7 @@ teacher, and joined to the manifest rows (RGB, ground truth) its frames came fro
     gt = api.ground_truth(seq.isel(frame=[5, 9]))        # rgb, depth, motion, K, c2w at the teacher's input size
     api.manifest_rows(seq)                               # the manifest rows of those frames (pandas)
 
-A store is found by dataset and split, never by globbing its ``<preset>-<sha12>/<H>x<W>.zarr`` path, and its
+A store is found by dataset and split, never by globbing its ``<preset>-<sha12>/<H>x<W>-<codec>.zarr`` path, and its
 teacher by the hash of its weights (:func:`pipeline.stores.store_teacher`), so a moved cache still decodes.
 xarray is the ``notebook`` extra's; nothing else in the pipeline imports this module.
 """

@@ -174,8 +174,10 @@ class SplitSource:
     device: torch.device
 
     @classmethod
-    def open(cls, cfg: EvalConfig, split: str) -> SplitSource:
-        store = resolve_stores((f"{cfg.dataset}/{split}",), cfg.teacher_weights)[0]
+    def open(cls, cfg: EvalConfig, split: str, store: Path | None = None) -> SplitSource:
+        """``store``: an explicit ``.zarr`` store of that split (None: the split's store of the teacher)."""
+        store = Path(store) if store is not None else resolve_stores((f"{cfg.dataset}/{split}",),
+                                                                     cfg.teacher_weights)[0]
         attrs = TS.validate_token_store(store)
         table = load_manifest(cfg.dataset, split)
         check_fingerprint(store, attrs, table, cfg.dataset, split)
@@ -371,12 +373,13 @@ class SplitResult:
 
 
 def evaluate_split(cfg: EvalConfig, split: str, students: list[StudentMethod], log=print,
-                   progress: bool = False) -> SplitResult:
+                   progress: bool = False, store: Path | None = None) -> SplitResult:
     """Per-window metric records of every method on one split, and a sample window for the pictures
-    (``progress``: a bar over the split's sequences)."""
+    (``progress``: a bar over the split's sequences; ``store``: an explicit token store of the split, e.g.
+    one re-encoded by ``fr3d cache study``)."""
     from tqdm import tqdm
 
-    src = SplitSource.open(cfg, split)
+    src = SplitSource.open(cfg, split, store)
     step_s = check_students(students, cfg, src.attrs, src.store)
     methods = methods_in_run_order(cfg, students)
     context = students[0].model.config.context if students else 4

@@ -1,6 +1,6 @@
 """The ``extract-tokens`` stage: run the frozen teacher over a manifest split into a Zarr token store.
 
-Store: ``$FR3D_CACHE/tokens/<dataset>/<split>/<teacher preset>-<weights sha[:12]>/<H>x<W>.zarr`` (layout
+Store: ``$FR3D_CACHE/tokens/<dataset>/<split>/<teacher preset>-<weights sha[:12]>/<H>x<W>-<codec>.zarr`` (layout
 in ``cache_schema.token_store``). One orchestration in three steps, which the ``fr3d extract`` command
 (:func:`extract_tokens`) and the Prefect flow (``flows/tokens.py``) both call:
 
@@ -11,7 +11,12 @@ in ``cache_schema.token_store``). One orchestration in three steps, which the ``
 * :func:`extract_sequence`: a worker's unit of work. The teacher steps through one sequence's frames (state
   and pose memory carried), the spatial tokens go to their one-frame chunks, the pose tokens to a staging
   array with one-frame chunks (so concurrent writers of different sequences never share a chunk), and the
-  sequence's completion flag is written last;
+  sequence's completion flag is written last. Where a core is free while the teacher runs (a GPU teacher,
+  or fewer torch threads than cores: Dask workers), PNG decoding (a reader thread, a batch or two ahead,
+  in process also the next sequence's) and the Zarr writes (a writer thread, a batch behind) overlap it
+  instead of adding to its time, as both release the GIL for their heavy part. A CPU teacher on every core
+  runs them in line: there the threads measured slower, taking CPU and the GIL from its step loop. The flag
+  waits for the writer, so a flagged sequence is whole;
 * :func:`finalize_extraction`: once every sequence is complete, :func:`finalize_store` (one writer) copies
   the poses into their 1024-frame chunks and consolidates the metadata; then the summary with sizes and
   the compression ratio. Finalising is safe to repeat after a kill at any point of it.
@@ -29,9 +34,12 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import functools
 import json
 import os
+import queue
 import shutil
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -45,31 +53,76 @@ from zarr.codecs import BloscCodec, ZstdCodec
 
 import cache_schema.token_store as TS
 from cache_schema import constants as C
+from cache_schema.codecs import Float16BitRound, Uint8Quantize
 from cache_schema.errors import ValidationError
 from fr3d_core.teacher.tokens import EncodedFrame
-from pipeline import paths
 from pipeline.atomic import TMP_SUFFIX, atomic_path
 from pipeline.devices import exact_fp32, resolve_device
 from pipeline.faults import fault_point
 from pipeline.frames import load_sequences, sequence_ids, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest, manifest_path
 from pipeline.locks import hold_lock
-from pipeline.stores import TeacherIdentity, frozen_teacher, input_crop, teacher_identity, weights_path
+from pipeline.stores import (
+    TeacherIdentity,
+    frozen_teacher,
+    input_crop,
+    store_path,
+    teacher_identity,
+    weights_path,
+)
 
 POSE_STAGING = "_pose_staging"
 ENCODE_BATCH = 16  # frames encoded at once; fixed so reruns reproduce the same numerics
 
+
+def _blosc_zstd3_bitshuffle():
+    return BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
+
+
+# Codec name (the store's "codec" attribute, part of its key) -> the ``create_array`` keyword arguments of the
+# spatial tokens (serializer / filters / compressors), given the store's ``channel_groups`` attribute (only
+# "q8-groups" uses it). The lossless ones (the first six) are lossless for the pose array too; the lossy ones
+# apply to the spatial tokens only: the pose array (96 values a frame, 0.2 % of the bytes) stays lossless with
+# blosc zstd bitshuffle (:func:`pose_codec_kwargs`). Lossy codecs are cache_schema.codecs's; ratios and their
+# effect on decoded depth and on FR3D's forecasts: `fr3d cache study` (docs in pipeline/cache_study.py).
 CODECS = {
-    "none": lambda: None,
-    "zstd1": lambda: ZstdCodec(level=1),
-    "zstd3": lambda: ZstdCodec(level=3),
-    "lz4-bitshuffle": lambda: BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"),
-    "blosc-zstd3-shuffle": lambda: BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"),
-    "blosc-zstd3-bitshuffle": lambda: BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle"),
+    "none": lambda groups=None: {"compressors": None},
+    "zstd1": lambda groups=None: {"compressors": ZstdCodec(level=1)},
+    "zstd3": lambda groups=None: {"compressors": ZstdCodec(level=3)},
+    "lz4-bitshuffle": lambda groups=None: {"compressors": BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")},
+    "blosc-zstd3-shuffle": lambda groups=None: {"compressors": BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")},
+    "blosc-zstd3-bitshuffle": lambda groups=None: {"compressors": _blosc_zstd3_bitshuffle()},
+    # float16 mantissa rounded to k of its 10 bits (relative error <= 2^-(k+1)), then blosc zstd bitshuffle
+    **{f"bitround-k{k}": (lambda groups=None, k=k: {"filters": Float16BitRound(keepbits=k),
+                                                     "compressors": _blosc_zstd3_bitshuffle()})
+       for k in (7, 5, 4, 3)},
+    # 8-bit codes per frame and channel (error <= (max - min) / 510 of the channel in that frame); the codes
+    # fill their 8 bits, blosc zstd bitshuffle after it measured 0.4 % smaller than zstd or none
+    "q8": lambda groups=None: {"serializer": Uint8Quantize(), "compressors": _blosc_zstd3_bitshuffle()},
+    # 8-bit codes per frame and channel group (encoder, each decoder hook): coarser, but zstd after it
+    # shrinks the codes of narrow channels
+    "q8-groups": lambda groups=None: {"serializer": Uint8Quantize(channel_groups=sorted(groups.values())
+                                                                  if groups else None),
+                                      "compressors": ZstdCodec(level=3)},
 }
-# Chosen by bench/extract.py on the shipped teacher's tokens: best ratio (1.11 vs 1.06 for zstd1) at about
-# the same write speed; extraction is bound by the teacher, not the codec.
-DEFAULT_CODEC = "blosc-zstd3-bitshuffle"
+LOSSY_CODECS = frozenset(n for n in CODECS if n.startswith(("bitround-", "q8")))
+
+
+def codec_kwargs(name: str, channel_groups: dict | None = None) -> dict:
+    """The ``create_array`` keyword arguments (serializer / filters / compressors) of the spatial tokens of a
+    store of codec ``name`` (``channel_groups``: the store's attribute of that name)."""
+    return CODECS[name](channel_groups)
+
+
+def pose_codec_kwargs(name: str) -> dict:
+    """The pose arrays' keyword arguments: the codec's own if lossless, else lossless blosc zstd bitshuffle."""
+    return {"compressors": _blosc_zstd3_bitshuffle()} if name in LOSSY_CODECS else CODECS[name]()
+
+
+# The smallest codec within 1 % of the lossless store's decoded-depth AbsRel and FR3D forecast AbsRel at
+# 1.0 s (`fr3d cache study`, docs/cache.md): 2.3x smaller than raw float16, where the best lossless one
+# (blosc-zstd3-bitshuffle) gives 1.11x.
+DEFAULT_CODEC = "q8-groups"
 
 
 class StaleStoreError(ValidationError):
@@ -172,6 +225,15 @@ def _code_version() -> str:
         return "unknown"
 
 
+def channel_groups(tcfg) -> dict[str, list[int]]:
+    """The spatial channels' groups, [start, stop) each: the encoder, then each decoder hook's block. A config
+    that hooks one block twice (the micro test teacher) still gets a name per range: q8-groups needs them all."""
+    names = [f"decoder_block_{b}" for b in tcfg.hooks[1:]]
+    names = [n if names.count(n) == 1 else f"{n}_hook_{i + 1}" for i, n in enumerate(names)]
+    return {"encoder": [0, tcfg.enc_dim], **{n: [tcfg.enc_dim + i * tcfg.dec_dim, tcfg.enc_dim + (i + 1) * tcfg.dec_dim]
+                                             for i, n in enumerate(names)}}
+
+
 def _store_attrs(cfg: ExtractConfig, ident: TeacherIdentity, table) -> dict:
     """The attributes a store of these settings has (``TS.STORE_KEY_ATTRS`` among them), as stored."""
     tcfg = ident.config
@@ -189,10 +251,7 @@ def _store_attrs(cfg: ExtractConfig, ident: TeacherIdentity, table) -> dict:
         "normalisation": "rgb / 127.5 - 1 (CUT3R: mean 0.5, std 0.5)",
         "manifest_fingerprint": (table.schema.metadata or {}).get(C.META_FINGERPRINT, b"").decode(),
         "codec": cfg.codec,
-        "channel_groups": {"encoder": [0, tcfg.enc_dim],
-                           **{f"decoder_block_{b}": [tcfg.enc_dim + i * tcfg.dec_dim,
-                                                     tcfg.enc_dim + (i + 1) * tcfg.dec_dim]
-                              for i, b in enumerate(tcfg.hooks[1:])}},
+        "channel_groups": channel_groups(tcfg),
     }
     return json.loads(json.dumps(attrs))  # as stored: tuples become lists, so comparisons are like for like
 
@@ -217,10 +276,8 @@ def plan_store(cfg: ExtractConfig) -> tuple[Path, dict, list[dict]]:
 
     The teacher is identified by its memoised identity, so planning builds no teacher for known weights."""
     table = load_manifest(cfg.dataset, cfg.split)
-    ident = teacher_identity(cfg.weights)
-    attrs = _store_attrs(cfg, ident, table)
-    H, W = attrs["input_size"]
-    path = paths.tokens_dir() / cfg.dataset / cfg.split / ident.store_name / f"{H}x{W}.zarr"
+    attrs = _store_attrs(cfg, teacher_identity(cfg.weights), table)
+    path = store_path(cfg.dataset, cfg.split, cfg.weights, cfg.long_side, cfg.codec)
     return path, attrs, _sequences(table)
 
 
@@ -257,12 +314,11 @@ def _create_token_arrays(g: zarr.Group, attrs: dict, n: int) -> None:
     H, W = attrs["input_size"]
     h, w = H // tc["patch_size"], W // tc["patch_size"]
     D, Cs = tc["dec_dim"], tc["enc_dim"] + 3 * tc["dec_dim"]
-    comp = CODECS[attrs["codec"]]()
-    kw = {"compressors": comp} if comp is not None else {"compressors": None}
     g.create_array(TS.SPATIAL, shape=(n, h, w, Cs), chunks=(1, h, w, Cs), dtype="float16",
-                   dimension_names=TS.DIMS[TS.SPATIAL], fill_value=0, **kw)
+                   dimension_names=TS.DIMS[TS.SPATIAL], fill_value=0,
+                   **codec_kwargs(attrs["codec"], attrs.get("channel_groups")))
     g.create_array(TS.POSE, shape=(n, D), chunks=(min(TS.POSE_CHUNK, max(n, 1)), D), dtype="float16",
-                   dimension_names=TS.DIMS[TS.POSE], fill_value=0, **kw)
+                   dimension_names=TS.DIMS[TS.POSE], fill_value=0, **pose_codec_kwargs(attrs["codec"]))
     g.create_array(POSE_STAGING, shape=(n, D), chunks=(1, D), dtype="float16", dimension_names=TS.DIMS[TS.POSE],
                    fill_value=0)
 
@@ -348,6 +404,156 @@ def plan_extraction(cfg: ExtractConfig) -> Iterator[ExtractionPlan]:
         yield ExtractionPlan(config=cfg, store=path, attrs=attrs, sequences=seqs, todo=todo, device=device)
 
 
+# ------------------------------------------------------------- overlap: frames decoded ahead, tokens written behind
+
+PIPELINE_DEPTH = 2  # ENCODE_BATCH-sized batches decoded ahead of the teacher: bounded memory
+WRITE_BLOCK = ENCODE_BATCH  # frames per write: one writer wake-up a batch (4-frame blocks measured slower)
+WRITE_DEPTH = 2  # blocks waiting for the writer at most (~7 MB at the demo's size)
+_END = object()
+
+
+def _overlaps(device: str, threads: int | None = None) -> bool:
+    """Whether decoding and writing in threads beside the teacher can gain: only where a core is free while
+    it runs (a GPU teacher, or fewer torch threads than cores). A CPU teacher on every core (torch's default
+    in process) measured slower with the threads, which then only take CPU and the GIL from its step loop."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return torch.device(device).type != "cpu" or (threads or torch.get_num_threads()) < cores
+
+
+class _ReadAhead:
+    """Iterates ``produce()`` in a daemon thread, at most ``depth`` items ahead of the consumer.
+
+    An exception in the thread is raised, as it was, where the consumer takes the next item; ``close`` stops
+    the thread (also one whose items were never taken)."""
+
+    def __init__(self, produce: Callable[[], Iterator], depth: int = PIPELINE_DEPTH, threaded: bool = True):
+        self._q: queue.Queue = queue.Queue(maxsize=depth)
+        self._closed = threading.Event()
+        self._inline = None if threaded else produce  # not threaded: produced in the caller, as it iterates
+        self._thread = threading.Thread(target=self._run, args=(produce,), name="fr3d-extract-read", daemon=True)
+        if threaded:
+            self._thread.start()
+
+    def _put(self, item) -> bool:
+        while not self._closed.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                pass
+        return False
+
+    def _run(self, produce: Callable[[], Iterator]) -> None:
+        try:
+            for item in produce():
+                if not self._put((None, item)):
+                    return
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer, raised there
+            self._put((e, None))
+            return
+        self._put((None, _END))
+
+    def __iter__(self) -> Iterator:
+        if self._inline is not None:
+            yield from self._inline()
+            return
+        while True:
+            err, item = self._q.get()
+            if err is not None:
+                raise err
+            if item is _END:
+                return
+            yield item
+
+    def close(self) -> None:
+        self._closed.set()
+        if self._inline is None:
+            self._thread.join()
+
+
+class _WriteBehind:
+    """Runs the writes handed to it in order, in one daemon thread, at most ``depth`` of them waiting.
+
+    ``join`` returns once every write is done, and raises the first failed write's exception as it was
+    (``submit`` raises it too, as soon as it is known); writes after a failed one are dropped."""
+
+    def __init__(self, depth: int = WRITE_DEPTH, threaded: bool = True):
+        self._q: queue.Queue = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._threaded = threaded  # not threaded: each write runs in submit
+        self._thread = threading.Thread(target=self._run, name="fr3d-extract-write", daemon=True)
+        if threaded:
+            self._thread.start()
+
+    def _run(self) -> None:
+        while (job := self._q.get()) is not _END:
+            if self._error is None:
+                try:
+                    job()
+                except BaseException as e:  # noqa: BLE001 - raised in the caller by submit / join
+                    self._error = e
+
+    def submit(self, fn: Callable, *args) -> None:
+        if self._error is not None:
+            raise self._error
+        if not self._threaded:
+            fn(*args)
+            return
+        self._q.put(functools.partial(fn, *args))
+
+    def join(self, raise_error: bool = True) -> None:
+        if not self._threaded:
+            return
+        self._q.put(_END)
+        self._thread.join()
+        if raise_error and self._error is not None:
+            raise self._error
+
+
+def _sequence_input(store: str, seq_index: int) -> Iterator:
+    """What the reader thread makes of one sequence: first its place in the store (with the arrays its
+    tokens go to), then, unless it is complete, its frames decoded in ENCODE_BATCH-sized uint8 batches."""
+    g = zarr.open_group(store, mode="r+")
+    attrs = dict(g.attrs)
+    offset, length = int(g[TS.SEQ_OFFSET][seq_index]), int(g[TS.SEQ_LENGTH][seq_index])
+    sid, complete = str(g[TS.SEQ_ID][seq_index]), bool(g[TS.SEQ_COMPLETE][seq_index])
+    yield {"id": sid, "complete": complete, "offset": offset, "length": length, "attrs": attrs,
+           "spatial": g[TS.SPATIAL], "staging": g[POSE_STAGING], "flags": g[TS.SEQ_COMPLETE]}
+    if complete:
+        return
+    table = _manifest(attrs["dataset"], attrs["split"])
+    rows = g[TS.MANIFEST_ROW][offset : offset + length]
+    root = dataset_root_of(table)
+    for i in range(0, length, ENCODE_BATCH):
+        # only this sequence's rows: per-sequence cost must not grow with the size of the split
+        yield load_sequences(table.take(rows[i : i + ENCODE_BATCH]), root, sequences=[sid], depth=False,
+                             threads=1)[0].rgb
+
+
+_PREFETCHED: dict[tuple[str, int], _ReadAhead] = {}
+
+
+def _reader(store: str, seq_index: int, threaded: bool) -> _ReadAhead:
+    """The sequence's reader: the one :func:`_prefetch` started, else a new one."""
+    return _PREFETCHED.pop((store, seq_index), None) or _ReadAhead(lambda: _sequence_input(store, seq_index),
+                                                                   threaded=threaded)
+
+
+def _prefetch(store: str, seq_index: int) -> None:
+    """Start decoding a sequence's frames now, for the :func:`extract_sequence` call of it that follows."""
+    if (store, seq_index) not in _PREFETCHED:
+        _PREFETCHED[store, seq_index] = _ReadAhead(lambda: _sequence_input(store, seq_index))
+
+
+def _drop_prefetched(store: str) -> None:
+    for key in [k for k in _PREFETCHED if k[0] == store]:
+        _PREFETCHED.pop(key).close()
+
+
+def _write_spatial(array, start: int, spatial: np.ndarray) -> None:
+    array[start : start + len(spatial)] = spatial.astype(np.float16)
+
+
 # ----------------------------------------------------------------------------------------- extraction
 
 _MANIFESTS: dict[tuple, object] = {}
@@ -364,55 +570,86 @@ def _manifest(dataset: str, split: str):
 
 
 @torch.no_grad()
+def _token_blocks(teacher, batches, block: int = ENCODE_BATCH) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """Teacher tokens of one sequence as the step loop makes them: (first frame, pose (n, D), spatial
+    (n, h, w, C)) float32 numpy on the CPU, every ``block`` frames and at the end of each batch.
+
+    Args:
+        batches: the sequence's images in order, (B, 3, H, W) in [-1, 1] with B = ENCODE_BATCH but for the
+            last; each batch is encoded at once, then stepped through frame by frame.
+    """
+    device = next(teacher.parameters()).device
+    state = memory = None
+    start = 0
+    with exact_fp32(device):
+        for images in batches:
+            enc = teacher.encode(images.to(device))
+            if state is None:
+                state, memory = teacher.init_state(1)
+            poses, spatial = [], []
+            for j in range(len(images)):
+                frame = EncodedFrame(tokens=enc.tokens[j : j + 1], pos=enc.pos, grid=enc.grid)
+                tok, state, memory = teacher.step(state, memory, frame)
+                poses.append(tok.pose[0])
+                spatial.append(tok.spatial[0])
+                if len(spatial) == block or j == len(images) - 1:
+                    yield start, torch.stack(poses).cpu().numpy(), torch.stack(spatial).cpu().numpy()
+                    start += len(spatial)
+                    poses, spatial = [], []
+
+
 def sequence_tokens(teacher, images: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """Teacher tokens of one sequence: pose (T, D), spatial (T, h, w, C), float32 numpy on the CPU.
+
+    The numerics of the store: :func:`extract_sequence` runs the same loop on the same batches.
 
     Args:
         images: (T, 3, H, W) in [-1, 1], on any device (moved to the teacher's).
     """
-    device = next(teacher.parameters()).device
-    images = images.to(device)
-    enc_tokens, enc = [], None
-    with exact_fp32(device):
-        for i in range(0, len(images), ENCODE_BATCH):
-            enc = teacher.encode(images[i : i + ENCODE_BATCH])
-            enc_tokens.append(enc.tokens)
-        tokens_all = torch.cat(enc_tokens)
-        state, memory = teacher.init_state(1)
-        poses, spatial = [], []
-        for t in range(len(images)):
-            frame = EncodedFrame(tokens=tokens_all[t : t + 1], pos=enc.pos, grid=enc.grid)
-            tok, state, memory = teacher.step(state, memory, frame)
-            poses.append(tok.pose[0])
-            spatial.append(tok.spatial[0])
-    return torch.stack(poses).cpu().numpy(), torch.stack(spatial).cpu().numpy()
+    images = images.to(next(teacher.parameters()).device)
+    blocks = list(_token_blocks(teacher, (images[i : i + ENCODE_BATCH] for i in range(0, len(images), ENCODE_BATCH))))
+    return np.concatenate([b[1] for b in blocks]), np.concatenate([b[2] for b in blocks])
 
 
 def extract_sequence(store: str, seq_index: int, threads: int | None = None, device: str = "cpu") -> dict:
     """Step 2: extract one sequence into the store (a worker's unit of work: paths and ids in, a small dict
-    out); a sequence already complete is skipped."""
+    out); a sequence already complete is skipped.
+
+    Where :func:`_overlaps` says a core is free, a reader thread decodes the frames a batch or two ahead of
+    the teacher and a writer thread writes the spatial tokens a batch behind it; the flag is written once
+    the writer has finished."""
     t0 = time.perf_counter()
     if threads:
         torch.set_num_threads(threads)
     target = resolve_device(device)  # again here: a worker may run on a machine without the planner's GPU
-    g = zarr.open_group(store, mode="r+")
-    attrs = dict(g.attrs)
-    sid = str(g[TS.SEQ_ID][seq_index])
-    if g[TS.SEQ_COMPLETE][seq_index]:
-        return {"sequence": sid, "frames": 0, "seconds": 0.0, "skipped": True}
-    offset, length = int(g[TS.SEQ_OFFSET][seq_index]), int(g[TS.SEQ_LENGTH][seq_index])
-    table = _manifest(attrs["dataset"], attrs["split"])
-    rows = g[TS.MANIFEST_ROW][offset : offset + length]
-    # only this sequence's rows: per-sequence cost must not grow with the size of the split
-    seq = load_sequences(table.take(rows), dataset_root_of(table), sequences=[sid], depth=False)[0]
-    images = teacher_images(seq.rgb, store_crop(attrs))  # on the CPU: the same crop numerics on every device
-    pose, spatial = sequence_tokens(frozen_teacher(attrs["weights_path"], str(target)), images)
-    g[TS.SPATIAL][offset : offset + length] = spatial.astype(np.float16)
+    threaded = _overlaps(str(target))
+    reader = _reader(store, seq_index, threaded)
+    try:
+        frames = iter(reader)
+        seq = next(frames)
+        if seq["complete"]:
+            return {"sequence": seq["id"], "frames": 0, "seconds": 0.0, "skipped": True}
+        offset, length, attrs = seq["offset"], seq["length"], seq["attrs"]
+        teacher = frozen_teacher(attrs["weights_path"], str(target))
+        crop = store_crop(attrs)
+        # on the CPU: the same crop numerics on every device
+        images = (teacher_images(rgb, crop) for rgb in frames)
+        writer, poses = _WriteBehind(threaded=threaded), []
+        try:
+            for start, pose, spatial in _token_blocks(teacher, images, WRITE_BLOCK):
+                poses.append(pose)
+                writer.submit(_write_spatial, seq["spatial"], offset + start, spatial)
+        except BaseException:
+            writer.join(raise_error=False)  # nothing keeps writing after the call; the first error is raised
+            raise
+        writer.join()
+    finally:
+        reader.close()
     fault_point("extract:after-spatial")
-    g[POSE_STAGING][offset : offset + length] = pose.astype(np.float16)
-    g[TS.SEQ_COMPLETE][seq_index] = 1  # last: the sequence is complete only once everything is written
+    seq["staging"][offset : offset + length] = np.concatenate(poses).astype(np.float16)
+    seq["flags"][seq_index] = 1  # last: the sequence is complete only once everything is written
     fault_point("extract:after-sequence")
-    return {"sequence": sid, "frames": length, "seconds": time.perf_counter() - t0, "skipped": False}
+    return {"sequence": seq["id"], "frames": length, "seconds": time.perf_counter() - t0, "skipped": False}
 
 
 def finalize_store(store: str) -> dict:
@@ -474,8 +711,17 @@ def finalize_extraction(plan: ExtractionPlan, results: list[dict], seconds: floa
 
 
 def _extract_in_process(plan: ExtractionPlan, done: Callable[[dict], None]) -> None:
-    for i in plan.todo:
-        done(extract_sequence(str(plan.store), i, plan.worker_threads(on_dask=False), plan.device))
+    """Sequence after sequence; where the threads gain (:func:`_overlaps`), the next one's frames are
+    decoded while the current one runs, so the teacher does not wait at a sequence's start either."""
+    store, threads = str(plan.store), plan.worker_threads(on_dask=False)
+    ahead = _overlaps(plan.device, threads)
+    try:
+        for k, i in enumerate(plan.todo):
+            if ahead and k + 1 < len(plan.todo):
+                _prefetch(store, plan.todo[k + 1])
+            done(extract_sequence(store, i, threads, plan.device))
+    finally:
+        _drop_prefetched(store)  # readers of sequences not reached (an error stopped the run)
 
 
 def _extract_on_dask(plan: ExtractionPlan, done: Callable[[dict], None]) -> None:

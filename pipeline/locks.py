@@ -5,8 +5,8 @@ a file) atomically, writing the holder's pid, host and start time into it, and r
 block. A second writer sees the file and either waits up to ``wait`` seconds for it to go or fails at once
 with one line naming the holder::
 
-    cache/tokens/.../144x224.zarr: token store is being written by pid 4242 on host-a since 2026-12-15T10:02:11Z
-    (another fr3d run); wait for it, or remove cache/tokens/.../144x224.zarr.lock if that process is gone
+    cache/tokens/.../144x224-q8-groups.zarr: token store is being written by pid 4242 on host-a since 2026-12-15T10:02:11Z
+    (another fr3d run); wait for it, or remove cache/tokens/.../144x224-q8-groups.zarr.lock if that process is gone
 
 A lock whose holder is gone (same host, pid not alive, or a pid reused by a process started after the lock)
 is stale and is taken over silently: a kill -9 never leaves a store locked for good. A lock from another

@@ -1,4 +1,5 @@
-"""Runtime profile of a rollout: teacher context steps, student forecast steps, head decodes, peak memory."""
+"""Runtime profile of a rollout: teacher context steps, student forecast steps, head decodes, peak memory,
+and the FLOPs of each (so a time ratio can be read against the work ratio)."""
 
 from __future__ import annotations
 
@@ -60,3 +61,58 @@ def runtime_profile(teacher, student, height: int, width: int, context: int = 4,
     return {"context_step_ms": 1e3 * c / context, "forecast_step_ms": 1e3 * f / steps, "decode_ms": 1e3 * d / steps,
             "total_s": total, "peak_mb": _peak_mb(device), "device": str(device) if device.type == "cpu"
             else torch.cuda.get_device_name(device)}
+
+
+def flop_counter(depth: int = 2):
+    """torch's FlopCounterMode that also counts CPU flash attention (torch's table has only the CUDA
+    kernels, so scaled_dot_product_attention on CPU would count 0 FLOPs), with torch's own SDPA formulas."""
+    from torch.utils import flop_counter as fc
+
+    aten = torch.ops.aten
+    mapping = {}
+    cpu_fwd = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu", None)
+    cpu_bwd = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu_backward", None)
+    if cpu_fwd is not None and cpu_fwd not in fc.flop_registry:
+        mapping[cpu_fwd] = lambda q, k, v, *_, out_shape=None, **__: fc.sdpa_flop_count(q, k, v)
+    if cpu_bwd is not None and cpu_bwd not in fc.flop_registry:
+        mapping[cpu_bwd] = (lambda g, q, k, v, *_, out_shape=None, **__:
+                            fc.sdpa_backward_flop_count(g, q, k, v))
+    return fc.FlopCounterMode(display=False, depth=depth, custom_mapping=mapping)
+
+
+@torch.no_grad()
+def step_flops(teacher, student, height: int, width: int) -> dict:
+    """FLOPs (:func:`flop_counter`: matmuls, convolutions and attention) of one teacher context step
+    (encode + state step), one student forecast step from ``student.config.context`` frames, and one head
+    decode, at ``height`` x ``width``, in GFLOP; the forecast step's also per top-level part of the student.
+    Random inputs: FLOPs depend on shapes only."""
+    device = next(teacher.parameters()).device
+    teacher, student = teacher.eval(), student.eval()
+
+    def counted(fn):
+        counter = flop_counter(depth=3)
+        with counter:
+            out = fn()
+        return out, counter
+
+    image = torch.rand(1, 3, height, width, device=device) * 2 - 1
+    state, memory = teacher.init_state(1)
+    enc, c_enc = counted(lambda: teacher.encode(image))
+    (tok, _, _), c_step = counted(lambda: teacher.step(state, memory, enc))
+    n = student.config.context
+    pose = tok.pose[:, None].expand(-1, n, *tok.pose.shape[1:])
+    spatial = tok.spatial[:, None].expand(-1, n, *tok.spatial.shape[1:])
+    _, c_fc = counted(lambda: student.forecast(pose, spatial, steps=1))
+    _, c_dec = counted(lambda: teacher.decode_geometry(FrameTokens(tok.pose, tok.spatial)))
+    parts: dict[str, float] = {}
+    for name, ops in c_fc.get_flop_counts().items():
+        # a part is a called child ("Forecaster.spatial_in") or one list of blocks ("Forecaster.share.0", ...)
+        bits = name.split(".")
+        if len(bits) == 2 or (len(bits) == 3 and bits[2].isdigit()):
+            parts[bits[1]] = parts.get(bits[1], 0.0) + sum(ops.values()) / 1e9
+    ctx = (c_enc.get_total_flops() + c_step.get_total_flops()) / 1e9
+    fc = c_fc.get_total_flops() / 1e9
+    return {"context_step_gflop": ctx, "encode_gflop": c_enc.get_total_flops() / 1e9,
+            "state_step_gflop": c_step.get_total_flops() / 1e9, "forecast_step_gflop": fc,
+            "forecast_over_context_flops": fc / ctx, "decode_gflop": c_dec.get_total_flops() / 1e9,
+            "forecast_parts_gflop": parts}

@@ -1,6 +1,6 @@
 """Which token store belongs to a teacher, found without building the teacher; one frozen teacher per process.
 
-A store's path is ``$FR3D_CACHE/tokens/<dataset>/<split>/<teacher preset>-<weights sha[:12]>/<H>x<W>.zarr``.
+A store's path is ``$FR3D_CACHE/tokens/<dataset>/<split>/<teacher preset>-<weights sha[:12]>/<H>x<W>-<codec>.zarr``.
 The sha is :func:`fr3d_core.teacher.checkpoint.weights_sha256` of the weights as the teacher holds them. It
 costs a full load of the checkpoint (3.2 GB for the official one), so it is computed once per weights file and
 remembered in ``$FR3D_CACHE/teacher-identities.json``, keyed by the file's resolved path, size and mtime: a
@@ -104,23 +104,28 @@ def input_crop(dataset: str, split: str, config: TeacherConfig, long_side: int |
 
 
 def store_path(dataset: str, split: str, weights: str | os.PathLike | None = None,
-               long_side: int | None = None) -> Path:
-    """Where the extract stage puts (or put) the token store of a split for a teacher."""
+               long_side: int | None = None, codec: str | None = None) -> Path:
+    """Where the extract stage puts (or put) the token store of a split for a teacher and a codec (None: the
+    default one). The codec is in the name, so a lossless and a lossy store of one split live side by side
+    (the codec study needs both) and a store of another codec is never picked up."""
+    from pipeline.extract import DEFAULT_CODEC  # the stage's; imported here, as extract imports this module
+
     ident = teacher_identity(weights)
     H, W = input_crop(dataset, split, ident.config, long_side).out_size
-    return paths.tokens_dir() / dataset / split / ident.store_name / f"{H}x{W}.zarr"
+    return paths.tokens_dir() / dataset / split / ident.store_name / f"{H}x{W}-{codec or DEFAULT_CODEC}.zarr"
 
 
-def resolve_stores(specs, teacher_weights: str | None = None) -> list[Path]:
-    """Token store paths for "dataset/split" specs (the store the extract stage made for that teacher)
-    or explicit ``.zarr`` paths. A missing store is a ValidationError naming it."""
+def resolve_stores(specs, teacher_weights: str | None = None, codec: str | None = None) -> list[Path]:
+    """Token store paths for "dataset/split" specs (the store the extract stage made for that teacher, of
+    ``codec``, None: the default one) or explicit ``.zarr`` paths. A missing store is a ValidationError
+    naming it."""
     out = []
     for spec in specs:
         if spec.rstrip("/").endswith(".zarr"):
             path = Path(spec)
         else:
             dataset, split = spec.split("/", 1)
-            path = store_path(dataset, split, teacher_weights)
+            path = store_path(dataset, split, teacher_weights, codec=codec)
         if not (path / "zarr.json").exists():
             raise ValidationError(str(path), f"no token store for {spec}; run `fr3d extract` first")
         out.append(path)

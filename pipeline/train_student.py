@@ -114,7 +114,7 @@ def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
               "train", "teacher_weights"):
         d.pop(k)
     d["stores"] = [{k: a.get(k) for k in ("dataset", "split", "weights_sha256", "input_size",
-                                          "manifest_fingerprint")} for a in store_attrs]
+                                          "manifest_fingerprint", "codec")} for a in store_attrs]
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 

@@ -28,10 +28,12 @@ def micro_teacher_file(path: Path, seed: int = 0) -> Path:
 
 
 def fake_token_store(path: Path, seq_lengths: list[int], pose_dim: int = 16, grid: tuple[int, int] = (3, 4),
-                     enc_dim: int = 8, dec_dim: int = 8, seed: int = 0) -> Path:
+                     enc_dim: int = 8, dec_dim: int = 8, seed: int = 0, codec: str = "zstd1",
+                     channel_groups: dict | None = None) -> Path:
     """A complete token store in the real layout (written by the extract stage's own functions) holding
     known tokens: frame f of the store has pose[f] = f + 0.25 * arange(pose_dim) / pose_dim (exact in
-    float16 for the small f used in tests) and random spatial tokens."""
+    float16 for the small f used in tests) and random spatial tokens; ``codec`` is a name in
+    ``pipeline.extract.CODECS``; ``channel_groups`` the attribute of that name (default: the encoder's)."""
     import numpy as np
 
     from pipeline.extract import POSE_STAGING, finalize_store, open_or_create_store
@@ -41,8 +43,8 @@ def fake_token_store(path: Path, seq_lengths: list[int], pose_dim: int = 16, gri
     attrs = {"schema_version": "1.0", "dataset": "fake", "split": path.stem, "teacher_preset": cfg.name,
              "teacher_config": cfg.to_dict(), "weights_sha256": "0" * 64, "weights_path": "none",
              "input_size": [H, W], "crop": {}, "normalisation": "none", "manifest_fingerprint": "f",
-             "codec": "zstd1",
-             "channel_groups": {"encoder": [0, enc_dim]}}
+             "codec": codec,
+             "channel_groups": channel_groups or {"encoder": [0, enc_dim]}}
     seqs, off = [], 0
     for i, L in enumerate(seq_lengths):
         seqs.append({"id": f"s{i}", "offset": off, "length": L, "rows": list(range(off, off + L)),

@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "pipeline.cli.teacher",
     "pipeline.cli.teacher_training",
     "pipeline.cli.tokens",
+    "pipeline.cli.cache",
     "pipeline.cli.student",
     "pipeline.cli.evaluate",
     "pipeline.cli.diagnose",

@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "extract",
         help="run the frozen teacher over ingested frames into chunked Zarr token stores",
         description="Teacher tokens (pose + spatial) per frame into $FR3D_CACHE/tokens/<dataset>/<split>/"
-        "<teacher>-<sha>/<H>x<W>.zarr. Complete sequences are skipped, a killed run resumes, and a store "
+        "<teacher>-<sha>/<H>x<W>-<codec>.zarr. Complete sequences are skipped, a killed run resumes, and a store "
         "made with another teacher, weights, resolution, manifest or codec is refused unless --overwrite. "
         "The device is not part of a store's key.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,

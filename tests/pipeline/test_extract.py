@@ -22,7 +22,15 @@ import cache_schema.token_store as TS
 from cache_schema import ValidationError
 from fr3d_core.teacher.checkpoint import load_teacher
 import pipeline.stores as stores
-from pipeline.extract import ExtractConfig, StaleStoreError, extract_tokens, plan_extraction, sequence_tokens
+from pipeline.extract import (
+    DEFAULT_CODEC,
+    LOSSY_CODECS,
+    ExtractConfig,
+    StaleStoreError,
+    extract_tokens,
+    plan_extraction,
+    sequence_tokens,
+)
 from pipeline.ingest import ingest_frames, load_manifest
 from tests.factories import micro_teacher_file
 
@@ -40,11 +48,12 @@ def _arrays(store):
     return {name: g[name][:] for name in TS.DIMS}
 
 
-def test_store_layout_index_and_tokens_equal_a_direct_run(setup):
-    s = extract_tokens(ExtractConfig(split="val", weights=str(setup)), **quiet)
+@pytest.mark.parametrize("codec", ["blosc-zstd3-bitshuffle", DEFAULT_CODEC])
+def test_store_layout_index_and_tokens_equal_a_direct_run(setup, codec):
+    s = extract_tokens(ExtractConfig(split="val", weights=str(setup), codec=codec), **quiet)
     attrs = TS.validate_token_store(s.store)
     assert attrs["teacher_preset"] == "cut3r-micro" and attrs["input_size"] == [144, 224]
-    assert attrs["manifest_fingerprint"] and attrs["codec"] == "blosc-zstd3-bitshuffle" and attrs["weights_sha256"]
+    assert attrs["manifest_fingerprint"] and attrs["codec"] == codec and attrs["weights_sha256"]
     g = zarr.open_group(s.store, mode="r")
     assert g["spatial"].shape == (12, 9, 14, 32 + 3 * 32) and g["spatial"].dtype == np.float16
     assert g["spatial"].chunks == (1, 9, 14, 128) and g["pose"].shape == (12, 32)
@@ -61,9 +70,21 @@ def test_store_layout_index_and_tokens_equal_a_direct_run(setup):
     imgs = np.stack([images.read_rgb(root / r["image_path"]) for r in rows])
     x = torch.from_numpy(imgs).permute(0, 3, 1, 2).float() / 127.5 - 1
     pose, spatial = sequence_tokens(load_teacher(setup), x)
-    assert np.array_equal(g["spatial"][:], spatial.astype(np.float16))
-    assert np.array_equal(g["pose"][:], pose.astype(np.float16))
-    assert s.frames == 12 and s.compression_ratio > 0.9
+    assert np.array_equal(g["pose"][:], pose.astype(np.float16))  # poses are lossless under every codec
+    want = spatial.astype(np.float16).astype(np.float32)
+    if codec not in LOSSY_CODECS:
+        assert np.array_equal(g["spatial"][:], spatial.astype(np.float16))
+        assert s.compression_ratio > 0.9
+    else:  # 8-bit codes per frame and channel group: within half a step of that group's range, plus float16
+        got = g["spatial"][:].astype(np.float32)
+        for a, b in attrs["channel_groups"].values():
+            x = want[..., a:b].reshape(len(want), -1)
+            step = (x.max(1) - x.min(1)) / 255
+            err = np.abs(got[..., a:b].reshape(len(want), -1) - x)
+            assert np.all(err <= step[:, None] / 2 + 1e-3 * np.abs(x) + 1e-6)
+            assert np.abs(err).mean() > 0  # lossy indeed: not a lossless store under a lossy name
+        assert s.compression_ratio > 1.8
+    assert s.frames == 12
 
 
 def test_rerun_skips_complete_sequences(setup):
@@ -73,12 +94,19 @@ def test_rerun_skips_complete_sequences(setup):
 
 
 def test_stale_store_is_refused_then_rebuilt_with_overwrite(setup, tmp_path):
-    extract_tokens(ExtractConfig(split="val", weights=str(setup)), **quiet)
-    # same teacher, other codec -> same path, other settings
+    first = extract_tokens(ExtractConfig(split="val", weights=str(setup)), **quiet)
+    # same teacher, other codec -> a store of its own beside it, never the first one reused
+    other = extract_tokens(ExtractConfig(split="val", weights=str(setup), codec="lz4-bitshuffle"), **quiet)
+    assert other.store != first.store and other.extracted == first.extracted == 1
+    assert TS.validate_token_store(other.store)["codec"] == "lz4-bitshuffle"
+    assert TS.validate_token_store(first.store)["codec"] == DEFAULT_CODEC
+    # a store at a codec's path made with another codec (renamed by hand) is refused, rebuilt with overwrite
+    shutil.rmtree(other.store)
+    shutil.copytree(first.store, other.store)
     with pytest.raises(StaleStoreError, match="other codec"):
         extract_tokens(ExtractConfig(split="val", weights=str(setup), codec="lz4-bitshuffle"), **quiet)
     s = extract_tokens(ExtractConfig(split="val", weights=str(setup), codec="lz4-bitshuffle", overwrite=True), **quiet)
-    assert TS.validate_token_store(s.store)["codec"] == "lz4-bitshuffle"
+    assert TS.validate_token_store(s.store)["codec"] == "lz4-bitshuffle" and s.extracted == 1
     # a changed manifest makes the store stale too
     extract_tokens(ExtractConfig(split="train", weights=str(setup)), **quiet)
     meta_path = tmp_path / "data" / "synthetic" / "train" / "seq_0000" / "meta.json"
@@ -106,6 +134,32 @@ def test_incomplete_store_is_not_valid(setup, monkeypatch):
     store = ex.plan_store(ExtractConfig(split="train", weights=str(setup)))[0]
     with pytest.raises(ValidationError, match="1 sequences not complete"):
         TS.validate_token_store(store)
+
+
+def test_a_failure_in_the_reader_or_the_writer_thread_is_raised_as_it_was(setup, monkeypatch):
+    import threading
+
+    import pipeline.extract as ex
+
+    cfg = ExtractConfig(split="train", weights=str(setup))
+
+    def disk_full(*_):
+        raise OSError("No space left on device")
+
+    def corrupt(*_, **__):
+        raise ValidationError("seq_0000/frame 3.png", "cannot decode image (corrupt or truncated)")
+
+    real_write = ex._write_spatial
+    monkeypatch.setattr(ex, "_write_spatial", disk_full)
+    with pytest.raises(OSError, match="^No space left on device$"):
+        extract_tokens(cfg, **quiet)
+    monkeypatch.setattr(ex, "_write_spatial", real_write)
+    monkeypatch.setattr(ex, "load_sequences", corrupt)
+    with pytest.raises(ValidationError, match="frame 3.png: cannot decode image"):
+        extract_tokens(cfg, **quiet)
+    g = zarr.open_group(ex.plan_store(cfg)[0], mode="r")
+    assert not g[TS.SEQ_COMPLETE][:].any()  # no flag without its tokens
+    assert not ex._PREFETCHED and not [t for t in threading.enumerate() if t.name.startswith("fr3d-extract")]
 
 
 _KILLABLE = """
@@ -149,6 +203,51 @@ def test_two_parallel_workers_lose_nothing(setup, tmp_path):
     b = _arrays(ser.store)
     assert all(np.array_equal(a[k], b[k]) for k in TS.DIMS)
     assert np.abs(a["spatial"].astype(np.float32)).sum(axis=(1, 2, 3)).min() > 0  # every frame written
+
+
+# One writer process of one sequence: its spatial writes wait for the other process's first write, so both
+# are writing the same store at the same time (the Dask test above leaves that to the scheduler's timing).
+_WRITER = """
+import json, sys, time
+from pathlib import Path
+import pipeline.extract as ex
+store, i, meet = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])
+real, seen = ex._write_spatial, []
+def write(array, start, spatial):
+    real(array, start, spatial)
+    (meet / f"wrote{i}").touch()
+    deadline = time.monotonic() + 120
+    while not (meet / f"wrote{1 - i}").exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    seen.append((meet / f"wrote{1 - i}").exists())
+ex._write_spatial = write
+print(json.dumps({**ex.extract_sequence(store, i), "overlapped": all(seen), "writes": len(seen)}))
+"""
+
+
+def test_two_writer_processes_of_one_store_lose_nothing(setup, tmp_path):
+    from pipeline.extract import finalize_extraction
+    from tests.faults.test_faults_extract import assert_same_store
+
+    env = {**os.environ, "PYTHONPATH": os.getcwd(), "OMP_NUM_THREADS": "1"}
+    env.pop("FR3D_FAULT_AT", None)
+    with plan_extraction(ExtractConfig(split="train", weights=str(setup))) as plan:
+        assert plan.todo == [0, 1]
+        meet = tmp_path / "meet"
+        meet.mkdir()
+        procs = [subprocess.Popen([sys.executable, "-c", _WRITER, str(plan.store), str(i), str(meet)],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                 for i in plan.todo]
+        outs = [p.communicate(timeout=300) for p in procs]
+        assert [p.returncode for p in procs] == [0, 0], [err[-800:] for _, err in outs]
+        results = [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
+        assert all(r["overlapped"] and r["writes"] >= 1 and not r["skipped"] for r in results), results
+        summary = finalize_extraction(plan, results, 1.0)  # validates the store
+    os.environ["FR3D_CACHE"] = str(tmp_path / "cache_single")
+    ingest_frames("synthetic", splits=["train"], log=lambda *_: None)
+    single = extract_tokens(ExtractConfig(split="train", weights=str(setup)), **quiet)
+    assert summary.extracted == single.extracted == 2 and summary.frames == single.frames
+    assert_same_store(plan.store, Path(single.store))
 
 
 def test_every_setting_has_one_default_for_the_command_and_the_flow():
