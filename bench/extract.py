@@ -51,7 +51,11 @@ def main() -> None:
     ap.add_argument("--weights", default=None, help="teacher (default: the shipped small teacher)")
     ap.add_argument("--device", default=ExtractConfig.device, help="where the teacher runs (both timings)")
     ap.add_argument("--rounds", type=int, default=3, help="alternated rounds of bare forward and stage")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads of both sides (fewer than the cores: the stage overlaps decode and writes)")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = str(resolve_device(args.device))
     weights = Path(args.weights) if args.weights else paths.default_teacher_weights()
 
@@ -78,7 +82,8 @@ def main() -> None:
             sub = table.filter(pc.is_in(table.column(C.COL_SEQUENCE), value_set=pa.array(ids)))
             pq.write_table(sub, dst / "part-0.parquet")
             return extract_tokens(ExtractConfig(dataset=args.dataset, split=args.split, weights=str(weights),
-                                                device=device, codec=codec), progress=False,
+                                                device=device, codec=codec, threads=args.threads),
+                                  progress=False,
                                   log=lambda *_: None).frames_per_s
 
     # Alternated rounds, medians and the ratio per round: the machine's speed drifts between the two sides.
