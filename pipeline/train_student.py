@@ -113,9 +113,20 @@ def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
     for k in ("out", "log_every", "checkpoint_every", "keep_checkpoints", "prefetch", "threads", "device",
               "train", "teacher_weights"):
         d.pop(k)
-    d["stores"] = [{k: a.get(k) for k in ("dataset", "split", "weights_sha256", "input_size",
-                                          "manifest_fingerprint", "codec")} for a in store_attrs]
+    d["stores"] = [_store_identity(a) for a in store_attrs]
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+# Every store had this codec before the codec became a choice: runs on such stores keep the keys they had.
+_FIRST_CODEC = "blosc-zstd3-bitshuffle"
+
+
+def _store_identity(attrs: dict) -> dict:
+    """What of a store decides a student trained on it: its data, teacher, resolution and codec."""
+    ident = {k: attrs.get(k) for k in ("dataset", "split", "weights_sha256", "input_size", "manifest_fingerprint")}
+    if attrs.get("codec", _FIRST_CODEC) != _FIRST_CODEC:
+        ident["codec"] = attrs["codec"]
+    return ident
 
 
 def run_dir(cfg: StudentTrainConfig, store_attrs: list[dict]) -> Path:

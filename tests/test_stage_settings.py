@@ -91,6 +91,10 @@ STAGES = [
     # No flow of its own: the train-teacher flow scores the teacher it has just trained.
     Stage("eval-teacher", "pipeline.eval_teacher:EvalTeacherConfig", "eval-teacher", None,
           argv=("teacher.safetensors",), argv_fields={"weights": "teacher.safetensors"}),
+    # No flow of its own: a study is read at a terminal. student_fields: the tests' model sizes, no flag.
+    Stage("cache-study", "pipeline.cache_study:CacheStudyConfig", "cache study", None, argv=("val.zarr",),
+          argv_fields={"store": "val.zarr"}, cli_sets=frozenset({"student_fields"}),
+          cli_extra=frozenset({"quiet", "no_progress"})),
 ]
 
 def _load(ref: str):
@@ -99,8 +103,11 @@ def _load(ref: str):
 
 
 def _subcommand(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    return sub.choices[name]
+    """The parser of ``name``: a command, or a command and its subcommand ("cache study")."""
+    for part in name.split():
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[part]
+    return parser
 
 
 def _default(f: dataclasses.Field):
@@ -205,7 +212,7 @@ def test_every_stage_command_and_flow_is_walked(fr3d_parser):
     """A new stage command or served flow must get a row in STAGES."""
     sub = next(a for a in fr3d_parser._actions if isinstance(a, argparse._SubParsersAction))
     # teacher: `teacher inspect` reads a checkpoint, no stage; demo: the whole pipeline (flows/demo.py)
-    assert set(sub.choices) - {s.command for s in STAGES} == {"teacher", "demo"}
+    assert set(sub.choices) - {s.command.split()[0] for s in STAGES} == {"teacher", "demo"}
     pytest.importorskip("prefect")
     import flows.serve
     from prefect import Flow

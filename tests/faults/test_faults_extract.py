@@ -19,7 +19,7 @@ import pytest
 import zarr
 
 from pipeline.cli import main
-from pipeline.extract import ExtractConfig, StaleStoreError, extract_tokens, plan_store
+from pipeline.extract import DEFAULT_CODEC, ExtractConfig, StaleStoreError, extract_tokens, plan_store
 from pipeline.ingest import ingest_frames
 from pipeline.locks import hold_lock, lock_path
 from tests.factories import micro_teacher_file
@@ -139,15 +139,19 @@ def test_two_runs_started_together_lose_nothing(reference, cache, lock_wait):
 def test_overwrite_never_deletes_a_store_another_run_is_writing(reference, cache, capsys):
     _, weights, ref_store = reference
     extract_tokens(ExtractConfig(split="train", weights=str(weights)), **quiet)
-    before = _files(cache)
-    with hold_lock(cache, "token store"):  # this process plays the other run
+    # a store at zstd1's path made with other settings (the default codec's): --overwrite would rebuild it
+    other = cache.with_name(cache.name.replace(f"-{DEFAULT_CODEC}.zarr", "-zstd1.zarr"))
+    shutil.copytree(cache, other)
+    before = _files(other)
+    with hold_lock(other, "token store"):  # this process plays the other run
         rc = main(["extract", "--splits", "train", "--weights", str(weights), "--no-progress", "--overwrite",
                    "--codec", "zstd1"])
         err = capsys.readouterr().err
         assert rc == 2 and err.count("\n") == 1
-        assert f"{cache}: token store is being written by pid {os.getpid()} on " in err
-        assert f"remove {lock_path(cache)} if that process is gone" in err
-        assert _files(cache) == before
+        assert f"{other}: token store is being written by pid {os.getpid()} on " in err
+        assert f"remove {lock_path(other)} if that process is gone" in err
+        assert _files(other) == before
+    shutil.rmtree(other)
     assert_same_store(cache, ref_store)
 
 

@@ -313,6 +313,9 @@ def test_the_device_is_checked_and_not_part_of_the_run_key(stores, tmp_path):
     # the key of the demo run from before the device setting existed: existing run folders stay valid
     assert ts.run_key(demo, attrs) == ts.run_key(replace(demo, device="cuda:1"), attrs) == "489c55fed458"
     assert ts.run_key(replace(demo, lr=5e-4), attrs) != ts.run_key(demo, attrs)
+    # the codec: a store of the codec every store had before keeps the key; another codec gets its own
+    assert ts.run_key(demo, [{**attrs[0], "codec": "blosc-zstd3-bitshuffle"}]) == "489c55fed458"
+    assert ts.run_key(demo, [{**attrs[0], "codec": "q8-groups"}]) != "489c55fed458"
     if not torch.cuda.is_available():
         with pytest.raises(ValidationError, match="device cuda: no CUDA device"):
             ts.train_student(_cfg(stores, tmp_path / "gpu", device="cuda"), progress=False, log=lambda *_: None)
