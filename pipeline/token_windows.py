@@ -116,15 +116,6 @@ class TokenWindows:
         """Whether :meth:`read` takes the direct chunk path (every store's pose and spatial arrays allow it)."""
         return all(p is not None and s is not None for p, s in self._fast)
 
-    def __getstate__(self) -> dict:
-        d = dict(self.__dict__)
-        d["_pool"], d["_pool_lock"] = None, None
-        return d
-
-    def __setstate__(self, d: dict) -> None:
-        self.__dict__.update(d)
-        self._pool_lock = threading.Lock()
-
     def _executor(self) -> ThreadPoolExecutor | None:
         if self.threads < 2:
             return None

@@ -3,7 +3,6 @@ codec the extract stage can write, fallbacks, a chunk file that vanished after o
 
 from __future__ import annotations
 
-import pickle
 import warnings
 
 import numpy as np
@@ -64,15 +63,13 @@ def test_fast_path_equals_zarr_for_every_codec(tmp_path, stride):
             w.read([0], 6)
 
 
-def test_one_thread_and_pickling_read_the_same(tmp_path):
+def test_one_thread_and_a_pool_read_the_same(tmp_path):
     store = fake_token_store(tmp_path / "s.zarr", [12, 10])
     w = TokenWindows([store], max_length=4)
     idx = batch_indices(len(w), 8, 3, 0)
     one = TokenWindows([store], max_length=4, threads=1)
-    again = pickle.loads(pickle.dumps(w))
-    for a, b, c in zip(w.read(idx, 4), one.read(idx, 4), again.read(idx, 4)):
+    for a, b in zip(w.read(idx, 4), one.read(idx, 4)):
         np.testing.assert_array_equal(a, b)
-        np.testing.assert_array_equal(a, c)
 
 
 @pytest.mark.parametrize("rows", [1, 4, 5, 23])
