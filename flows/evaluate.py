@@ -17,6 +17,7 @@ def evaluate_rollouts_flow(
     splits: list[str] = ("val",),
     students: dict[str, str] | None = None,
     schedule: str = "demo",
+    shipped: bool = True,
     fr3d: str | None = None,
     foresight: str | None = None,
     baselines: list[str] = ("oracle", "copy-last", "cut3r-prompt", "const-velocity"),

@@ -13,6 +13,8 @@ GT relative pose (forward and lateral displacement in metres, yaw in degrees) an
 evaluation store; the token kinds are the pose token and the spatial tokens pooled over the grid. The
 teacher's own pose head is scored the same way (its decoded relative pose, translation scaled by one
 factor fitted on the training store).
+
+``fr3d diagnose curve --run RUN``: learning curves of a student run, see :mod:`pipeline.learning_curve`.
 """
 
 from __future__ import annotations
@@ -37,15 +39,17 @@ class DiagnoseConfig:
     """Settings of a diagnosis run."""
 
     student: str | None = None  # student weights (sensitivity only)
+    run: str | None = None  # student run folder whose kept checkpoints are the points (curve only)
     dataset: str = "synthetic"  # dataset of the manifests and token stores
     split: str = "val"  # split the student is diagnosed on, and the probe scored on
     train: str = "train"  # split the probe is fitted on
     teacher_weights: str | None = None  # which teacher's stores (None: the shipped one)
     max_windows: int | None = None  # at most this many windows (None: all)
-    horizons: tuple[float, ...] | None = None  # sensitivity: horizons in seconds (None: the paper's by frame rate)
-    stride: int = 4  # sensitivity: frames between windows
+    horizons: tuple[float, ...] | None = None  # sensitivity, curve: horizons in seconds (None: the paper's by frame rate)
+    stride: int = 4  # sensitivity, curve: frames between windows
     offsets: tuple[int, ...] = (2, 10)  # probe: frames between the two tokens (k)
     seed: int = 0  # seed of the probe's initialisation
+    train_windows: int = 64  # curve: fixed training windows for the one-step training token loss (0: none)
     device: str = "cpu"  # where the teacher and the student run: cpu, cuda or cuda:N
 
 

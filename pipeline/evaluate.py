@@ -76,6 +76,9 @@ class EvalConfig:
     # students as method id -> weights (NAME=WEIGHTS); none given: every variant trained with the schedule (ids A2..A6)
     students: dict[str, str] | None = None
     schedule: str = "demo"  # training schedule whose trained variants are evaluated when no students are given
+    # with no students given, also the shipped students (weights/) of the stores' teacher, ids A2-shipped, A6-shipped;
+    # they take the FR3D and CUT3R-Foresight roles unless --fr3d / --foresight say otherwise
+    shipped: bool = True
     fr3d: str | None = None  # id of the student the FR3D claims are about (None: the first A6, else the first)
     foresight: str | None = None  # id of the CUT3R-Foresight it is compared with (None: the first A2)
     baselines: tuple[str, ...] = BASELINE_IDS  # baseline ids to run
@@ -110,8 +113,9 @@ def load_students(cfg: EvalConfig) -> list[StudentMethod]:
     from pipeline.report import student_label
     from pipeline.train_student import trained_students
 
-    named = cfg.students if cfg.students is not None else trained_students(
-        cfg.schedule, teacher_weights=cfg.teacher_weights)
+    named = cfg.students if cfg.students is not None else {
+        **(shipped_for(cfg.teacher_weights) if cfg.shipped else {}),
+        **trained_students(cfg.schedule, teacher_weights=cfg.teacher_weights)}
     students = []
     for sid, weights in named.items():
         model, info = load_student(weights)
@@ -122,6 +126,17 @@ def load_students(cfg: EvalConfig) -> list[StudentMethod]:
     except ValueError as e:
         raise ValidationError("evaluate --fr3d/--foresight", str(e)) from None
     return students
+
+
+def shipped_for(teacher_weights: str | None) -> dict[str, str]:
+    """The shipped students distilled from this teacher (None: the shipped one), id -> weights; the roles go
+    to the first A6 and A2 listed, so these come first."""
+    from fr3d_core.student.checkpoint import read_student_header
+    from pipeline.stores import teacher_identity
+
+    sha = teacher_identity(teacher_weights).sha256
+    return {sid: str(w) for sid, w in paths.shipped_students().items()
+            if read_student_header(w)[1].get("teacher_weights_sha256") == sha}
 
 
 def check_students(students: list[StudentMethod], cfg: EvalConfig, attrs: dict, store: Path) -> float | None:

@@ -48,3 +48,13 @@ DEFAULT_TEACHER = "cut3r-tiny-synthetic.safetensors"
 
 def default_teacher_weights() -> Path:
     return WEIGHTS_DIR / DEFAULT_TEACHER
+
+
+# Students trained by the project (make reproduce) on the shipped teacher's tokens of the full synthetic world;
+# the evaluation shows them next to the students a run trains, as "<variant>-shipped".
+SHIPPED_STUDENTS = {"A2-shipped": "fr3d-tiny-A2-full.safetensors", "A6-shipped": "fr3d-tiny-A6-full.safetensors"}
+
+
+def shipped_students() -> dict[str, Path]:
+    """Method id -> weights of the shipped students present in this checkout (or wheel)."""
+    return {sid: WEIGHTS_DIR / name for sid, name in SHIPPED_STUDENTS.items() if (WEIGHTS_DIR / name).is_file()}

@@ -18,8 +18,15 @@ STUDENT_LABELS = {"A2": "CUT3R-Foresight (A2)", "A3": "A3: A2 + M_z", "A4": "A4:
 ROLE_NAMES = {FR3D: "FR3D", FORESIGHT: "CUT3R-Foresight"}
 
 
+SHIPPED = "-shipped"  # id suffix of the shipped students (pipeline.paths.SHIPPED_STUDENTS)
+
+
 def student_label(sid: str) -> str:
-    """A student's display label: the variant's paper name for ids A2..A6, else the id itself."""
+    """A student's display label: the variant's paper name for ids A2..A6 ("FR3D (A6, shipped)" for a shipped
+    one), else the id itself."""
+    base = STUDENT_LABELS.get(sid[: -len(SHIPPED)]) if sid.endswith(SHIPPED) else None
+    if base is not None:
+        return base[:-1] + ", shipped)" if base.endswith(")") else base + " (shipped)"
     return STUDENT_LABELS.get(sid, sid)
 
 

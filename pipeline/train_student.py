@@ -343,6 +343,9 @@ def _train_in(run: Path, cfg: StudentTrainConfig, windows: TokenWindows, rank: i
 SCHEDULES: dict[str, Schedule] = {s.name: s for s in (
     Schedule("demo", "minutes per variant on 2 CPU cores (make demo / make train)",
              steps=400, batch=16, lr=1e-3, warmup_steps=20, min_lr_ratio=0.02),
+    Schedule("ship", "the shipped students (weights/, make reproduce): 3x the demo's steps at half its lr, "
+             "for the full world's 256 training sequences",
+             steps=1200, batch=16, lr=5e-4, warmup_steps=50, min_lr_ratio=0.02),
     Schedule("long", "about 10x the demo (make train-long)",
              steps=3000, batch=16, lr=5e-4, warmup_steps=100, min_lr_ratio=0.02),
     Schedule("paper-pretrain", "paper pretraining: lr 1e-4, cosine, effective batch 32",

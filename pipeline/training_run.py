@@ -102,7 +102,10 @@ def checkpoints(run: Path) -> list[tuple[int, Path]]:
 
 
 def prune_checkpoints(run: Path, keep: int) -> None:
-    """Keep the ``keep`` newest checkpoints by step number (a name sort would misorder steps past 999999)."""
+    """Keep the ``keep`` newest checkpoints by step number (a name sort would misorder steps past 999999);
+    ``keep`` 0 keeps them all (the points of a learning curve, ``pipeline.learning_curve``)."""
+    if keep <= 0:
+        return
     for _, old in checkpoints(run)[:-keep]:
         shutil.rmtree(old)
 

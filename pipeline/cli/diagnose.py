@@ -1,4 +1,5 @@
-"""``fr3d diagnose sensitivity|probe``: where a student's token errors cost depth; what the tokens carry.
+"""``fr3d diagnose sensitivity|probe|curve``: where a student's token errors cost depth; what the tokens carry;
+how a run's held-out token loss and depth error moved over its checkpoints.
 
 The flags are :class:`pipeline.diagnose.DiagnoseConfig`'s fields."""
 
@@ -22,10 +23,20 @@ def _run(args) -> int:
             raise ValidationError("diagnose sensitivity", "--student WEIGHTS is required")
         rows = D.token_sensitivity(cfg, log)
         text = D.sensitivity_summary(rows)
+    elif args.what == "curve":
+        from pipeline import learning_curve as LC
+
+        rows = LC.learning_curve(cfg, log)
+        text = LC.curve_summary(rows)
+        run = Path(cfg.run)
+        out = Path(args.out) if args.out else run / f"curve-{cfg.split}.csv"
+        LC.plot_curve(rows, out.with_suffix(".png"), f"{run.parent.name} {run.name} on {cfg.split}")
+        text += f"\nplot: {out.with_suffix('.png')}"
     else:
         rows = D.ego_motion_probe(cfg, log)
         text = D.probe_summary(rows)
-    out = Path(args.out) if args.out else paths.results_dir() / "diagnose" / f"{args.what}-{cfg.split}.csv"
+    if args.what != "curve":
+        out = Path(args.out) if args.out else paths.results_dir() / "diagnose" / f"{args.what}-{cfg.split}.csv"
     with atomic_path(out) as tmp:
         rows.to_csv(tmp, index=False)
     print(text)
@@ -39,12 +50,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "diagnose",
-        help="diagnose a student: which token errors cost depth (sensitivity); what tokens carry (probe)",
+        help="diagnose a student: which token errors cost depth (sensitivity); what tokens carry (probe); "
+             "learning curves of a run (curve)",
         description=diagnose.__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("what", choices=["sensitivity", "probe"], help="which diagnosis")
+    p.add_argument("what", choices=["sensitivity", "probe", "curve"], help="which diagnosis")
     add_config_arguments(p, diagnose.DiagnoseConfig)
-    p.add_argument("--out", default=None, help="CSV of the rows (default: $FR3D_CACHE/results/diagnose/)")
+    p.add_argument("--out", default=None, help="CSV of the rows (default: $FR3D_CACHE/results/diagnose/; curve: "
+                   "curve-<split>.csv and .png in the run folder)")
     p.add_argument("--verbose", action="store_true", help="a line per sequence")
     p.set_defaults(func=_run)

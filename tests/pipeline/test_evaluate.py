@@ -347,3 +347,51 @@ def test_a_moved_teacher_file_is_found_by_its_hash_or_named(trained, tmp_path):
     assert attrs["weights_path"] == str(weights) and store_teacher(attrs, str(moved)) == moved
     with pytest.raises(ValidationError, match="its teacher .* is not there; pass --teacher-weights"):
         store_teacher(attrs, None, str(store))  # the shipped teacher is another one
+
+
+def test_learning_curve_scores_every_checkpoint_as_the_evaluation_does(trained, tmp_path):
+    """Every kept checkpoint is a point; the last point's depth equals the evaluation's of the final weights,
+    step 0 is Copy Last's, and the token loss is SmoothL1 of the rollout against the true tokens."""
+    import torch
+    import torch.nn.functional as F
+    import zarr
+
+    import cache_schema.token_store as TS
+    from pipeline.diagnose import DiagnoseConfig
+    from pipeline.learning_curve import curve_summary, learning_curve, plot_curve
+
+    weights, _ = trained
+    r = train_student(StudentTrainConfig(train=("synthetic/train",), teacher_weights=str(weights), steps=3, batch=2,
+                                         max_horizon=2, model_overrides=TINY, frame_stride=1, checkpoint_every=1,
+                                         keep_checkpoints=0, out=str(tmp_path / "curve")), **quiet)
+    rows = learning_curve(DiagnoseConfig(run=r["run"], teacher_weights=str(weights), horizons=(0.2, 0.4, 0.6),
+                                         stride=1, train_windows=4), log=lambda *_: None)
+    assert sorted(set(rows["step"])) == [0, 1, 2, 3]  # keep 0 kept every checkpoint
+    assert set(rows[rows["step"] == 0]["method"]) == {"copy-last"}
+    assert set(rows["metric"]) == {"token", "token_encoder", "abs_rel_ss", "abs_rel_med", "train_token"}
+    ev = evaluate_rollouts(_cfg(weights, r["weights"], tmp_path, pictures=False, runtime=False,
+                                shape_instances=False), log=lambda *_: None)
+    w = pd.read_parquet(ev["out"] + "/windows.parquet")
+    w = w[w["region"] == "all"]
+    for step, method in ((3, "A6"), (0, "copy-last")):
+        for metric in ("abs_rel_ss", "abs_rel_med"):
+            mine = rows[(rows["step"] == step) & (rows["metric"] == metric)].sort_values(["horizon_s", "start"])
+            theirs = w[(w["method"] == method) & (w["metric"] == metric)].sort_values(["seconds", "start"])
+            assert len(mine) == len(theirs) == 9  # 3 windows x 3 horizons
+            assert np.allclose(mine["value"].values, theirs["value"].values, rtol=1e-5), (step, metric)
+    # Copy Last's token loss at 0.2 s by hand: the last context frame against the one k steps on (frame
+    # stride 1; the split's one sequence starts at store frame 0)
+    from pipeline.stores import resolve_stores
+
+    store = zarr.open_group(str(resolve_stores(("synthetic/val",), str(weights))[0]), mode="r")
+    sp = torch.from_numpy(np.asarray(store[TS.SPATIAL][:], dtype=np.float32))
+    starts = rows[(rows["step"] == 0) & (rows["metric"] == "token") & (rows["horizon_s"] == 0.2)].sort_values("start")
+    assert len(starts) == 3
+    for start, k, value in zip(starts["start"], starts["steps"], starts["value"]):
+        e = int(start) + 3
+        assert value == pytest.approx(float(F.smooth_l1_loss(sp[e], sp[e + int(k)], beta=0.1)), rel=1e-5)
+    assert "token@0.2s" in curve_summary(rows)
+    png = tmp_path / "curve.png"
+    plot_curve(rows, png, "test")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
