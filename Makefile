@@ -14,7 +14,7 @@ export PREFECT_SERVER_UI_ENABLED := false
 export PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW := ignore
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 90
 
-.PHONY: venv demo test lint bench lock render ingest train train-long eval eval-zeroshot clean-cache serve serve-stop
+.PHONY: venv demo test lint bench lock render ingest train train-long eval eval-zeroshot reproduce clean-cache serve serve-stop
 
 # The torch that CI tests; pyproject.toml allows a range (a user's own CUDA build), the lock pins this one.
 TORCH     := 2.13.0
@@ -43,6 +43,15 @@ train: $(STAMP)
 # About 10x longer (FR3D only); evaluate it with `$(FR3D) evaluate --schedule long`.
 train-long: $(STAMP)
 	$(FR3D) train-student --variants A6 --schedule long
+
+# The shipped students (weights/fr3d-tiny-A{2,6}-full.safetensors and their cards) from the shipped teacher:
+# the full world (the default's splits + 224 training sequences), its token stores, both students (seed 0,
+# schedule ship), their learning curves, the evaluation and the cards. Resumable; see README for its time.
+reproduce: $(STAMP)
+	$(FR3D) render --world full
+	$(FR3D) ingest --dataset synthetic
+	$(FR3D) extract --splits train extra-train val zs-wide zs-12hz
+	$(FR3D) ship-students --seed 0
 
 eval: $(STAMP)
 	$(FR3D) evaluate --splits val --tag val

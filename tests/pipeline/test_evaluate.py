@@ -395,3 +395,39 @@ def test_learning_curve_scores_every_checkpoint_as_the_evaluation_does(trained, 
     plot_curve(rows, png, "test")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
+
+
+def test_shipped_students_of_the_stores_teacher_are_evaluated_first_with_the_roles(trained, tmp_path, monkeypatch):
+    """With no students named, weights/ students distilled from the stores' teacher join the evaluation as
+    "FR3D (A6, shipped)" and take the FR3D role; one of another teacher is left out; the card reports the
+    gap closed from the evaluation's own numbers."""
+    from fr3d_core.student.checkpoint import load_student, save_student
+    from pipeline import paths
+    from pipeline.evaluate import load_students
+    from pipeline.ship import card_text, gap_rows
+
+    weights, student = trained
+    shipped = tmp_path / "weights"
+    shipped.mkdir()
+    model, info = load_student(student)
+    save_student(model, shipped / paths.SHIPPED_STUDENTS["A6-shipped"], info)
+    save_student(model, shipped / paths.SHIPPED_STUDENTS["A2-shipped"], {**info, "variant": "A2",
+                                                                         "teacher_weights_sha256": "0" * 64})
+    monkeypatch.setattr(paths, "WEIGHTS_DIR", shipped)
+    cfg = EvalConfig(splits=("val",), teacher_weights=str(weights), horizons=(0.2, 0.4, 0.6), stride=1,
+                     out=str(tmp_path / "eval"), pictures=False, runtime=False, shape_instances=False)
+    students = load_students(cfg)
+    assert [(s.id, s.label, s.role) for s in students] == [("A6-shipped", "FR3D (A6, shipped)", "fr3d")]
+    assert load_students(EvalConfig(**{**cfg.__dict__, "shipped": False})) == []
+    r = evaluate_rollouts(cfg, log=lambda *_: None)
+    df = pd.read_parquet(r["results"])
+    assert "FR3D (A6, shipped)" in set(df["label"])
+    rows = gap_rows(df, "A6-shipped")
+    assert len(rows) == 3
+    d = df[(df["metric"] == "abs_rel_ss") & (df["region"] == "all") & (df["horizon"] == "0.4s")].set_index("method")
+    v = d["value"]
+    row = next(x for x in rows if x["horizon"] == "0.4s")
+    assert row["closed"] == pytest.approx((v["copy-last"] - v["A6-shipped"]) / (v["copy-last"] - v["oracle"]))
+    card = card_text("A6-shipped", shipped / paths.SHIPPED_STUDENTS["A6-shipped"], Path(student).parent, 0, df)
+    assert card.startswith("# fr3d-tiny-A6-full: FR3D (A6, shipped)")
+    assert f"| val | 0.4s | {v['A6-shipped']:.3f} | {v['copy-last']:.3f} | {v['oracle']:.3f} |" in card
