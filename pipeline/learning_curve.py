@@ -10,7 +10,8 @@ and is scored twice, in the space it is trained in and in the space it is judged
     depth     AbsRel of the decoded depth against GT, scale & shift (``abs_rel_ss``) and GT-median
               (``abs_rel_med``) alignment, as the evaluation scores it
 
-Copy Last is scored on the same windows (step 0 of every curve: an untrained student is exactly Copy Last).
+Copy Last is scored on the same windows (step 0 of every curve: an untrained student is exactly Copy Last),
+and so is the Oracle (the true future tokens decoded: the floor of the depth curves).
 With ``train_windows`` > 0 the one-step token loss on that many fixed windows of the training stores is
 added (``train_token``), the fall the training log shows but on a fixed set, so points compare.
 
@@ -133,10 +134,11 @@ def learning_curve(cfg: DiagnoseConfig, log=print):
     def add(step: int, method: str, new: list[dict]):
         rows.extend({"step": step, "method": method, **r} for r in new)
 
-    for case in cases:  # Copy Last: the last context frame at every step
+    for case in cases:  # Copy Last (the last context frame at every step) and the Oracle (the true tokens)
         w = case.windows
         last = w.ctx_spatial[:, -1:].expand(-1, w.max_steps, *w.ctx_spatial.shape[2:])
         add(0, "copy-last", score_windows(case, src.teacher, last, None, encoder, beta))
+        add(0, "oracle", score_windows(case, src.teacher, w.future_spatial, w.future_pose, encoder, beta))
     if train is not None:
         _, tr_s = train
         add(0, "copy-last", [{"metric": "train_token", "value": float(v), "horizon_s": np.nan}
@@ -189,11 +191,13 @@ def plot_curve(rows, png: Path, title: str) -> None:
                 name = metric if np.isnan(h) else f"{metric} {h:g} s"
                 st = g[g.method == "student"]
                 line, = ax.plot(st.step, st.value, marker="o", ms=3, label=name)
-                cl = g[g.method == "copy-last"]
-                if len(cl):
-                    ax.axhline(float(cl.value.iloc[0]), color=line.get_color(), ls="--", lw=0.8)
+                for method, ls in (("copy-last", "--"), ("oracle", ":")):
+                    ref = g[g.method == method]
+                    if len(ref) and not (method == "oracle" and metric == "token"):  # the Oracle's token loss is 0
+                        ax.axhline(float(ref.value.iloc[0]), color=line.get_color(), ls=ls, lw=0.8)
         ax.set_xlabel("step")
-        ax.set_title(metrics[0] + " (dashed: Copy Last)")
+        ax.set_title(metrics[0] + (" (dashed: Copy Last)" if metrics[0] == "token" else
+                                   " (dashed: Copy Last, dotted: Oracle)"))
         ax.legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()

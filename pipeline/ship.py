@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,15 @@ from pipeline.atomic import atomic_path
 
 SHIP_TRAIN = ("synthetic/train", "synthetic/extra-train")  # the full world's training sequences
 SHIP_SPLITS = ("val", "zs-wide", "zs-12hz")
+
+
+@dataclass
+class ShipConfig:
+    """Settings of ``fr3d ship-students``."""
+
+    variants: tuple[str, ...] = ("A2", "A6")  # which shipped students (each is in pipeline.paths.SHIPPED_STUDENTS)
+    seed: int = 0  # training seed
+    splits: tuple[str, ...] = SHIP_SPLITS  # splits the cards' scores come from
 
 
 def ship_config(variant: str, seed: int = 0):
@@ -114,7 +124,7 @@ def _shapes(weights: Path):
         return [f.get_slice(k).get_shape() for k in f.keys()]
 
 
-def ship_students(variants=("A2", "A6"), seed: int = 0, splits=SHIP_SPLITS, log=print) -> dict:
+def ship_students(cfg: ShipConfig, log=print) -> dict:
     """Train (or find) the shipped students, copy them into ``weights/``, evaluate them beside the demo's
     students and write their cards. Returns the weights and the evaluation's report."""
     import pandas as pd
@@ -125,9 +135,11 @@ def ship_students(variants=("A2", "A6"), seed: int = 0, splits=SHIP_SPLITS, log=
     from pipeline.train_student import finished_run, train_student
 
     shipped = {}
-    for v in variants:
-        cfg = ship_config(v, seed)
-        done = finished_run(cfg) or Path(train_student(cfg, progress=False, log=log)["weights"])
+    for v in cfg.variants:
+        if f"{v}-shipped" not in paths.SHIPPED_STUDENTS:
+            raise ValueError(f"no shipped student of variant {v}; shipped: {', '.join(paths.SHIPPED_STUDENTS)}")
+        tcfg = ship_config(v, cfg.seed)
+        done = finished_run(tcfg) or Path(train_student(tcfg, progress=False, log=log)["weights"])
         sid = f"{v}-shipped"
         target = paths.WEIGHTS_DIR / paths.SHIPPED_STUDENTS[sid]
         with atomic_path(target) as tmp:
@@ -138,9 +150,9 @@ def ship_students(variants=("A2", "A6"), seed: int = 0, splits=SHIP_SPLITS, log=
             with atomic_path(done.parent / "curve-val.csv") as tmp:
                 curve.to_csv(tmp, index=False)
         log(f"{sid}: {target}")
-    r = run_evaluation(EvalConfig(splits=tuple(splits), tag="shipped", runtime=False), log=log)
+    r = run_evaluation(EvalConfig(splits=tuple(cfg.splits), tag="shipped", runtime=False), log=log)
     results = pd.read_parquet(r["results"])
     for sid, (target, run) in shipped.items():
         with atomic_path(target.with_suffix(".md")) as tmp:
-            tmp.write_text(card_text(sid, target, run, seed, results))
+            tmp.write_text(card_text(sid, target, run, cfg.seed, results))
     return {"weights": {k: str(t) for k, (t, _) in shipped.items()}, "report": r["report"]}

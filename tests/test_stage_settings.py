@@ -91,6 +91,8 @@ STAGES = [
     # No flow of its own: the train-teacher flow scores the teacher it has just trained.
     Stage("eval-teacher", "pipeline.eval_teacher:EvalTeacherConfig", "eval-teacher", None,
           argv=("teacher.safetensors",), argv_fields={"weights": "teacher.safetensors"}),
+    # No flow of its own: shipping writes into the checkout's weights/ (make reproduce), not a pipeline stage.
+    Stage("ship-students", "pipeline.ship:ShipConfig", "ship-students", None),
     # No flow of its own: a study is read at a terminal. student_fields: the tests' model sizes, no flag.
     Stage("cache-study", "pipeline.cache_study:CacheStudyConfig", "cache study", None, argv=("val.zarr",),
           argv_fields={"store": "val.zarr"}, cli_sets=frozenset({"student_fields"}),

@@ -1,5 +1,5 @@
 """``fr3d ship-students``: train the shipped students (A2, A6) on the full world, copy them into weights/ with
-their cards (see :mod:`pipeline.ship`)."""
+their cards (see :mod:`pipeline.ship`). The flags are :class:`pipeline.ship.ShipConfig`'s fields."""
 
 from __future__ import annotations
 
@@ -7,9 +7,10 @@ import argparse
 
 
 def _ship(args) -> int:
-    from pipeline.ship import ship_students
+    from pipeline.cli.config_args import config_from_args
+    from pipeline.ship import ShipConfig, ship_students
 
-    r = ship_students(variants=tuple(args.variants), seed=args.seed, splits=tuple(args.splits))
+    r = ship_students(config_from_args(ShipConfig, args))
     for sid, w in r["weights"].items():
         print(f"{sid}: {w} (card {w[: -len('.safetensors')]}.md)")
     print(f"report: {r['report']}")
@@ -18,10 +19,9 @@ def _ship(args) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline import ship
+    from pipeline.cli.config_args import add_config_arguments
 
     p = sub.add_parser("ship-students", help="train the shipped students on the full world; weights/ and cards",
                        description=ship.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--variants", nargs="+", default=["A2", "A6"], choices=["A2", "A6"], help="which students")
-    p.add_argument("--seed", type=int, default=0, help="training seed")
-    p.add_argument("--splits", nargs="+", default=list(ship.SHIP_SPLITS), help="splits the cards' scores come from")
+    add_config_arguments(p, ship.ShipConfig)
     p.set_defaults(func=_ship)

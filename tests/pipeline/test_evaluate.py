@@ -367,15 +367,17 @@ def test_learning_curve_scores_every_checkpoint_as_the_evaluation_does(trained, 
     rows = learning_curve(DiagnoseConfig(run=r["run"], teacher_weights=str(weights), horizons=(0.2, 0.4, 0.6),
                                          stride=1, train_windows=4), log=lambda *_: None)
     assert sorted(set(rows["step"])) == [0, 1, 2, 3]  # keep 0 kept every checkpoint
-    assert set(rows[rows["step"] == 0]["method"]) == {"copy-last"}
+    assert set(rows[rows["step"] == 0]["method"]) == {"copy-last", "oracle"}
+    assert (rows[(rows["method"] == "oracle") & (rows["metric"] == "token")]["value"] == 0).all()
     assert set(rows["metric"]) == {"token", "token_encoder", "abs_rel_ss", "abs_rel_med", "train_token"}
     ev = evaluate_rollouts(_cfg(weights, r["weights"], tmp_path, pictures=False, runtime=False,
                                 shape_instances=False), log=lambda *_: None)
     w = pd.read_parquet(ev["out"] + "/windows.parquet")
     w = w[w["region"] == "all"]
-    for step, method in ((3, "A6"), (0, "copy-last")):
+    for step, method in ((3, "A6"), (0, "copy-last"), (0, "oracle")):
         for metric in ("abs_rel_ss", "abs_rel_med"):
-            mine = rows[(rows["step"] == step) & (rows["metric"] == metric)].sort_values(["horizon_s", "start"])
+            mine = rows[(rows["step"] == step) & (rows["metric"] == metric) & (rows["method"] == method.replace("A6", "student"))]
+            mine = mine.sort_values(["horizon_s", "start"])
             theirs = w[(w["method"] == method) & (w["metric"] == metric)].sort_values(["seconds", "start"])
             assert len(mine) == len(theirs) == 9  # 3 windows x 3 horizons
             assert np.allclose(mine["value"].values, theirs["value"].values, rtol=1e-5), (step, metric)
@@ -385,7 +387,8 @@ def test_learning_curve_scores_every_checkpoint_as_the_evaluation_does(trained, 
 
     store = zarr.open_group(str(resolve_stores(("synthetic/val",), str(weights))[0]), mode="r")
     sp = torch.from_numpy(np.asarray(store[TS.SPATIAL][:], dtype=np.float32))
-    starts = rows[(rows["step"] == 0) & (rows["metric"] == "token") & (rows["horizon_s"] == 0.2)].sort_values("start")
+    starts = rows[(rows["method"] == "copy-last") & (rows["metric"] == "token") & (rows["horizon_s"] == 0.2)]
+    starts = starts.sort_values("start")
     assert len(starts) == 3
     for start, k, value in zip(starts["start"], starts["steps"], starts["value"]):
         e = int(start) + 3
