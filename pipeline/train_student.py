@@ -459,9 +459,16 @@ if __name__ == "__main__":
 def trained_students(schedule: str = "demo", variants=("all",), **fields) -> dict[str, str]:
     """Variant name (the evaluation's method id) -> weights of the variants already trained with
     ``schedule`` (others are left out)."""
+    from cache_schema.errors import ValidationError
+
     out = {}
     for v in expand_variants(variants):
-        done = finished_run(schedule_config(v, schedule, **fields))
+        cfg = schedule_config(v, schedule, **fields)
+        try:
+            resolve_stores(cfg.train, cfg.teacher_weights)
+        except ValidationError:  # no training stores in this cache (one that holds only a val split): none trained
+            continue
+        done = finished_run(cfg)
         if done is not None:
             out[v] = str(done)
     return out

@@ -435,3 +435,12 @@ def test_depth_term_pulls_the_decoded_depth_of_the_forecast_to_the_teachers():
     d = depth_term(depth_of, pred, true)
     d.backward()
     assert float(d) > 0 and pred.grad is not None and float(pred.grad.abs().sum()) > 0
+
+
+def test_no_student_is_trained_in_a_cache_without_training_stores(roots):
+    """A cache holding only an evaluation split (e.g. val drawn with another world seed) has no trained
+    students: the evaluation then runs the baselines and the named or shipped students, not an error about
+    a missing train store."""
+    assert ts.trained_students("demo") == {}
+    with pytest.raises(ValidationError, match="no manifest for synthetic/train"):
+        ts.finished_run(ts.schedule_config("A6", "demo"))  # training itself still says what is missing
