@@ -116,28 +116,37 @@ def sensitivity_rows(case, teacher, model, parts: dict) -> list[dict]:
     return rows
 
 
+def split_cases(cfg: DiagnoseConfig, context: int, step_s: float | None):
+    """(split source, its evaluation cases): the windows ``fr3d evaluate`` scores on ``cfg.split``, at most
+    ``cfg.max_windows``, for a student of ``context`` frames trained at ``step_s`` seconds per step."""
+    ecfg = EvalConfig(dataset=cfg.dataset, splits=(cfg.split,), teacher_weights=cfg.teacher_weights,
+                      max_windows=cfg.max_windows, horizons=cfg.horizons, stride=cfg.stride, device=cfg.device)
+    src = SplitSource.open(ecfg, cfg.split)
+    cases, n = [], 0
+    for seq in src.sequences():
+        budget = None if cfg.max_windows is None else cfg.max_windows - n
+        if budget is not None and budget <= 0:
+            break
+        case = sequence_case(src, ecfg, seq, context, step_s, budget)
+        if case is not None:
+            cases.append(case)
+            n += len(case.windows)
+    if not cases:
+        raise ValidationError(f"{cfg.dataset}/{cfg.split}", "no evaluation window fits these horizons")
+    return src, cases
+
+
 def token_sensitivity(cfg: DiagnoseConfig, log=print):
     """The sensitivity table (one row per window, step and replaced part) on ``cfg.split``."""
     import pandas as pd
 
     model, info = load_student(cfg.student)
-    ecfg = EvalConfig(dataset=cfg.dataset, splits=(cfg.split,), teacher_weights=cfg.teacher_weights,
-                      max_windows=cfg.max_windows, horizons=cfg.horizons, stride=cfg.stride, device=cfg.device)
-    src = SplitSource.open(ecfg, cfg.split)
+    src, cases = split_cases(cfg, model.config.context, info.get("step_s"))
     model = model.to(src.device)
-    rows, n = [], 0
-    for seq in src.sequences():
-        budget = None if cfg.max_windows is None else cfg.max_windows - n
-        if budget is not None and budget <= 0:
-            break
-        case = sequence_case(src, ecfg, seq, model.config.context, info.get("step_s"), budget)
-        if case is None:
-            continue
-        n += len(case.windows)
+    rows = []
+    for case in cases:
         rows += sensitivity_rows(case, src.teacher, model, _parts(src.attrs))
         log(f"sensitivity {cfg.split}/{case.windows.sequence}: {len(case.windows)} windows")
-    if not rows:
-        raise ValidationError(f"{cfg.dataset}/{cfg.split}", "no evaluation window fits these horizons")
     return pd.DataFrame(rows)
 
 

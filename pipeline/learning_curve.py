@@ -31,12 +31,10 @@ from cache_schema.errors import ValidationError
 from fr3d_core import metrics as M
 from fr3d_core.rollout.methods import token_forecasts
 from fr3d_core.rollout.scoring import ALIGNS
-from fr3d_core.student.checkpoint import load_student
-from pipeline.diagnose import DiagnoseConfig
-from pipeline.evaluate import EvalConfig, SplitSource, sequence_case
+from fr3d_core.student.checkpoint import load_student, read_student_header
 from pipeline.atomic import atomic_path
+from pipeline.diagnose import DiagnoseConfig, split_cases
 from pipeline.training_run import WEIGHTS_FILE, checkpoints
-
 
 
 def run_points(run: Path) -> list[tuple[int, Path]]:
@@ -46,11 +44,6 @@ def run_points(run: Path) -> list[tuple[int, Path]]:
         raise ValidationError(str(run), "no checkpoint with weights: not a student run folder, or nothing kept "
                                         "(train with --checkpoint-every 50 --keep-checkpoints 0)")
     return points
-
-
-def _beta(run: Path) -> float:
-    cfg = json.loads((run / "config.json").read_text())["config"]
-    return float(cfg.get("loss", {}).get("beta", 0.1))
 
 
 def _token_loss(pred: torch.Tensor, true: torch.Tensor, beta: float) -> np.ndarray:
@@ -83,36 +76,21 @@ def score_windows(case, teacher, spatial: torch.Tensor, pose: torch.Tensor | Non
     return rows
 
 
-def _cases(cfg: DiagnoseConfig, context: int, step_s: float | None):
-    ecfg = EvalConfig(dataset=cfg.dataset, splits=(cfg.split,), teacher_weights=cfg.teacher_weights,
-                      max_windows=cfg.max_windows, horizons=cfg.horizons, stride=cfg.stride, device=cfg.device)
-    src = SplitSource.open(ecfg, cfg.split)
-    cases, n = [], 0
-    for seq in src.sequences():
-        budget = None if cfg.max_windows is None else cfg.max_windows - n
-        if budget is not None and budget <= 0:
-            break
-        case = sequence_case(src, ecfg, seq, context, step_s, budget)
-        if case is not None:
-            cases.append(case)
-            n += len(case.windows)
-    if not cases:
-        raise ValidationError(f"{cfg.dataset}/{cfg.split}", "no evaluation window fits these horizons")
-    return src, cases
-
-
-def _train_windows(run: Path, n: int, context: int):
-    """``n`` fixed windows (context + 1 frames) of the run's training stores, or None."""
+def _train_windows(meta: dict, n: int, context: int):
+    """``n`` fixed windows (context + 1 frames) of the training stores of a run (its ``config.json``), or None."""
     from pipeline.token_windows import TokenWindows
 
     if n <= 0:
         return None
-    meta = json.loads((run / "config.json").read_text())
     windows = TokenWindows([Path(s) for s in meta["stores"]], max_length=context + 1,
                            stride=int(meta["config"]["frame_stride"]))
     idx = np.sort(np.random.default_rng(0).choice(len(windows), size=min(n, len(windows)), replace=False))
     pose, spatial = windows.read(idx, context + 1)
     return torch.from_numpy(pose), torch.from_numpy(spatial)
+
+
+def _train_rows(values: np.ndarray) -> list[dict]:
+    return [{"metric": "train_token", "value": float(v), "horizon_s": np.nan} for v in values]
 
 
 def learning_curve(cfg: DiagnoseConfig, log=print):
@@ -123,12 +101,13 @@ def learning_curve(cfg: DiagnoseConfig, log=print):
         raise ValidationError("diagnose curve", "--run RUN_FOLDER (a student run) is required")
     run = Path(cfg.run)
     points = run_points(run)
-    beta = _beta(run)
-    model, info = load_student(points[0][1])
-    context = model.config.context
-    src, cases = _cases(cfg, context, info.get("step_s"))
+    meta = json.loads((run / "config.json").read_text())
+    beta = float(meta["config"].get("loss", {}).get("beta", 0.1))
+    student_cfg, info = read_student_header(points[0][1])
+    context = student_cfg.context
+    src, cases = split_cases(cfg, context, info.get("step_s"))
     encoder = tuple(src.attrs["channel_groups"]["encoder"])
-    train = _train_windows(run, cfg.train_windows, context)
+    train = _train_windows(meta, cfg.train_windows, context)
     rows = []
 
     def add(step: int, method: str, new: list[dict]):
@@ -141,8 +120,7 @@ def learning_curve(cfg: DiagnoseConfig, log=print):
         add(0, "oracle", score_windows(case, src.teacher, w.future_spatial, w.future_pose, encoder, beta))
     if train is not None:
         _, tr_s = train
-        add(0, "copy-last", [{"metric": "train_token", "value": float(v), "horizon_s": np.nan}
-                             for v in _token_loss(tr_s[:, context - 1], tr_s[:, context], beta)])
+        add(0, "copy-last", _train_rows(_token_loss(tr_s[:, context - 1], tr_s[:, context], beta)))
     for step, weights in points:
         model, _ = load_student(weights)
         model = model.to(src.device).eval()
@@ -155,8 +133,7 @@ def learning_curve(cfg: DiagnoseConfig, log=print):
             if train is not None:
                 tr_z, tr_s = train
                 _, pred = model.forecast(tr_z[:, :context], tr_s[:, :context], steps=1)
-                add(step, "student", [{"metric": "train_token", "value": float(v), "horizon_s": np.nan}
-                                      for v in _token_loss(pred[:, 0].cpu(), tr_s[:, context], beta)])
+                add(step, "student", _train_rows(_token_loss(pred[:, 0].cpu(), tr_s[:, context], beta)))
         log(f"curve {run.name}: step {step} scored")
     return pd.DataFrame(rows)
 

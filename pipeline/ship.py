@@ -82,17 +82,17 @@ def token_fall(run: Path) -> str | None:
 
 def card_text(sid: str, weights: Path, run: Path, seed: int, results) -> str:
     """The card of one shipped student."""
-    from fr3d_core.student.checkpoint import read_student_header
+    from fr3d_core.student.checkpoint import load_student
     from pipeline.machine import machine_description
     from pipeline.report import student_label
     from pipeline.training_run import MetricsLog
 
-    cfg, info = read_student_header(weights)
+    model, info = load_student(weights)
     rows = MetricsLog.read(run / "loss.csv")
     wall = float(rows[-1]["seconds"]) if rows else float("nan")
     variant = info.get("variant", sid.split("-")[0])
     tc = json.loads((run / "config.json").read_text())["config"]
-    n_params = sum(int(np.prod(s)) for s in _shapes(weights))
+    n_params = sum(t.numel() for t in model.state_dict().values())  # every tensor the file holds
     lines = [f"# {weights.stem}: {student_label(sid)}", "",
              f"`{weights.name}`: a `fr3d-tiny` {info.get('label', variant)} forecaster ({n_params:,} parameters), "
              f"distilled from the tokens of the shipped teacher (`cut3r-tiny-synthetic`, sha256 "
@@ -115,13 +115,6 @@ def card_text(sid: str, weights: Path, run: Path, seed: int, results) -> str:
     if fall:
         lines += ["", fall]
     return "\n".join(lines) + "\n"
-
-
-def _shapes(weights: Path):
-    from safetensors import safe_open
-
-    with safe_open(str(weights), "pt") as f:
-        return [f.get_slice(k).get_shape() for k in f.keys()]
 
 
 def ship_students(cfg: ShipConfig, log=print) -> dict:
