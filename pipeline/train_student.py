@@ -461,14 +461,14 @@ def trained_students(schedule: str = "demo", variants=("all",), **fields) -> dic
     ``schedule`` (others are left out)."""
     from cache_schema.errors import ValidationError
 
+    configs = [schedule_config(v, schedule, **fields) for v in expand_variants(variants)]
+    try:  # the variants share their training stores
+        resolve_stores(configs[0].train, configs[0].teacher_weights)
+    except ValidationError:  # no training stores in this cache (one that holds only a val split): none trained
+        return {}
     out = {}
-    for v in expand_variants(variants):
-        cfg = schedule_config(v, schedule, **fields)
-        try:
-            resolve_stores(cfg.train, cfg.teacher_weights)
-        except ValidationError:  # no training stores in this cache (one that holds only a val split): none trained
-            continue
+    for cfg in configs:
         done = finished_run(cfg)
         if done is not None:
-            out[v] = str(done)
+            out[cfg.variant] = str(done)
     return out
