@@ -45,6 +45,7 @@ def train_student_flow(
     max_horizon: int = _D.max_horizon,
     horizon_ramp: float = _D.horizon_ramp,
     horizon_per: str = _D.horizon_per,
+    rollout_loss: str = _D.rollout_loss,
     standardise: bool = _D.standardise,
     init: str | None = _D.init,
     seed: int = _D.seed,

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
+from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
 import cache_schema.token_store as TS
@@ -87,6 +88,10 @@ class StudentTrainConfig:
     max_horizon: int = 5  # the longest rollout of autoregressive training
     horizon_ramp: float = 0.5  # fraction of the steps over which k_max grows from 1 to max_horizon
     horizon_per: str = "window"  # draw k per "window" (every batch mixes horizons) or one per "batch"
+    # Which steps of an autoregressive window are graded: "last" rolls k - 1 steps without gradients and grades
+    # step k; "all" backpropagates through the whole k-step rollout (the student's own predictions as context)
+    # and grades every step. docs/student.md: single-step-trained students stop improving at 1-2 s rollouts.
+    rollout_loss: str = "last"
     # Per-channel token standardisation (statistics of the training stores). Off by measurement on the shipped
     # teacher (docs/student.md): A5, 300 steps, val AbsRel at 1.0 / 2.0 s 0.313 / 0.340 with, 0.308 / 0.335 without.
     standardise: bool = False
@@ -110,6 +115,8 @@ def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
     d = asdict(cfg)
     if not d["loss"]["depth_weight"]:
         del d["loss"]["depth_weight"]  # added later: runs without it keep the folders they had
+    if d["rollout_loss"] == "last":
+        del d["rollout_loss"]  # likewise
     for k in ("out", "log_every", "checkpoint_every", "keep_checkpoints", "prefetch", "threads", "device",
               "train", "teacher_weights"):
         d.pop(k)
@@ -154,21 +161,84 @@ def horizons_at(step: int, cfg: StudentTrainConfig, n: int | None = None) -> np.
 # --------------------------------------------------------------------------------------------- steps
 
 
+ROLLOUT_LOSSES = ("last", "all")
+
+
+def _horizons(k, B: int, device) -> torch.Tensor:
+    return torch.as_tensor(np.broadcast_to(np.asarray(k, dtype=np.int64), (B,)).copy(), device=device)
+
+
+class GradedRollout(nn.Module):
+    """The forecaster rolled out with gradients through its own predictions (``rollout_loss="all"``).
+
+    One module call runs the whole rollout, so a DDP wrapper of it sees one forward per backward.
+    """
+
+    def __init__(self, model: Forecaster):
+        super().__init__()
+        self.model = model
+
+    def forward(self, ctx_z: torch.Tensor, ctx_s: torch.Tensor, ks: torch.Tensor) -> list[tuple]:
+        """Step j = 1..max(ks) of the windows with k >= j: (their rows, pose (b, C_z), spatial (b, h, w, C_s))."""
+        rows = torch.arange(ctx_s.shape[0], device=ctx_s.device)
+        out = []
+        for j in range(1, int(ks.max()) + 1):
+            keep = (ks[rows] >= j).nonzero().squeeze(1)
+            rows, ctx_z, ctx_s = rows[keep], ctx_z[keep], ctx_s[keep]
+            z, s = self.model.step(ctx_z, ctx_s)
+            out.append((rows, z, s))
+            ctx_z, ctx_s = torch.cat([ctx_z[:, 1:], z[:, None]], 1), torch.cat([ctx_s[:, 1:], s[:, None]], 1)
+        return out
+
+
 def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
-                weights: DistillLossWeights, forward=None, depth_of=None) -> tuple[torch.Tensor, dict]:
-    """Loss of one batch of windows: roll k - 1 steps without gradients, then predict frame N + k - 1.
+                weights: DistillLossWeights, forward=None, depth_of=None,
+                rollout_loss: str = "last", mean_k: float | None = None) -> tuple[torch.Tensor, dict]:
+    """Loss of one batch of windows of horizon k (one int for the batch, or one per window (B,)).
+
+    ``rollout_loss="last"``: roll k - 1 steps without gradients, then grade the prediction of frame N + k - 1.
+    ``"all"``: grade every step of the k-step rollout, gradients through the fed-back predictions; the loss
+    is the mean over all graded (window, step) pairs of the global batch: ``mean_k``, the mean horizon of
+    the whole batch this one is a share of (a rank's, a micro-batch's), sets the denominator so that the
+    shares' averaged gradients are the whole batch's (default: this batch's own mean).
 
     Args:
         model: the forecaster (its ``step`` runs the ungraded rollout).
         pose, spatial: (B, L, ...) teacher-space windows, L >= N + max(k).
-        k: the rollout horizon, one for the batch (int) or one per window (B,).
-        forward: the graded call (a DDP wrapper of ``model``); default ``model``.
+        forward: the graded call, ``model`` or a DDP wrapper of it ("last"), :class:`GradedRollout` of
+            ``model`` or a DDP wrapper of that ("all"); default: built here.
         depth_of: the frozen teacher's depth from teacher-space spatial tokens, for ``weights.depth_weight``.
     """
+    if rollout_loss not in ROLLOUT_LOSSES:
+        raise ValueError(f"rollout_loss must be one of {ROLLOUT_LOSSES}, got {rollout_loss!r}")
     N = model.config.context
-    B = spatial.shape[0]
-    ks = torch.as_tensor(np.broadcast_to(np.asarray(k, dtype=np.int64), (B,)).copy(), device=spatial.device)
+    ks = _horizons(k, spatial.shape[0], spatial.device)
     zp, sp = model.normalise(pose, spatial)
+    if rollout_loss == "all":
+        steps = (forward or GradedRollout(model))(zp[:, :N], sp[:, :N], ks)
+        graded = [(pz, ps, zp[rows, N + j], sp[rows, N + j]) for j, (rows, pz, ps) in enumerate(steps)]
+    else:
+        graded = [_last_step(model, zp, sp, ks, forward or model)]
+    n = spatial.shape[0] * (float(ks.float().mean()) if mean_k is None else mean_k) if rollout_loss == "all" \
+        else spatial.shape[0]
+    loss, parts = 0.0, {}
+    for pz, ps, tz, ts_ in graded:
+        part_loss, part = distill_loss(pz if model.config.pose_stream else None, ps, tz, ts_, weights)
+        if weights.depth_weight:
+            # the heads read teacher-space tokens: undo the model's per-channel standardisation first
+            d = depth_term(depth_of, *(s * model.spatial_std + model.spatial_mean for s in (ps, ts_)))
+            part_loss = part_loss + weights.depth_weight * d
+            part = {**part, "loss": float(part_loss.detach()), "depth": float(d.detach())}
+        share = ps.shape[0] / n
+        loss = loss + share * part_loss
+        for key, v in part.items():
+            parts[key] = parts.get(key, 0.0) + share * v
+    return loss, parts
+
+
+def _last_step(model: Forecaster, zp: torch.Tensor, sp: torch.Tensor, ks: torch.Tensor, forward) -> tuple:
+    """(pose, spatial predictions, their targets) of step k after k - 1 ungraded steps."""
+    N = model.config.context
     ctx_z, ctx_s = zp[:, :N], sp[:, :N]
     if int(ks.max()) > 1:
         ctx_z, ctx_s = ctx_z.clone(), ctx_s.clone()
@@ -178,16 +248,10 @@ def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
                 z, s = model.step(ctx_z[act], ctx_s[act])
                 ctx_z[act] = torch.cat([ctx_z[act, 1:], z[:, None]], 1)
                 ctx_s[act] = torch.cat([ctx_s[act, 1:], s[:, None]], 1)
-    rows = torch.arange(B, device=spatial.device)
+    rows = torch.arange(zp.shape[0], device=zp.device)
     tgt_z, tgt_s = zp[rows, N + ks - 1], sp[rows, N + ks - 1]
-    pred_z, pred_s = (forward or model)(torch.cat([ctx_z, tgt_z[:, None]], 1), torch.cat([ctx_s, tgt_s[:, None]], 1))
-    loss, parts = distill_loss(pred_z if model.config.pose_stream else None, pred_s, tgt_z, tgt_s, weights)
-    if weights.depth_weight:
-        # the heads read teacher-space tokens: undo the model's per-channel standardisation first
-        d = depth_term(depth_of, *(s * model.spatial_std + model.spatial_mean for s in (pred_s, tgt_s)))
-        loss = loss + weights.depth_weight * d
-        parts = {**parts, "loss": float(loss.detach()), "depth": float(d.detach())}
-    return loss, parts
+    pred_z, pred_s = forward(torch.cat([ctx_z, tgt_z[:, None]], 1), torch.cat([ctx_s, tgt_s[:, None]], 1))
+    return pred_z, pred_s, tgt_z, tgt_s
 
 
 def _setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
@@ -246,16 +310,18 @@ def _context(cfg: StudentTrainConfig) -> int:
 
 def _micro_batches(windows: TokenWindows, cfg: StudentTrainConfig, rank: int, world: int, step: int) -> list:
     """This rank's share of ``step``'s global batch as ``accum`` micro-batches of (k (b,), pose (b, L, C_z),
-    spatial (b, L, h, w, C_s)) numpy arrays, L = context + the micro-batch's longest horizon."""
+    spatial (b, L, h, w, C_s)) numpy arrays, L = context + the micro-batch's longest horizon, and the global
+    batch's mean horizon."""
     N = _context(cfg)
     idx = batch_indices(len(windows), cfg.batch, cfg.seed, step)[rank::world]
-    ks = horizons_at(step, cfg)[rank::world]
-    return [(kp, *windows.read(part, N + int(kp.max())))
+    ks_all = horizons_at(step, cfg)
+    ks = ks_all[rank::world]
+    return [(kp, *windows.read(part, N + int(kp.max())), float(ks_all.mean()))
             for part, kp in zip(np.array_split(idx, cfg.accum), np.array_split(ks, cfg.accum))]
 
 
 def _mean_horizon(micro: list) -> dict[str, float]:
-    return {"horizon": float(np.mean(np.concatenate([k for k, _, _ in micro])))}
+    return {"horizon": float(np.mean(np.concatenate([m[0] for m in micro])))}
 
 
 def _metrics(cfg: StudentTrainConfig) -> MetricsSpec:
@@ -320,16 +386,18 @@ def _train_in(run: Path, cfg: StudentTrainConfig, windows: TokenWindows, rank: i
     if rank == 0:
         _write_config(run, cfg, windows, model)
     info = _weights_info(cfg, windows)
-    forward = model
+    if cfg.rollout_loss not in ROLLOUT_LOSSES:
+        raise ValueError(f"rollout_loss must be one of {ROLLOUT_LOSSES}, got {cfg.rollout_loss!r}")
+    forward = GradedRollout(model) if cfg.rollout_loss == "all" else model
     if world > 1:
-        forward = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        forward = DistributedDataParallel(forward, device_ids=[device.index] if device.type == "cuda" else None)
 
     depth_of = _teacher_depth(windows, cfg.teacher_weights, device) if cfg.loss.depth_weight else None
 
     def micro_loss(micro) -> tuple[torch.Tensor, dict]:
-        k, pose, spatial = micro
+        k, pose, spatial, mean_k = micro
         return window_loss(model, torch.from_numpy(pose).to(device), torch.from_numpy(spatial).to(device), k,
-                           cfg.loss, forward, depth_of)
+                           cfg.loss, forward, depth_of, cfg.rollout_loss, mean_k)
 
     loop = TrainingLoop(cfg, run, model, opt, partial(_micro_batches, windows, cfg, rank, world), micro_loss,
                         lambda p: save_student(model, p, info), _metrics(cfg), batch_stats=_mean_horizon,

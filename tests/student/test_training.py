@@ -175,6 +175,66 @@ def test_per_window_horizons_equal_each_window_on_its_own(stores):
     assert parts["spatial"] != pytest.approx(ts.window_loss(model, pose, spatial, 1, DistillLossWeights())[1]["spatial"], rel=1e-3)
 
 
+def _perturbed_model(cfg, w):
+    model = ts.build_model(cfg, w, log=lambda *_: None).eval()
+    with torch.no_grad():
+        for p in model.parameters():  # non-trivial outputs (outputs are zero-initialised)
+            p.add_(torch.randn_like(p) * 0.05)
+    return model
+
+
+def _grads(model, loss) -> torch.Tensor:
+    model.zero_grad()
+    loss.backward()
+    return torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
+
+
+def test_the_all_steps_rollout_loss_grades_every_step_through_the_students_own_predictions(stores):
+    cfg = _cfg(stores, "unused")
+    w = TokenWindows(stores, max_length=7)
+    model = _perturbed_model(cfg, w)
+    pose, spatial = (torch.from_numpy(a) for a in w.read([0, 2, 5], 7))
+    ks, N = np.array([3, 1, 2]), 4
+    loss, parts = ts.window_loss(model, pose, spatial, ks, DistillLossWeights(), rollout_loss="all")
+    # by hand: each window alone, rolled with gradients, every step graded; the mean over the 6 (window, step) pairs
+    zp, sp = model.normalise(pose, spatial)
+    pairs = []
+    for i, k in enumerate(ks):
+        cz, cs = zp[i:i + 1, :N], sp[i:i + 1, :N]
+        for j in range(k):
+            z, s = model.step(cz, cs)
+            pairs.append(distill_loss(z, s, zp[i:i + 1, N + j], sp[i:i + 1, N + j])[0])
+            cz, cs = torch.cat([cz[:, 1:], z[:, None]], 1), torch.cat([cs[:, 1:], s[:, None]], 1)
+    ref = torch.stack(pairs).mean()
+    assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=1e-5)
+    assert parts["loss"] == pytest.approx(float(ref.detach()), rel=1e-5)
+    assert torch.allclose(_grads(model, loss), _grads(model, ref), rtol=1e-4, atol=1e-7)
+    # the gradient flows through the fed-back predictions: it differs from grading each step on detached context
+    zp, sp = model.normalise(pose, spatial)
+    cut = []
+    for i, k in enumerate(ks):
+        cz, cs = zp[i:i + 1, :N], sp[i:i + 1, :N]
+        for j in range(k):
+            z, s = model.step(cz, cs)
+            cut.append(distill_loss(z, s, zp[i:i + 1, N + j], sp[i:i + 1, N + j])[0])
+            cz, cs = torch.cat([cz[:, 1:], z.detach()[:, None]], 1), torch.cat([cs[:, 1:], s.detach()[:, None]], 1)
+    assert float(torch.stack(cut).mean()) == pytest.approx(float(ref.detach()), rel=1e-5)
+    again = ts.window_loss(model, pose, spatial, ks, DistillLossWeights(), rollout_loss="all")[0]  # a fresh graph
+    assert not torch.allclose(_grads(model, again), _grads(model, torch.stack(cut).mean()), rtol=1e-3, atol=1e-6)
+    # one-step windows are graded alike by both losses; an unknown name is refused
+    one = [ts.window_loss(model, pose, spatial, 1, DistillLossWeights(), rollout_loss=r)[1]["loss"] for r in ("last", "all")]
+    assert one[0] == pytest.approx(one[1], rel=1e-6)
+    with pytest.raises(ValueError, match="rollout_loss"):
+        ts.window_loss(model, pose, spatial, ks, DistillLossWeights(), rollout_loss="every")
+
+
+def test_the_rollout_loss_is_keyed_only_when_it_is_not_the_default(stores):
+    attrs = [TS.validate_token_store(s) for s in stores]
+    base = _cfg(stores, "unused")
+    assert ts.run_key(replace(base, rollout_loss="last"), attrs) == ts.run_key(base, attrs)
+    assert ts.run_key(replace(base, rollout_loss="all"), attrs) != ts.run_key(base, attrs)
+
+
 @pytest.mark.parametrize("dropout", [0.0, 0.3])
 def test_an_interrupted_run_keeps_its_last_step_and_resumes_exactly(stores, tmp_path, monkeypatch, dropout):
     over = {**TINY, "dropout": dropout}
@@ -353,14 +413,16 @@ def test_training_on_cuda_follows_the_cpu_run(stores, tmp_path):
     assert load_student(gpu["weights"])[0].spatial_in.weight.device.type == "cpu"  # weights files are device-free
 
 
-def test_two_process_ddp_step_equals_single_process_with_the_doubled_batch(stores, tmp_path):
-    single = ts.train_student(_cfg(stores, tmp_path / "single", steps=2, batch=4), progress=False, log=lambda *_: None)
-    ddp = ts.launch_torchrun(_cfg(stores, tmp_path / "ddp", steps=2, batch=4), nproc=2, log=lambda *_: None)
+@pytest.mark.parametrize("rollout_loss", ["last", "all"])
+def test_two_process_ddp_step_equals_single_process_with_the_doubled_batch(stores, tmp_path, rollout_loss):
+    kw = {"steps": 2, "batch": 4, "rollout_loss": rollout_loss, "horizon_ramp": 0.0}  # k up to 3 from step 0
+    single = ts.train_student(_cfg(stores, tmp_path / "single", **kw), progress=False, log=lambda *_: None)
+    ddp = ts.launch_torchrun(_cfg(stores, tmp_path / "ddp", **kw), nproc=2, log=lambda *_: None)
     assert ddp["world"] == 2
     a, b = load_student(single["weights"])[0].state_dict(), load_student(ddp["weights"])[0].state_dict()
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
     # and it is not trivially equal: a different batch gives different weights
-    other = ts.train_student(_cfg(stores, tmp_path / "other", steps=2, batch=4, seed=1), progress=False,
+    other = ts.train_student(_cfg(stores, tmp_path / "other", **kw, seed=1), progress=False,
                              log=lambda *_: None)
     c = load_student(other["weights"])[0].state_dict()
     assert not all(torch.allclose(a[k], c[k], atol=1e-6) for k in a)
