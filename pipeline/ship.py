@@ -32,18 +32,29 @@ class ShipConfig:
     variants: tuple[str, ...] = ("A2", "A6")  # which shipped students (each is in pipeline.paths.SHIPPED_STUDENTS)
     seed: int = 0  # training seed
     splits: tuple[str, ...] = SHIP_SPLITS  # splits the cards' scores come from
+    # The autoregressive variants' (A6's) rollout loss; A2 trains one step either way (docs/student.md, "Training
+    # on the student's own rollouts").
+    rollout_loss: str = "all"
 
 
-def ship_config(variant: str, seed: int = 0):
+def _rollout_fields(variant: str, rollout_loss: str) -> dict:
+    from fr3d_core.student.config import get_variant
+
+    return {"rollout_loss": rollout_loss} if get_variant(variant).autoregressive and rollout_loss != "last" else {}
+
+
+def ship_config(variant: str, seed: int = 0, rollout_loss: str = ShipConfig.rollout_loss):
     """The training config of a shipped student (its checkpoints all kept: they are its learning curve)."""
     from pipeline.train_student import schedule_config
 
-    return schedule_config(variant, "ship", seed=seed, train=SHIP_TRAIN, checkpoint_every=100, keep_checkpoints=0)
+    return schedule_config(variant, "ship", seed=seed, train=SHIP_TRAIN, checkpoint_every=100, keep_checkpoints=0,
+                           **_rollout_fields(variant, rollout_loss))
 
 
-def command_of(variant: str, seed: int) -> str:
+def command_of(variant: str, seed: int, rollout_loss: str = ShipConfig.rollout_loss) -> str:
+    flag = "".join(f" --rollout-loss {v}" for v in _rollout_fields(variant, rollout_loss).values())
     return (f"fr3d train-student --variants {variant} --schedule ship --seed {seed} --train {' '.join(SHIP_TRAIN)} "
-            "--checkpoint-every 100 --keep-checkpoints 0")
+            f"--checkpoint-every 100 --keep-checkpoints 0{flag}")
 
 
 def gap_rows(results, method: str) -> list[dict]:
@@ -100,10 +111,11 @@ def card_text(sid: str, weights: Path, run: Path, seed: int, results) -> str:
              f"({', '.join(SHIP_TRAIN)}: 256 sequences of 40 frames at 10 Hz). Config, variant and teacher hash are "
              "in the safetensors header.", "",
              "Made by `make reproduce` (`fr3d ship-students`), which runs:", "", "```bash",
-             command_of(variant, seed), "```", "",
+             command_of(variant, seed, tc.get("rollout_loss", "last")), "```", "",
              "| setting | value |", "|---|---|",
              f"| steps x windows | {tc['steps']} x {tc['batch']} |", f"| lr (peak, warm-up, final ratio) | "
              f"{tc['lr']:g}, {tc['warmup_steps']}, {tc['min_lr_ratio']:g} |", f"| seed | {seed} |",
+             f"| rollout loss (autoregressive windows) | {tc.get('rollout_loss', 'last')} |",
              f"| wall time of training | {wall:.0f} s |",
              f"| machine | {machine_description()['summary']} |", "",
              "Scores (`fr3d evaluate`, AbsRel with per-frame scale & shift; gap closed = (Copy Last - student) / "
@@ -131,7 +143,7 @@ def ship_students(cfg: ShipConfig, log=print) -> dict:
     for v in cfg.variants:
         if f"{v}-shipped" not in paths.SHIPPED_STUDENTS:
             raise ValueError(f"no shipped student of variant {v}; shipped: {', '.join(paths.SHIPPED_STUDENTS)}")
-        tcfg = ship_config(v, cfg.seed)
+        tcfg = ship_config(v, cfg.seed, cfg.rollout_loss)
         done = finished_run(tcfg) or Path(train_student(tcfg, progress=False, log=log)["weights"])
         sid = f"{v}-shipped"
         target = paths.WEIGHTS_DIR / paths.SHIPPED_STUDENTS[sid]

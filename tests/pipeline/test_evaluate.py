@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 
 import numpy as np
@@ -434,3 +436,21 @@ def test_shipped_students_of_the_stores_teacher_are_evaluated_first_with_the_rol
     card = card_text("A6-shipped", shipped / paths.SHIPPED_STUDENTS["A6-shipped"], Path(student).parent, 0, df)
     assert card.startswith("# fr3d-tiny-A6-full: FR3D (A6, shipped)")
     assert f"| val | 0.4s | {v['A6-shipped']:.3f} | {v['copy-last']:.3f} | {v['oracle']:.3f} |" in card
+    # the card's settings are the run's own: this fixture trained with the default one-step grading
+    run_cfg = json.loads((Path(student).parent / "config.json").read_text())["config"]
+    assert f"| rollout loss (autoregressive windows) | {run_cfg.get('rollout_loss', 'last')} |" in card
+
+
+def test_the_shipped_fr3d_trains_on_its_own_rollouts():
+    """ShipConfig.rollout_loss reaches the autoregressive variant's training config and command; A2 (one-step
+    windows) keeps the default, so its run folder is the one it had."""
+    from pipeline.ship import ShipConfig, command_of, ship_config
+    from pipeline.train_student import schedule_config
+
+    assert ship_config("A6", 1).rollout_loss == ShipConfig.rollout_loss == "all"
+    assert ship_config("A6", 1, "last").rollout_loss == "last"
+    a2 = ship_config("A2", 1)
+    assert a2.rollout_loss == "last" and a2 == schedule_config("A2", "ship", seed=1, train=a2.train,
+                                                                checkpoint_every=100, keep_checkpoints=0)
+    assert command_of("A6", 1).endswith("--keep-checkpoints 0 --rollout-loss all")
+    assert "--rollout-loss" not in command_of("A2", 1) and "--rollout-loss" not in command_of("A6", 1, "last")
