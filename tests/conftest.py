@@ -11,6 +11,13 @@ import pytest
 # Prefect must never reach a real server or write outside the test's temporary home.
 os.environ.pop("PREFECT_API_URL", None)
 os.environ.setdefault("DO_NOT_TRACK", "1")
+# One intra-op thread here and in every child (fr3d subprocesses, dask workers): on some CPUs (AVX-512 EPYC here)
+# a float32 forward with 2 threads differs from 1 thread in the last bit, and the byte-for-byte store
+# comparisons then fail between a 2-thread test process and its 1-thread children, not the code under test.
+os.environ["OMP_NUM_THREADS"] = "1"
+import torch  # noqa: E402  (after the variable, so this process starts with one thread too)
+
+torch.set_num_threads(1)
 
 
 @pytest.fixture

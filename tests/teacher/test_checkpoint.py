@@ -256,9 +256,11 @@ def test_safetensors_round_trip(tmp_path):
     assert loaded.config == CUT3R_TINY
     assert not loaded.training and not any(p.requires_grad for p in loaded.parameters())
     assert load_teacher(path, frozen=False).training
+    a, b = model.state_dict(), loaded.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # every tensor, bit for bit
     x = torch.rand(1, 1, 3, 32, 32) * 2 - 1
-    with torch.no_grad():
-        torch.testing.assert_close(loaded(x)["depth"], model(x)["depth"], rtol=0, atol=0)
+    with torch.no_grad():  # the same function; kernels may round differently by memory layout (AVX-512 here)
+        torch.testing.assert_close(loaded(x)["depth"], model(x)["depth"], rtol=1e-6, atol=1e-6)
     with torch.no_grad():
         model.enc_norm.bias[0] += 1e-3
     assert weights_sha256(model) != digest
