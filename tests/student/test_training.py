@@ -121,10 +121,7 @@ def test_token_statistics_and_batches_are_deterministic(stores):
 def test_autoregressive_windows_use_the_students_own_predictions(stores):
     cfg = _cfg(stores, "unused")
     w = TokenWindows(stores, max_length=7)
-    model = ts.build_model(cfg, w, log=lambda *_: None).eval()
-    with torch.no_grad():
-        for p in model.parameters():  # non-trivial outputs (outputs are zero-initialised)
-            p.add_(torch.randn_like(p) * 0.05)
+    model = _perturbed_model(cfg, w)
     pose, spatial = (torch.from_numpy(a) for a in w.read([0, 5], 7))
     k, N = 3, 4
     loss, _parts = ts.window_loss(model, pose, spatial, k, DistillLossWeights())
@@ -162,10 +159,7 @@ def test_horizon_schedule():
 def test_per_window_horizons_equal_each_window_on_its_own(stores):
     cfg = _cfg(stores, "unused")
     w = TokenWindows(stores, max_length=7)
-    model = ts.build_model(cfg, w, log=lambda *_: None).eval()
-    with torch.no_grad():
-        for p in model.parameters():
-            p.add_(torch.randn_like(p) * 0.05)
+    model = _perturbed_model(cfg, w)
     pose, spatial = (torch.from_numpy(a) for a in w.read([0, 2, 5], 7))
     ks = np.array([3, 1, 2])
     _, parts = ts.window_loss(model, pose, spatial, ks, DistillLossWeights())
@@ -189,14 +183,10 @@ def _grads(model, loss) -> torch.Tensor:
     return torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
 
 
-def test_the_all_steps_rollout_loss_grades_every_step_through_the_students_own_predictions(stores):
-    cfg = _cfg(stores, "unused")
-    w = TokenWindows(stores, max_length=7)
-    model = _perturbed_model(cfg, w)
-    pose, spatial = (torch.from_numpy(a) for a in w.read([0, 2, 5], 7))
-    ks, N = np.array([3, 1, 2]), 4
-    loss, parts = ts.window_loss(model, pose, spatial, ks, DistillLossWeights(), rollout_loss="all")
-    # by hand: each window alone, rolled with gradients, every step graded; the mean over the 6 (window, step) pairs
+def _by_hand_rollout_loss(model, pose, spatial, ks, detach: bool = False) -> torch.Tensor:
+    """Each window rolled alone for its k steps, every step graded; the mean over the (window, step) pairs.
+    ``detach``: the fed-back predictions carry no gradient."""
+    N = model.config.context
     zp, sp = model.normalise(pose, spatial)
     pairs = []
     for i, k in enumerate(ks):
@@ -204,23 +194,29 @@ def test_the_all_steps_rollout_loss_grades_every_step_through_the_students_own_p
         for j in range(k):
             z, s = model.step(cz, cs)
             pairs.append(distill_loss(z, s, zp[i:i + 1, N + j], sp[i:i + 1, N + j])[0])
+            if detach:
+                z, s = z.detach(), s.detach()
             cz, cs = torch.cat([cz[:, 1:], z[:, None]], 1), torch.cat([cs[:, 1:], s[:, None]], 1)
-    ref = torch.stack(pairs).mean()
+    return torch.stack(pairs).mean()
+
+
+def test_the_all_steps_rollout_loss_grades_every_step_through_the_students_own_predictions(stores):
+    cfg = _cfg(stores, "unused")
+    w = TokenWindows(stores, max_length=7)
+    model = _perturbed_model(cfg, w)
+    pose, spatial = (torch.from_numpy(a) for a in w.read([0, 2, 5], 7))
+    ks = np.array([3, 1, 2])
+    loss, parts = ts.window_loss(model, pose, spatial, ks, DistillLossWeights(), rollout_loss="all")
+    # by hand: each window alone, rolled with gradients, every step graded; the mean over the 6 (window, step) pairs
+    ref = _by_hand_rollout_loss(model, pose, spatial, ks)
     assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=1e-5)
     assert parts["loss"] == pytest.approx(float(ref.detach()), rel=1e-5)
     assert torch.allclose(_grads(model, loss), _grads(model, ref), rtol=1e-4, atol=1e-7)
     # the gradient flows through the fed-back predictions: it differs from grading each step on detached context
-    zp, sp = model.normalise(pose, spatial)
-    cut = []
-    for i, k in enumerate(ks):
-        cz, cs = zp[i:i + 1, :N], sp[i:i + 1, :N]
-        for j in range(k):
-            z, s = model.step(cz, cs)
-            cut.append(distill_loss(z, s, zp[i:i + 1, N + j], sp[i:i + 1, N + j])[0])
-            cz, cs = torch.cat([cz[:, 1:], z.detach()[:, None]], 1), torch.cat([cs[:, 1:], s.detach()[:, None]], 1)
-    assert float(torch.stack(cut).mean()) == pytest.approx(float(ref.detach()), rel=1e-5)
+    cut = _by_hand_rollout_loss(model, pose, spatial, ks, detach=True)
+    assert float(cut) == pytest.approx(float(ref.detach()), rel=1e-5)
     again = ts.window_loss(model, pose, spatial, ks, DistillLossWeights(), rollout_loss="all")[0]  # a fresh graph
-    assert not torch.allclose(_grads(model, again), _grads(model, torch.stack(cut).mean()), rtol=1e-3, atol=1e-6)
+    assert not torch.allclose(_grads(model, again), _grads(model, cut), rtol=1e-3, atol=1e-6)
     # one-step windows are graded alike by both losses; an unknown name is refused
     one = [ts.window_loss(model, pose, spatial, 1, DistillLossWeights(), rollout_loss=r)[1]["loss"] for r in ("last", "all")]
     assert one[0] == pytest.approx(one[1], rel=1e-6)
