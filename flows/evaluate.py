@@ -7,6 +7,7 @@ from __future__ import annotations
 from prefect import flow, get_run_logger
 
 from flows.params import config_of
+from fr3d_core.rollout.methods import BASELINE_IDS
 from pipeline.evaluate import EvalConfig, run_evaluation
 from pipeline.report import headline
 
@@ -20,7 +21,7 @@ def evaluate_rollouts_flow(
     shipped: bool = True,
     fr3d: str | None = None,
     foresight: str | None = None,
-    baselines: list[str] = ("oracle", "copy-last", "cut3r-prompt", "const-velocity"),
+    baselines: list[str] = BASELINE_IDS,
     teacher_weights: str | None = None,
     horizons: list[float] | str | None = None,
     stride: int = 4,

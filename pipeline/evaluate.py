@@ -64,7 +64,7 @@ from pipeline.report import NONFINITE, diverged_methods
 from pipeline.stores import frozen_teacher, resolve_stores, store_teacher
 
 # The order methods run in (it decides the order of the per-window records, not any number).
-RUN_ORDER = ("oracle", "copy-last", "students", "const-velocity", "cut3r-prompt")
+RUN_ORDER = ("oracle", "copy-last", "students", "const-velocity", "ego-warp-gt", "ego-warp-cv", "cut3r-prompt")
 
 
 @dataclass
@@ -298,7 +298,7 @@ def token_windows(src: SplitSource, sid: str, o: int, L: int, starts: list[int],
     with torch.no_grad():
         last, prev = (src.teacher.decode_pose(ctx_pose[:, i])["camera_pose"].double().cpu().numpy() for i in (-1, -2))
     return Windows(sid, list(starts), ends, steps, stride, ctx_pose, spatial_all[ctx], pose_all[fut],
-                   spatial_all[fut], last, prev, gt["K"], gt["c2w"], images)
+                   spatial_all[fut], last, prev, gt["K"], gt["c2w"], images, gt["depth"])
 
 
 # ------------------------------------------------------------------------------------------- scoring

@@ -9,7 +9,7 @@ from __future__ import annotations
 import itertools
 import math
 
-from fr3d_core.rollout.methods import BASELINE_IDS, CONST_VEL, COPY_LAST, FORESIGHT, FR3D, ORACLE
+from fr3d_core.rollout.methods import BASELINE_IDS, CONST_VEL, COPY_LAST, FORESIGHT, FR3D, ORACLE, PRIVILEGED
 from fr3d_core.stats import paired_difference
 
 # Display labels of the students trained by variant (their ids are the variant names).
@@ -91,7 +91,7 @@ def table(df, metrics: list[tuple[str, str]], region: str = "all", methods=None,
     best = {}
     for h in horizons:
         for k, _ in metrics:
-            col = [(vals[(m, h, k)], m) for m in methods if m != ORACLE and not math.isnan(vals[(m, h, k)])]
+            col = [(vals[(m, h, k)], m) for m in methods if m not in PRIVILEGED and not math.isnan(vals[(m, h, k)])]
             if col:
                 best[(h, k)] = (max if k.startswith("delta") else min)(col)[1]
     lines = [head, sep]
@@ -447,7 +447,7 @@ def zeroshot_table(cells, metrics: list[tuple[str, str]]) -> str:
     best = {}
     for c in cols:
         for k, _ in metrics:
-            col = [(vals[(m, *c, k)], m) for m in methods if m != ORACLE and not math.isnan(vals.get((m, *c, k), math.nan))]
+            col = [(vals[(m, *c, k)], m) for m in methods if m not in PRIVILEGED and not math.isnan(vals.get((m, *c, k), math.nan))]
             if col:
                 best[(c, k)] = (max if k.startswith("delta") else min)(col)[1]
     for m in methods:

@@ -22,6 +22,7 @@ TeacherTrainConfig, as in a run's config.json; what the fault suite kills).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -38,6 +39,8 @@ from fr3d_core.losses.teacher import TeacherLossWeights, teacher_loss
 from fr3d_core.teacher.checkpoint import load_teacher, save_teacher
 from fr3d_core.teacher.config import get_preset
 from fr3d_core.teacher.model import Teacher
+from fr3d_core.teacher.raymap import build_raymap
+from cache_schema.errors import ValidationError
 from pipeline import paths
 from pipeline.atomic import write_json
 from pipeline.devices import autocast, resolve_device
@@ -77,6 +80,21 @@ class TeacherTrainConfig:
     device: str = "cpu"  # where to train: cpu, cuda or cuda:N
     out: str | None = None  # where run folders <preset>-<key> go (None: $FR3D_CACHE/teacher)
     loss: TeacherLossWeights = field(default_factory=TeacherLossWeights)
+    # CUT3R-Prompt's path (the ray-map encoder, `Teacher.query`): per step, the state after a drawn frame s of
+    # the windows is read out with the GT ray maps of up to this many later frames (no write-back, as at
+    # evaluation) and the readouts are scored like image views; 0: the ray-map path is not trained
+    prompt_views: int = 0
+    prompt_weight: float = 1.0  # weight of the readouts' loss beside the image views'
+    # train the ray-map encoder alone, every other weight frozen (needs `init` and `prompt_views`): the image
+    # path, so every token a store holds, stays bit for bit the init's; the image views are then not scored
+    ray_path_only: bool = False
+
+    def __post_init__(self):
+        if self.ray_path_only and not (self.init and self.prompt_views > 0):
+            raise ValidationError("train-teacher --ray-path-only",
+                                  "trains the ray-map encoder of given weights: it needs --init and --prompt-views > 0")
+        if self.prompt_views < 0:
+            raise ValidationError("train-teacher --prompt-views", f"must be >= 0, not {self.prompt_views}")
 
     def run_dir(self) -> Path:
         """This config's run folder: ``<out>/<preset>-<key>`` (:func:`run_key`)."""
@@ -96,6 +114,9 @@ def run_key(cfg: TeacherTrainConfig) -> str:
     d = dataclasses.asdict(cfg)
     for k in UNKEYED:
         d.pop(k)
+    if not cfg.prompt_views:  # runs from before the ray-map path could be trained keep their keys
+        for k in ("prompt_views", "prompt_weight", "ray_path_only"):
+            d.pop(k)
     d["init"] = teacher_identity(cfg.init).sha256 if cfg.init else None
     d["data"] = [[spec, manifest_fingerprint(*spec.split("/", 1))] for spec in cfg.data]
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
@@ -153,13 +174,21 @@ def make_batch(seqs: list[dict], cfg: TeacherTrainConfig, step: int) -> dict[str
         Ks.append(K)
         rels.append(rel)
     images = torch.from_numpy(np.stack(imgs)) / 127.5 - 1.0  # (B, L, 3, H, W) in [-1, 1]
-    return {
+    batch = {
         "images": images,
         "depth": torch.from_numpy(np.ascontiguousarray(np.stack(depths))).float(),
         "K": torch.from_numpy(np.stack(Ks)).float(),
         "rel_c2w": torch.from_numpy(np.stack(rels)).float(),
         "rgb": images.permute(0, 1, 3, 4, 2),
     }
+    if cfg.prompt_views:  # drawn last, so the windows of a config without prompts are those it always had
+        n = images.shape[1]
+        s_obs = int(rng.integers(n - 1)) if n > 1 else 0
+        later = np.arange(s_obs + 1, n)
+        batch["prompt_from"] = torch.tensor(s_obs)
+        batch["prompt_frames"] = torch.from_numpy(np.sort(rng.choice(later, min(cfg.prompt_views, len(later)),
+                                                                     replace=False)))
+    return batch
 
 
 def build_teacher(cfg: TeacherTrainConfig, log=print) -> Teacher:
@@ -173,20 +202,49 @@ def build_teacher(cfg: TeacherTrainConfig, log=print) -> Teacher:
     return model
 
 
+def prompt_readouts(model: Teacher, batch: dict[str, torch.Tensor], grad_through_images: bool) -> dict:
+    """What CUT3R-Prompt decodes in the batch's windows: the teacher steps through frames 0..s of each window
+    (``prompt_from``), then its state and memory are read out with the GT ray map of each ``prompt_frames``
+    camera (relative to the window's first frame, as the state's world is), nothing written back. Returns the
+    decode dicts stacked on a time axis (B, Q, ...); the image steps run without gradients unless asked."""
+    images, s_obs, frames = batch["images"], int(batch["prompt_from"]), batch["prompt_frames"].tolist()
+    B, _, _, H, W = images.shape
+    with contextlib.nullcontext() if grad_through_images else torch.no_grad():
+        state, memory = model.init_state(B)
+        for t in range(s_obs + 1):
+            _, state, memory = model.step(state, memory, model.encode(images[:, t]))
+    outs = [model.query(state, memory, build_raymap(batch["rel_c2w"][:, q], batch["K"][:, q], H, W),
+                        with_intrinsics=False) for q in frames]
+    return {k: torch.stack([o[k] for o in outs], 1) for k in outs[0]}
+
+
 def batch_loss(model: Teacher, batch: dict[str, torch.Tensor], cfg: TeacherTrainConfig,
                device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
     """The loss of one :func:`make_batch` batch on ``device``: the forward in reduced precision where
-    ``cfg.bf16`` asks for it (CUDA only), the loss in fp32."""
+    ``cfg.bf16`` asks for it (CUDA only), the loss in fp32. With ``prompt_views`` the ray-map readouts' loss
+    (``prompt`` in the log) is added with ``prompt_weight``; with ``ray_path_only`` it is the whole loss and
+    the other parts logged are the readouts'."""
     batch = {k: v.to(device) for k, v in batch.items()}
-    with autocast(device, cfg.bf16):
-        out = model(batch["images"])
-    return teacher_loss({k: v.float() for k, v in out.items()}, batch, cfg.loss)
+    loss, parts = batch["images"].new_zeros(()), {}
+    if not cfg.ray_path_only:
+        with autocast(device, cfg.bf16):
+            out = model(batch["images"])
+        loss, parts = teacher_loss({k: v.float() for k, v in out.items()}, batch, cfg.loss)
+    if cfg.prompt_views:
+        with autocast(device, cfg.bf16):
+            out = prompt_readouts(model, batch, grad_through_images=not cfg.ray_path_only)
+        q = batch["prompt_frames"]
+        gt = {k: batch[k][:, q] for k in ("depth", "K", "rel_c2w", "rgb")}
+        p_loss, p_parts = teacher_loss({k: v.float() for k, v in out.items()}, gt, cfg.loss)
+        loss = loss + cfg.prompt_weight * p_loss
+        parts = {**(p_parts if cfg.ray_path_only else parts), "loss": float(loss.detach()), "prompt": p_parts["loss"]}
+    return loss, parts
 
 
 METRICS = MetricsSpec(
     desc="train-teacher", title="teacher training", digits=5,
     columns=("loss", "conf_self", "conf_world", "err_self", "err_world", "log_depth", "pose_t", "pose_q",
-             "rgb", "rel_t", "rel_r"),
+             "rgb", "rel_t", "rel_r", "prompt"),
     plot=("loss", "err_self", "err_world", "log_depth", "pose_t", "pose_q", "rel_t"),
     bar=(("loss", "loss"), ("depth", "log_depth")),
 )
@@ -206,7 +264,11 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
     with hold_lock(run, "teacher training run"):
         write_json(run / "config.json", asdict(cfg))
         model = build_teacher(cfg, log).to(device)
-        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
+        if cfg.ray_path_only:
+            model.requires_grad_(False)
+            for p in model.ray_path_parameters():
+                p.requires_grad_(True)
+        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
         state = resume_checkpoint(run, lambda p: model.load_state_dict(load_teacher(p).state_dict()), opt, log)
         if state.get("step", 0) >= cfg.steps:
             log(f"already trained ({run})")

@@ -8,6 +8,8 @@ baseline means writing one such class and listing it in :data:`BASELINES`; nothi
     Copy Last         the last context frame's tokens at every future step (no pose forecast)
     CUT3R-Prompt      the teacher's state after the context, queried with the GT future cameras (depth only)
     Const. velocity   the teacher's last context motion repeated (pose only)
+    Ego-warp (GT / CV) the last context depth moved by the GT camera motion, future or past repeated
+                      (privileged diagnostics: how much of the Copy-Last-to-Oracle gap ego-motion explains)
     students          autoregressive rollouts of a forecaster (:class:`StudentMethod`)
 
 Roles name the methods the paper's claims are about: :data:`FR3D` (the FR3D under test) and
@@ -24,11 +26,13 @@ import numpy as np
 import torch
 
 from fr3d_core import rigid
+from fr3d_core.geometry import forward_warp_depth
 from fr3d_core.teacher.raymap import build_raymap
 from fr3d_core.teacher.tokens import FrameTokens
 
 FR3D, FORESIGHT = "fr3d", "foresight"  # roles
 ORACLE, COPY_LAST, PROMPT, CONST_VEL = "oracle", "copy-last", "cut3r-prompt", "const-velocity"  # baseline ids
+EGO_WARP_GT, EGO_WARP_CV = "ego-warp-gt", "ego-warp-cv"  # privileged diagnostics (see EgoWarp)
 
 
 @dataclass
@@ -63,6 +67,9 @@ class Windows:
     K: np.ndarray  # (T, 3, 3) GT intrinsics at the teacher's input size (CUT3R-Prompt's query cameras)
     c2w_gt: np.ndarray  # (T, 4, 4) GT camera-to-world (CUT3R-Prompt's query cameras)
     images: Callable[[int], torch.Tensor]  # n -> (n, 3, H, W) the first n frames, as the teacher reads them
+    # (T, H, W) GT z-depth at the teacher's input size, or None; read only by the privileged ego-warp rows (for
+    # the metric scale of the last context frame), never by a forecaster
+    depth_gt: np.ndarray | None = None
 
     @property
     def max_steps(self) -> int:
@@ -136,6 +143,49 @@ class ConstVelocity(Baseline):
                 for b in range(len(w))]
 
 
+class EgoWarp(Baseline):
+    """How far ego-motion alone takes a forecast (a privileged diagnostic, not a forecaster): the teacher's
+    depth of the last context frame, brought to metric scale by its median ratio to that frame's GT depth,
+    forward-warped into each future camera (:func:`fr3d_core.geometry.forward_warp_depth`). Everything that
+    moves on its own stays where it was, and what the camera newly sees is filled from its neighbours.
+
+    ``gt`` motion: the GT camera motion to the future frame (reads the future poses). ``cv`` motion: the GT
+    motion between the last two context frames repeated (reads GT past poses only): what a forecaster that
+    knew the past ego-motion exactly, and nothing else, could do."""
+
+    motion = "gt"
+
+    def forecast(self, teacher, w: Windows) -> list[Forecast]:
+        out = [Forecast() for _ in range(len(w))]
+        if w.depth_gt is None:  # pose-only data: nothing to warp or to scale by
+            return out
+        with torch.no_grad():
+            last = teacher.decode_geometry(FrameTokens(w.ctx_pose[:, -1], w.ctx_spatial[:, -1]),
+                                           with_intrinsics=False)["depth"].double().cpu().numpy()
+        for b, (e, f) in enumerate(zip(w.ends, out)):
+            gt_e = w.depth_gt[e]
+            ok = (gt_e > 0) & np.isfinite(last[b]) & (last[b] > 0)
+            if not ok.any():
+                continue
+            metric = last[b] * np.median(gt_e[ok] / last[b][ok])
+            if self.motion == "gt":
+                futures = [w.c2w_gt[e + k * w.stride] for k in w.steps]
+            else:
+                path = rigid.constant_velocity(w.c2w_gt[[e - w.stride, e]], w.max_steps)
+                futures = [path[k - 1] for k in w.steps]
+            for k, c2w_k in zip(w.steps, futures):
+                f.depth[k] = forward_warp_depth(metric, w.K[e], rigid.invert(c2w_k) @ w.c2w_gt[e], w.K[e + k * w.stride])
+        return out
+
+
+class EgoWarpGT(EgoWarp):
+    id, label, motion = EGO_WARP_GT, "Ego-warp, GT future motion (privileged)", "gt"
+
+
+class EgoWarpCV(EgoWarp):
+    id, label, motion = EGO_WARP_CV, "Ego-warp, GT past motion repeated (privileged)", "cv"
+
+
 class CutPrompt(Baseline):
     """CUT3R-Prompt: step the teacher through the frames up to each window's last context frame ``e`` and
     query its state with the GT cameras of frames e + k * stride (relative to the sequence's first frame)."""
@@ -183,8 +233,11 @@ class StudentMethod:
         return token_forecasts(teacher, pose, spatial, w.steps, w.ctx_pose[:, -1])
 
 
-BASELINES: dict[str, Callable[[], Method]] = {m.id: m for m in (Oracle, CopyLast, CutPrompt, ConstVelocity)}
+BASELINES: dict[str, Callable[[], Method]] = {
+    m.id: m for m in (Oracle, CopyLast, CutPrompt, ConstVelocity, EgoWarpGT, EgoWarpCV)}
 BASELINE_IDS = tuple(BASELINES)
+# methods that read the future or GT: never "best" in a table, never what a forecaster is asked to beat
+PRIVILEGED = frozenset({ORACLE, EGO_WARP_GT, EGO_WARP_CV})
 
 
 def assign_roles(students: list[StudentMethod], fr3d: str | None = None, foresight: str | None = None) -> None:

@@ -29,6 +29,10 @@ from fr3d_core.teacher.rope import RoPE2D
 from fr3d_core.teacher.tokens import EncodedFrame, FrameTokens
 
 
+# parameter-name prefixes of the ray-map encoder (the readout of a query camera, CUT3R-Prompt's path)
+RAY_PATH = ("patch_embed_ray_map.", "enc_blocks_ray_map.", "enc_norm_ray_map.")
+
+
 class Teacher(nn.Module):
     """CUT3R: image encoder, recurrent state + pose memory, interleaved decoders, DPT heads.
 
@@ -226,7 +230,8 @@ class Teacher(nn.Module):
         return {"pose_enc": enc, "camera_pose": pose_to_matrix(enc)}
 
     def query(
-        self, state: Tensor, memory: PoseMemory, raymap: Tensor, add_masked_img_token: bool = False
+        self, state: Tensor, memory: PoseMemory, raymap: Tensor, add_masked_img_token: bool = False,
+        with_intrinsics: bool = True,
     ) -> dict[str, Tensor]:
         """State readout for a query camera: ray-map encoder, memory read, decoders, heads; no write-back.
 
@@ -234,13 +239,14 @@ class Teacher(nn.Module):
             state, memory: after the last observed frame.
             raymap: (B, 6, H, W) query ray map.
             add_masked_img_token: see :meth:`encode_raymap`.
+            with_intrinsics: see :meth:`decode`.
 
         Returns:
             The :meth:`decode` dict; pts3d_self is in the query camera's frame.
         """
         encoded = self.encode_raymap(raymap, add_masked_img_token)
         tokens, _ = self._read_out(state, memory, encoded, encoded.tokens.mean(dim=1))
-        return self.decode(tokens)
+        return self.decode(tokens, with_intrinsics)
 
     def forward(self, images: Tensor) -> dict[str, Tensor]:
         """Whole sequence: encode every frame, step through time, decode every frame.
@@ -268,6 +274,10 @@ class Teacher(nn.Module):
         return {k: v.unflatten(0, (B, T)) for k, v in self.decode(stacked).items()}
 
     # ------------------------------------------------------------------------------------ utils
+
+    def ray_path_parameters(self) -> list[nn.Parameter]:
+        """The ray-map encoder's weights: all that CUT3R-Prompt's readout has that the image path has not."""
+        return [p for n, p in self.named_parameters() if n.startswith(RAY_PATH)]
 
     def freeze(self) -> Teacher:
         """Frozen-teacher mode: eval() and no gradients. Returns self."""

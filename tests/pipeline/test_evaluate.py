@@ -50,13 +50,18 @@ def test_report_tables_and_pictures_on_a_tiny_run(trained, tmp_path):
     r = evaluate_rollouts(_cfg(weights, student, tmp_path), log=lambda *_: None)
     df = pd.read_parquet(r["results"])
     assert list(df.columns) == COLUMNS
-    assert set(df["method"]) == {"oracle", "copy-last", "cut3r-prompt", "const-velocity", "A6"}
+    assert set(df["method"]) == {"oracle", "copy-last", "cut3r-prompt", "const-velocity", "ego-warp-gt", "ego-warp-cv",
+                                 "A6"}
     assert set(df[df["method"] == "A6"]["label"]) == {"FR3D (A6)"} and set(df[df["method"] == "A6"]["role"]) == {"fr3d"}
     # 1 val sequence of 12 frames, context 4, longest horizon 6 steps, stride 1: 3 windows
     d = df[(df["metric"] == "abs_rel_ss") & (df["region"] == "all")]
     assert set(d["n"]) == {3} and set(d["horizon"]) == {"0.2s", "0.4s", "0.6s"}
     assert df[(df["method"] == "const-velocity")]["metric"].isin(["ate", "rpe_t", "rpe_r"]).all()
     assert not df[(df["method"] == "copy-last") & (df["metric"] == "ate")].size  # no pose forecast
+    for warp in ("ego-warp-gt", "ego-warp-cv"):  # depth rows at every horizon, no poses
+        rows = df[df["method"] == warp]
+        assert set(rows[rows["metric"] == "abs_rel_ss"]["horizon"]) == {"0.2s", "0.4s", "0.6s"}
+        assert not rows["metric"].isin(["ate", "rpe_t", "rpe_r"]).any()
     # the oracle at every horizon is the teacher on the real frame: its scale ratio to itself is 1
     assert np.allclose(df[(df["method"] == "oracle") & (df["metric"] == "scale_vs_oracle")]["value"], 1.0)
     text = open(r["report"]).read()
@@ -67,7 +72,7 @@ def test_report_tables_and_pictures_on_a_tiny_run(trained, tmp_path):
     assert "FR3D error grows with the horizon (AbsRel)" in set(claims["claim"]) and set(claims["method"]) == {"A6"}
     # paired.csv: FR3D minus each method on the same windows = the difference of the two rows of results
     paired = pd.read_csv(r["paired"])
-    assert set(paired["baseline"]) == {"oracle", "copy-last", "cut3r-prompt"}
+    assert set(paired["baseline"]) == {"oracle", "copy-last", "cut3r-prompt", "ego-warp-gt", "ego-warp-cv"}
     for row in paired.itertuples():
         sel = d[d["horizon"] == row.horizon].set_index("method")["value"]
         assert row.mean == pytest.approx(sel["A6"] - sel[row.baseline])

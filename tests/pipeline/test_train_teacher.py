@@ -243,3 +243,58 @@ def test_fine_tuning_starts_from_the_given_weights(ingested, tmp_path):
     assert a.keys() == b.keys()
     assert max((a[k] - b[k]).abs().max().item() for k in a) < 1e-3
     assert any(not torch.equal(a[k], b[k]) for k in a)
+
+
+def test_training_the_ray_path_alone_leaves_every_image_path_weight_bit_for_bit(ingested, tmp_path):
+    """--ray-path-only: the readouts of later cameras are scored and only the ray-map encoder moves, so the
+    tokens a store holds (the image path's) cannot change; the readout loss is logged."""
+    from fr3d_core.teacher.model import RAY_PATH
+    from tests.factories import micro_teacher_file
+
+    init = micro_teacher_file(tmp_path / "init.safetensors", seed=5)
+    r = tt.train_teacher(_cfg(tmp_path / "ray", init=str(init), model_overrides={}, steps=3, prompt_views=2,
+                              ray_path_only=True), **quiet)
+    a, b = load_teacher(init).state_dict(), load_teacher(r["weights"]).state_dict()
+    ray = [k for k in a if k.startswith(RAY_PATH)]
+    assert ray and all(not torch.equal(a[k], b[k]) for k in ray if k.endswith("weight"))
+    assert all(torch.equal(a[k], b[k]) for k in a if k not in ray)
+    rows = MetricsLog.read(Path(r["run"]) / "loss.csv")
+    assert all(float(row["prompt"]) == pytest.approx(float(row["loss"]), rel=1e-4) for row in rows)
+
+
+def test_prompt_readouts_are_the_evaluations_state_queries(ingested, tmp_path):
+    """The readouts trained on are what CUT3R-Prompt evaluates: step the teacher through frames 0..s, then
+    `Teacher.query` with the GT ray map of each later camera relative to the window's first frame."""
+    from fr3d_core.teacher.raymap import build_raymap
+    from tests.factories import micro_teacher_file
+
+    init = micro_teacher_file(tmp_path / "init.safetensors", seed=5)
+    cfg = _cfg(tmp_path, init=str(init), model_overrides={}, window_lengths=(4,), prompt_views=2)
+    seqs = tt.load_training_sequences(cfg.data, 224, log=lambda *_: None)
+    batch = tt.make_batch(seqs, cfg, 0)
+    s, frames = int(batch["prompt_from"]), batch["prompt_frames"].tolist()
+    assert 0 <= s < 3 and len(frames) == min(2, 3 - s) and all(s < q < 4 for q in frames)
+    model = load_teacher(init)
+    with torch.no_grad():
+        out = tt.prompt_readouts(model, batch, grad_through_images=False)
+        state, memory = model.init_state(1)
+        for t in range(s + 1):
+            _, state, memory = model.step(state, memory, model.encode(batch["images"][:1, t]))
+        H, W = batch["images"].shape[-2:]
+        q = frames[-1]
+        one = model.query(state, memory, build_raymap(batch["rel_c2w"][:1, q], batch["K"][:1, q], H, W))
+    assert out["depth"].shape[:2] == (batch["images"].shape[0], len(frames))
+    assert torch.allclose(out["depth"][0, -1], one["depth"][0], atol=1e-5)
+    # a config without prompts draws the windows it always drew
+    plain = tt.make_batch(seqs, _cfg(tmp_path, init=str(init), model_overrides={}, window_lengths=(4,)), 0)
+    assert torch.equal(plain["images"], batch["images"]) and "prompt_frames" not in plain
+
+
+def test_ray_path_settings_are_checked_and_keyed_only_when_used(ingested, tmp_path):
+    with pytest.raises(ValidationError, match="needs --init"):
+        _cfg(tmp_path, ray_path_only=True, prompt_views=2)
+    with pytest.raises(ValidationError, match="prompt-views"):
+        _cfg(tmp_path, prompt_views=-1)
+    base = _cfg(tmp_path)
+    assert tt.run_key(_cfg(tmp_path, prompt_weight=3.0)) == tt.run_key(base)  # unused: the old key
+    assert tt.run_key(_cfg(tmp_path, prompt_views=2)) != tt.run_key(base)

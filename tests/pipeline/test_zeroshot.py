@@ -27,7 +27,7 @@ TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hid
 # at 12 Hz (4 context + 2.5 s = 30 sweeps), Waymo 24 frames of two cameras (two sequences: an interval).
 EXPECTED = {("kitti", "eigen_test"): ["0.2s", "0.6s", "1s", "2s"], ("nuscenes", "mini_val"): ["0.75s", "1.25s", "2.5s"],
             ("waymo", "validation"): ["0.2s", "0.6s", "1s", "2s"]}
-DEPTH_METHODS = {"oracle", "copy-last", "cut3r-prompt", "A6"}  # const-velocity forecasts poses only
+DEPTH_METHODS = {"oracle", "copy-last", "cut3r-prompt", "ego-warp-gt", "ego-warp-cv", "A6"}  # const-velocity forecasts poses only
 
 
 @pytest.fixture
