@@ -2,7 +2,8 @@
 
 For every evaluation window of a split (every ``stride``-th start whose context and longest horizon fit
 in its sequence), each method of :mod:`fr3d_core.rollout.methods` forecasts the frames after the last
-context frame: the Oracle, Copy Last, CUT3R-Prompt, Const. velocity and every student given. Results are
+context frame: the Oracle, Copy Last, CUT3R-Prompt, Const. velocity, the two privileged ego-warp rows (how
+far the GT camera motion alone moves the last depth; never a table's "best") and every student given. Results are
 keyed by the method's id (``oracle``, ``copy-last``, ..., a student's name) and its role (``fr3d``: the FR3D
 under test, ``foresight``: the CUT3R-Foresight it is compared with); labels are for display only.
 

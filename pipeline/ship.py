@@ -35,26 +35,35 @@ class ShipConfig:
     # The autoregressive variants' (A6's) rollout loss; A2 trains one step either way (docs/student.md, "Training
     # on the student's own rollouts").
     rollout_loss: str = "all"
+    # further frames per step of the training windows (StudentTrainConfig.extra_strides)
+    extra_strides: tuple[int, ...] = ()
 
 
-def _rollout_fields(variant: str, rollout_loss: str) -> dict:
+def _training_fields(variant: str, rollout_loss: str, extra_strides: tuple[int, ...]) -> dict:
+    """The StudentTrainConfig fields a shipped student sets beyond the schedule (only those off their default,
+    so a run keeps the folder it had)."""
     from fr3d_core.student.config import get_variant
 
-    return {"rollout_loss": rollout_loss} if get_variant(variant).autoregressive and rollout_loss != "last" else {}
+    out = {"rollout_loss": rollout_loss} if get_variant(variant).autoregressive and rollout_loss != "last" else {}
+    return {**out, "extra_strides": tuple(extra_strides)} if extra_strides else out
 
 
-def ship_config(variant: str, seed: int = 0, rollout_loss: str = ShipConfig.rollout_loss):
+def ship_config(variant: str, seed: int = 0, rollout_loss: str = ShipConfig.rollout_loss,
+                extra_strides: tuple[int, ...] = ShipConfig.extra_strides):
     """The training config of a shipped student (its checkpoints all kept: they are its learning curve)."""
     from pipeline.train_student import schedule_config
 
     return schedule_config(variant, "ship", seed=seed, train=SHIP_TRAIN, checkpoint_every=100, keep_checkpoints=0,
-                           **_rollout_fields(variant, rollout_loss))
+                           **_training_fields(variant, rollout_loss, extra_strides))
 
 
-def command_of(variant: str, seed: int, rollout_loss: str = ShipConfig.rollout_loss) -> str:
-    flag = "".join(f" --rollout-loss {v}" for v in _rollout_fields(variant, rollout_loss).values())
+def command_of(variant: str, seed: int, rollout_loss: str = ShipConfig.rollout_loss,
+               extra_strides: tuple[int, ...] = ShipConfig.extra_strides) -> str:
+    fields = _training_fields(variant, rollout_loss, extra_strides)
+    flags = "".join(f" --{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
+                    for k, v in fields.items())
     return (f"fr3d train-student --variants {variant} --schedule ship --seed {seed} --train {' '.join(SHIP_TRAIN)} "
-            f"--checkpoint-every 100 --keep-checkpoints 0{flag}")
+            f"--checkpoint-every 100 --keep-checkpoints 0{flags}")
 
 
 def gap_rows(results, method: str) -> list[dict]:
@@ -111,11 +120,12 @@ def card_text(sid: str, weights: Path, run: Path, seed: int, results) -> str:
              f"({', '.join(SHIP_TRAIN)}: 256 sequences of 40 frames at 10 Hz). Config, variant and teacher hash are "
              "in the safetensors header.", "",
              "Made by `make reproduce` (`fr3d ship-students`), which runs:", "", "```bash",
-             command_of(variant, seed, tc.get("rollout_loss", "last")), "```", "",
+             command_of(variant, seed, tc.get("rollout_loss", "last"), tuple(tc.get("extra_strides", ()))), "```", "",
              "| setting | value |", "|---|---|",
              f"| steps x windows | {tc['steps']} x {tc['batch']} |", f"| lr (peak, warm-up, final ratio) | "
              f"{tc['lr']:g}, {tc['warmup_steps']}, {tc['min_lr_ratio']:g} |", f"| seed | {seed} |",
              f"| rollout loss (autoregressive windows) | {tc.get('rollout_loss', 'last')} |",
+             f"| frames per step of the training windows | {', '.join(map(str, (tc['frame_stride'], *tc.get('extra_strides', ()))))} |",
              f"| wall time of training | {wall:.0f} s |",
              f"| machine | {machine_description()['summary']} |", "",
              "Scores (`fr3d evaluate`, AbsRel with per-frame scale & shift; gap closed = (Copy Last - student) / "
@@ -143,7 +153,7 @@ def ship_students(cfg: ShipConfig, log=print) -> dict:
     for v in cfg.variants:
         if f"{v}-shipped" not in paths.SHIPPED_STUDENTS:
             raise ValueError(f"no shipped student of variant {v}; shipped: {', '.join(paths.SHIPPED_STUDENTS)}")
-        tcfg = ship_config(v, cfg.seed, cfg.rollout_loss)
+        tcfg = ship_config(v, cfg.seed, cfg.rollout_loss, cfg.extra_strides)
         done = finished_run(tcfg) or Path(train_student(tcfg, progress=False, log=log)["weights"])
         sid = f"{v}-shipped"
         target = paths.WEIGHTS_DIR / paths.SHIPPED_STUDENTS[sid]

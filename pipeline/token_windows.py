@@ -38,19 +38,20 @@ class TokenWindows:
     Args:
         stores: token store paths; they must share the teacher (pose width, channels) and the patch grid.
         max_length: the longest window that will be read (context + the longest training horizon).
-        stride: frames between consecutive window frames (2 at 10 Hz: the paper's 0.2 s per step).
+        stride: frames between consecutive window frames (2 at 10 Hz: the paper's 0.2 s per step); several
+            (a tuple) make every start frame a window at each of them (:attr:`strides` says which).
         fast: read batches with :class:`ChunkReader` where the stores allow it (False: always through Dask).
         threads: decoding threads of the fast path (default: up to 4, at most the CPU count).
     """
 
-    def __init__(self, stores: list[str | Path], max_length: int, stride: int = 1, fast: bool = True,
+    def __init__(self, stores: list[str | Path], max_length: int, stride: int | tuple[int, ...] = 1, fast: bool = True,
                  threads: int | None = None):
         if not stores:
             raise ValueError("no token stores given")
         self.stores = [Path(s) for s in stores]
         self.max_length = max_length
-        self.stride = stride
-        span = (max_length - 1) * stride + 1
+        strides = (stride,) if isinstance(stride, int) else tuple(stride)
+        self.stride = strides[0]
         self.attrs = []
         self._pose, self._spatial = [], []
         self._zarr: list[tuple[zarr.Array, zarr.Array]] = []
@@ -58,7 +59,7 @@ class TokenWindows:
         self.threads = max(1, threads if threads is not None else min(4, os.cpu_count() or 1))
         self._pool: ThreadPoolExecutor | None = None
         self._pool_lock = threading.Lock()
-        starts = []
+        starts, window_strides = [], []
         for si, path in enumerate(self.stores):
             attrs = TS.validate_token_store(path)
             self.attrs.append(attrs)
@@ -69,9 +70,12 @@ class TokenWindows:
             self._pose.append(da.from_zarr(g[TS.POSE]))
             self._spatial.append(da.from_zarr(g[TS.SPATIAL]))
             offs, lens = g[TS.SEQ_OFFSET][:], g[TS.SEQ_LENGTH][:]
-            for o, L in zip(offs.tolist(), lens.tolist()):
-                for t in range(L - span + 1):
-                    starts.append((si, o + t))
+            for st in strides:
+                span = (max_length - 1) * st + 1
+                for o, L in zip(offs.tolist(), lens.tolist()):
+                    for t in range(L - span + 1):
+                        starts.append((si, o + t))
+                        window_strides.append(st)
         first = self.attrs[0]
         for path, a in zip(self.stores[1:], self.attrs[1:]):
             # the codec too: tokens rounded by one codec and not by another are not one training set
@@ -80,9 +84,10 @@ class TokenWindows:
                     raise ValidationError(str(path), f"{key} differs from {self.stores[0]}; one training run "
                                                      "needs one teacher, one resolution and one codec")
         if not starts:
-            raise ValidationError(str(self.stores[0]), f"no sequence has {span} frames "
-                                                        f"({max_length} at stride {stride})")
+            raise ValidationError(str(self.stores[0]), f"no sequence has {(max_length - 1) * min(strides) + 1} "
+                                                        f"frames ({max_length} at stride {min(strides)})")
         self.starts = np.array(starts, dtype=np.int64)  # (n, 2): store index, global start frame
+        self.strides = np.array(window_strides, dtype=np.int64)  # (n,) frames between the window's frames
 
     def __len__(self) -> int:
         return len(self.starts)
@@ -102,14 +107,14 @@ class TokenWindows:
     def lazy(self, i: int, length: int) -> tuple[da.Array, da.Array]:
         """Window ``i``'s frames as lazy Dask arrays: pose (L, C_z), spatial (L, h, w, C_s)."""
         si, o = self.starts[i]
-        sl = self._frames(int(o), length)
+        sl = self._frames(int(o), length, int(self.strides[i]))
         return self._pose[si][sl], self._spatial[si][sl]
 
-    def _frames(self, start: int, length: int) -> slice:
-        """The store rows of a window of ``length`` frames from ``start``."""
+    def _frames(self, start: int, length: int, stride: int) -> slice:
+        """The store rows of a window of ``length`` frames from ``start``, ``stride`` apart."""
         if length > self.max_length:
             raise ValueError(f"window length {length} > max_length {self.max_length}")
-        return slice(start, start + (length - 1) * self.stride + 1, self.stride)
+        return slice(start, start + (length - 1) * stride + 1, stride)
 
     @property
     def fast(self) -> bool:
@@ -131,10 +136,11 @@ class TokenWindows:
         """
         if not self.fast:
             return self.read_dask(indices, length)
-        self._frames(0, length)  # checks length
-        idx = self.starts[np.asarray(indices, dtype=np.int64).reshape(-1)]
+        self._frames(0, length, 1)  # checks length
+        which = np.asarray(indices, dtype=np.int64).reshape(-1)
+        idx = self.starts[which]
         B = len(idx)
-        rows = idx[:, 1, None] + np.arange(length) * self.stride  # (B, L) store frames
+        rows = idx[:, 1, None] + np.arange(length) * self.strides[which, None]  # (B, L) store frames
         pose = np.empty((B, length, *self._zarr[0][0].shape[1:]), np.float32)
         spatial = np.empty((B, length, *self._zarr[0][1].shape[1:]), np.float32)
         pose_flat, spatial_flat = pose.reshape(B * length, -1), spatial.reshape(B * length, *spatial.shape[2:])
@@ -154,8 +160,9 @@ class TokenWindows:
         One task per window rather than one per frame chunk: slicing and stacking the lazy arrays cost
         2.2x the read itself in graph overhead (0.39 vs 0.18 s for 16 windows of 9 frames).
         """
-        tasks = [dask.delayed(_read_window)(self._zarr[si], self._frames(int(o), length))
-                 for si, o in self.starts[np.asarray(indices)]]
+        which = np.asarray(indices)
+        tasks = [dask.delayed(_read_window)(self._zarr[si], self._frames(int(o), length, int(st)))
+                 for (si, o), st in zip(self.starts[which], self.strides[which])]
         parts = dask.compute(*tasks, scheduler="threads")
         return (np.stack([p for p, _ in parts]).astype(np.float32, copy=False),
                 np.stack([s for _, s in parts]).astype(np.float32, copy=False))

@@ -85,6 +85,10 @@ class StudentTrainConfig:
     # Frames per forecast step: 2 at 10 Hz is the paper's 0.2 s step (Waymo stride 2). The evaluation picks
     # each dataset's stride to match the step in seconds (fr3d_core.horizons.choose_stride).
     frame_stride: int = 2
+    # further frames per step for training windows, each window drawn at one of them (e.g. (3,) at 10 Hz: 0.2
+    # and 0.3 s steps), so the student meets step lengths it is evaluated at elsewhere (a 12 Hz camera's 0.25 s);
+    # the weights' step_s stays frame_stride's, which the evaluation matches its stride to
+    extra_strides: tuple[int, ...] = ()
     max_horizon: int = 5  # the longest rollout of autoregressive training
     horizon_ramp: float = 0.5  # fraction of the steps over which k_max grows from 1 to max_horizon
     horizon_per: str = "window"  # draw k per "window" (every batch mixes horizons) or one per "batch"
@@ -117,6 +121,8 @@ def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
         del d["loss"]["depth_weight"]  # added later: runs without it keep the folders they had
     if d["rollout_loss"] == "last":
         del d["rollout_loss"]  # likewise
+    if not d["extra_strides"]:
+        del d["extra_strides"]  # likewise
     for k in ("out", "log_every", "checkpoint_every", "keep_checkpoints", "prefetch", "threads", "device",
               "train", "teacher_weights"):
         d.pop(k)
@@ -346,7 +352,8 @@ def _weights_info(cfg: StudentTrainConfig, windows: TokenWindows) -> dict:
     return {"variant": variant.name, "label": variant.label,
             "teacher_weights_sha256": windows.token_attrs["weights_sha256"],
             "train": [str(s) for s in windows.stores], "steps": cfg.steps, "frame_stride": cfg.frame_stride,
-            "step_s": cfg.frame_stride * windows.frame_interval_s()}
+            "step_s": cfg.frame_stride * windows.frame_interval_s(),
+            **({"extra_strides": list(cfg.extra_strides)} if cfg.extra_strides else {})}
 
 
 def _teacher_depth(windows: TokenWindows, teacher_weights: str | None, device: torch.device):
@@ -370,7 +377,8 @@ def train_student(cfg: StudentTrainConfig, progress: bool = True, log=print) -> 
     configure_torch(cfg.threads)
     # One window set for every variant (long enough for the longest rollout), so ablations see the same data.
     stores = resolve_stores(cfg.train, cfg.teacher_weights)
-    windows = TokenWindows(stores, max_length=_context(cfg) + cfg.max_horizon, stride=cfg.frame_stride)
+    windows = TokenWindows(stores, max_length=_context(cfg) + cfg.max_horizon,
+                           stride=(cfg.frame_stride, *cfg.extra_strides))
     run = run_dir(cfg, windows.attrs)
     # Rank 0 writes the run folder for all ranks (the others only read the checkpoint it resumes from).
     with hold_lock(run, "student training run") if rank == 0 else contextlib.nullcontext():
@@ -498,6 +506,7 @@ def config_from_json(path: str | Path) -> StudentTrainConfig:
     d = d.get("config", d)
     d["train"] = tuple(d["train"])
     d["betas"] = tuple(d["betas"])
+    d["extra_strides"] = tuple(d.get("extra_strides", ()))
     d["loss"] = DistillLossWeights(**d.get("loss", {}))
     return StudentTrainConfig(**d)
 

@@ -459,3 +459,8 @@ def test_the_shipped_fr3d_trains_on_its_own_rollouts():
                                                                 checkpoint_every=100, keep_checkpoints=0)
     assert command_of("A6", 1).endswith("--keep-checkpoints 0 --rollout-loss all")
     assert "--rollout-loss" not in command_of("A2", 1) and "--rollout-loss" not in command_of("A6", 1, "last")
+    # further training strides reach both variants' configs and commands; none keeps the folders they had
+    mixed = ship_config("A2", 1, extra_strides=(3,))
+    assert mixed.extra_strides == (3,) and mixed.frame_stride == 2 and ship_config("A6", 1, "all", (3,)).extra_strides == (3,)
+    assert command_of("A6", 1, "all", (3,)).endswith("--rollout-loss all --extra-strides 3")
+    assert "--extra-strides" not in command_of("A6", 1)

@@ -23,9 +23,10 @@ GROUPS = {"encoder": [0, 8], **{f"decoder_{i}": [8 + 8 * i, 16 + 8 * i] for i in
 def _zarr_windows(w: TokenWindows, indices, length: int):
     """The reference: plain zarr reads of each window, cast to float32."""
     pose, spatial = [], []
-    for si, o in w.starts[np.asarray(indices)]:
+    for i in np.asarray(indices).reshape(-1):
+        si, o = w.starts[i]
         p, s = w._zarr[si]
-        rows = w._frames(int(o), length)
+        rows = w._frames(int(o), length, int(w.strides[i]))
         pose.append(p[rows])
         spatial.append(s[rows])
     return np.stack(pose).astype(np.float32), np.stack(spatial).astype(np.float32)
@@ -37,12 +38,12 @@ def _all_sync(path) -> bool:
                for n in (TS.POSE, TS.SPATIAL) for c in g[n].metadata.codecs)
 
 
-@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("stride", [1, 2, (2, 3)])
 def test_fast_path_equals_zarr_for_every_codec(tmp_path, stride):
     names = sorted(extract.CODECS)  # looked up now: codecs added later are covered too
     assert names
     for name in names:
-        stores = [fake_token_store(tmp_path / f"{name}-{stride}-{k}.zarr", lens, pose_dim=12, grid=(3, 4),
+        stores = [fake_token_store(tmp_path / f"{name}-{k}.zarr", lens, pose_dim=12, grid=(3, 4),
                                    enc_dim=8, dec_dim=8, seed=k, codec=name,
                                    channel_groups=GROUPS)
                   for k, lens in enumerate(([9, 14, 7], [11]))]
@@ -131,3 +132,21 @@ def test_stores_of_different_codecs_are_not_mixed_in_one_run(tmp_path):
     TokenWindows([a, fake_token_store(tmp_path / "c.zarr", [6], codec="zstd1")], max_length=3)  # same codec: fine
     with pytest.raises(ValidationError, match=r"b\.zarr.*codec differs"):
         TokenWindows([a, b], max_length=3)
+
+
+def test_several_strides_make_each_start_a_window_at_each_stride(tmp_path):
+    """Windows at 2 and 3 frames per step: every start frame with room for the window at that stride, each read
+    ``stride`` rows apart (the rows' pose values are their frame numbers here)."""
+    store = fake_token_store(tmp_path / "s.zarr", [12, 20], pose_dim=12, grid=(3, 4), enc_dim=8, dec_dim=8, seed=0,
+                             channel_groups=GROUPS)
+    g = zarr.open_group(str(store), mode="r")
+    w = TokenWindows([store], max_length=5, stride=(2, 3))
+    # spans 9 and 13 frames: 4 + 12 starts at stride 2, 0 + 8 at stride 3
+    assert len(w) == 24 and sorted(set(w.strides.tolist())) == [2, 3] and int((w.strides == 3).sum()) == 8
+    assert TokenWindows([store], max_length=5, stride=2).starts.tolist() == w.starts[w.strides == 2].tolist()
+    pose = g[TS.POSE][:].astype(np.float32)
+    got, _ = w.read(np.arange(len(w)), 5)
+    for i in range(len(w)):
+        o, st = int(w.starts[i, 1]), int(w.strides[i])
+        np.testing.assert_array_equal(got[i], pose[o : o + 4 * st + 1 : st])
+        assert o + 4 * st < (12 if o < 12 else 32)  # never across a sequence boundary
