@@ -42,6 +42,7 @@ def train_student_flow(
     betas: list[float] = _D.betas,
     grad_clip: float = _D.grad_clip,
     frame_stride: int = _D.frame_stride,
+    extra_strides: list[int] = _D.extra_strides,
     max_horizon: int = _D.max_horizon,
     horizon_ramp: float = _D.horizon_ramp,
     horizon_per: str = _D.horizon_per,

@@ -37,6 +37,9 @@ def train_teacher_flow(
     threads: int | None = _D.threads,
     device: str = _D.device,
     out: str | None = _D.out,
+    prompt_views: int = _D.prompt_views,
+    prompt_weight: float = _D.prompt_weight,
+    ray_path_only: bool = _D.ray_path_only,
     evaluate: bool = True,
 ) -> dict:
     cfg = config_of(TeacherTrainConfig, locals())
