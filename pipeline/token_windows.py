@@ -51,7 +51,6 @@ class TokenWindows:
         self.stores = [Path(s) for s in stores]
         self.max_length = max_length
         strides = (stride,) if isinstance(stride, int) else tuple(stride)
-        self.stride = strides[0]
         self.attrs = []
         self._pose, self._spatial = [], []
         self._zarr: list[tuple[zarr.Array, zarr.Array]] = []
