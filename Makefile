@@ -39,7 +39,7 @@ ingest: $(STAMP)
 
 # Students on the default synthetic caches (after `make demo` made them): every ablation variant, demo schedule.
 train: $(STAMP)
-	$(FR3D) train-student --variants all --schedule demo
+	$(FR3D) train-student --variants all --schedule demo --at-once 2
 # About 10x longer (FR3D only); evaluate it with `$(FR3D) evaluate --schedule long`.
 train-long: $(STAMP)
 	$(FR3D) train-student --variants A6 --schedule long

@@ -2,7 +2,7 @@
 
 render the default synthetic world -> ingest it -> extract teacher tokens of every split with the shipped
 small teacher (every split on one local Dask cluster: its workers start once, not once per split) -> train
-the demo students (CUT3R-Foresight A2 and FR3D A6) -> evaluate rollouts on val (``make eval``) and on the
+the demo students (CUT3R-Foresight A2 and FR3D A6, side by side) -> evaluate rollouts on val (``make eval``) and on the
 zero-shot splits (``make eval-zeroshot``) -> one combined report.
 """
 
@@ -19,6 +19,7 @@ from pipeline.report import combine_reports
 DEMO_SPLITS = ("train", "val", "zs-wide", "zs-12hz")
 DEMO_VARIANTS = ("A2", "A6")  # `make train` adds A3-A5; the evaluation picks up whatever is trained
 ZERO_SHOT = ("zs-wide", "zs-12hz")
+DEMO_AT_ONCE = 2  # students trained at the same time
 
 
 @flow(name="fr3d-demo")
@@ -31,7 +32,9 @@ def demo_flow(scale: float = 1.0, workers: int = 2, variants: list[str] | None =
     with local_cluster(workers) as scheduler:  # one cluster for every split, closed before training
         stores = [extract_tokens_flow(dataset="synthetic", split=s, workers=workers, scheduler=scheduler,
                                       overwrite=True) for s in DEMO_SPLITS]
-    students = train_student_flow(variants=list(variants or DEMO_VARIANTS), schedule="demo")
+    # side by side, one process and one share of the cores each: the tiny students barely use a second thread
+    # on a few cores, so the two take about the time of the longer one (docs/performance.md)
+    students = train_student_flow(variants=list(variants or DEMO_VARIANTS), schedule="demo", at_once=DEMO_AT_ONCE)
     val = evaluate_rollouts_flow(splits=["val"], tag="val")
     zs = evaluate_rollouts_flow(splits=list(ZERO_SHOT), tag="zeroshot", runtime=False)
     summary = combine_reports([val["report"], zs["report"]])

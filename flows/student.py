@@ -1,8 +1,9 @@
-"""Flow ``train-student``: train FR3D forecasters (one task per ablation variant) on teacher token stores.
+"""Flow ``train-student``: train FR3D forecasters (one task per ablation variant, or one task for all of them
+when they train side by side) on teacher token stores.
 
 Its parameters are :class:`pipeline.train_student.StudentTrainConfig`'s fields (a test walks them) plus the
-variants to loop over, the named schedule and the torchrun process count. The fields the schedule sets
-(steps, batch, lr, warmup, final lr ratio) default to None: the schedule's value."""
+variants to loop over, the named schedule, the torchrun process count and how many variants train at once.
+The fields the schedule sets (steps, batch, lr, warmup, final lr ratio) default to None: the schedule's value."""
 
 from __future__ import annotations
 
@@ -12,13 +13,16 @@ from pipeline.schedules import SCHEDULED_FIELDS
 from pipeline.train_student import StudentTrainConfig, expand_variants, train_variants
 
 
-@task(name="train-variant")
-def train_variant_task(variant: str, schedule: str, fields: dict, nproc: int) -> dict:
+@task(name="train-variants")
+def train_variants_task(variants: list[str], schedule: str, fields: dict, nproc: int, at_once: int = 1) -> list[dict]:
     logger = get_run_logger()
-    r = train_variants([variant], schedule, overrides=fields, nproc=nproc, log=logger.info)[0]
-    last = r.get("last") or {}
-    logger.info("%s: %s (loss %.4f)", variant, r["weights"], last.get("loss", float("nan")))
-    return {k: v for k, v in r.items() if k in ("variant", "weights", "run", "steps", "last", "seconds", "skipped")}
+    out = []
+    for r in train_variants(variants, schedule, overrides=fields, nproc=nproc, at_once=at_once, log=logger.info):
+        last = r.get("last") or {}
+        logger.info("%s: %s (loss %.4f)", r["variant"], r["weights"], last.get("loss", float("nan")))
+        out.append({k: v for k, v in r.items()
+                    if k in ("variant", "weights", "run", "steps", "last", "seconds", "skipped")})
+    return out
 
 
 _D = StudentTrainConfig()
@@ -29,6 +33,7 @@ def train_student_flow(
     variants: list[str] = ("A6",),
     schedule: str = "demo",
     nproc: int = 1,
+    at_once: int = 1,
     preset: str = _D.preset,
     train: list[str] = _D.train,
     teacher_weights: str | None = _D.teacher_weights,
@@ -60,5 +65,8 @@ def train_student_flow(
 ) -> list[dict]:
     params = dict(locals())
     fields = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()
-              if k not in ("variants", "schedule", "nproc") and not (k in SCHEDULED_FIELDS and v is None)}
-    return [train_variant_task(v, schedule, fields, nproc) for v in expand_variants(list(variants))]
+              if k not in ("variants", "schedule", "nproc", "at_once") and not (k in SCHEDULED_FIELDS and v is None)}
+    names = expand_variants(list(variants))
+    if at_once > 1:  # one task: its variants train side by side (pipeline.concurrent_training)
+        return train_variants_task(names, schedule, fields, nproc, at_once)
+    return [r for v in names for r in train_variants_task([v], schedule, fields, nproc)]

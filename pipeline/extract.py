@@ -62,6 +62,7 @@ from pipeline.faults import fault_point
 from pipeline.frames import load_sequences, sequence_ids, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest, manifest_path
 from pipeline.locks import hold_lock
+from pipeline.machine import usable_cores
 from pipeline.stores import (
     TeacherIdentity,
     frozen_teacher,
@@ -416,8 +417,7 @@ def _overlaps(device: str, threads: int | None = None) -> bool:
     """Whether decoding and writing in threads beside the teacher can gain: only where a core is free while
     it runs (a GPU teacher, or fewer torch threads than cores). A CPU teacher on every core (torch's default
     in process) measured slower with the threads, which then only take CPU and the GIL from its step loop."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return torch.device(device).type != "cpu" or (threads or torch.get_num_threads()) < cores
+    return torch.device(device).type != "cpu" or (threads or torch.get_num_threads()) < usable_cores()
 
 
 class _ReadAhead:

@@ -56,16 +56,21 @@ def _ram_gb() -> float | None:
         return None
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
 def machine_description() -> dict:
     """CPU model, cores (logical; usable by this process), torch version and threads, AVX-512, RAM, GPU, and
     ``summary``: all of it on one line."""
     import torch
 
     model, flags = _cpuinfo()
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
+    usable = usable_cores()
     try:
         capability = torch.backends.cpu.get_cpu_capability()
     except Exception:  # noqa: BLE001 - older torch

@@ -37,6 +37,8 @@ class ShipConfig:
     rollout_loss: str = "all"
     # further frames per step of the training windows (StudentTrainConfig.extra_strides)
     extra_strides: tuple[int, ...] = ()
+    # students trained at the same time, one process each (pipeline.concurrent_training); 1: one after another
+    at_once: int = 2
 
 
 def _training_fields(variant: str, rollout_loss: str, extra_strides: tuple[int, ...]) -> dict:
@@ -109,7 +111,7 @@ def card_text(sid: str, weights: Path, run: Path, seed: int, results) -> str:
 
     model, info = load_student(weights)
     rows = MetricsLog.read(run / "loss.csv")
-    wall = float(rows[-1]["seconds"]) if rows else float("nan")
+    wall = MetricsLog.wall_seconds(rows)
     variant = info.get("variant", sid.split("-")[0])
     tc = json.loads((run / "config.json").read_text())["config"]
     n_params = sum(t.numel() for t in model.state_dict().values())  # every tensor the file holds
@@ -127,6 +129,8 @@ def card_text(sid: str, weights: Path, run: Path, seed: int, results) -> str:
              f"| rollout loss (autoregressive windows) | {tc.get('rollout_loss', 'last')} |",
              f"| frames per step of the training windows | {', '.join(map(str, (tc['frame_stride'], *tc.get('extra_strides', ()))))} |",
              f"| wall time of training | {wall:.0f} s |",
+             f"| torch threads (the shipped students train side by side, `ShipConfig.at_once`) | "
+             f"{tc.get('threads') or 'torch default'} |",
              f"| machine | {machine_description()['summary']} |", "",
              "Scores (`fr3d evaluate`, AbsRel with per-frame scale & shift; gap closed = (Copy Last - student) / "
              "(Copy Last - Oracle), same windows):", "",
@@ -147,14 +151,22 @@ def ship_students(cfg: ShipConfig, log=print) -> dict:
     from pipeline.evaluate import EvalConfig, run_evaluation
     from pipeline.learning_curve import learning_curve
     from pipeline.diagnose import DiagnoseConfig
-    from pipeline.train_student import finished_run, train_student
+    from pipeline.concurrent_training import train_at_once
+    from pipeline.train_student import finished_run, planned_run, train_student
 
-    shipped = {}
     for v in cfg.variants:
         if f"{v}-shipped" not in paths.SHIPPED_STUDENTS:
             raise ValueError(f"no shipped student of variant {v}; shipped: {', '.join(paths.SHIPPED_STUDENTS)}")
-        tcfg = ship_config(v, cfg.seed, cfg.rollout_loss, cfg.extra_strides)
-        done = finished_run(tcfg) or Path(train_student(tcfg, progress=False, log=log)["weights"])
+    tcfgs = [ship_config(v, cfg.seed, cfg.rollout_loss, cfg.extra_strides) for v in cfg.variants]
+    pending = [c for c in tcfgs if finished_run(c) is None]
+    if cfg.at_once > 1 and len(pending) > 1:
+        train_at_once([(c, planned_run(c)) for c in pending], cfg.at_once, progress=False, log=log)
+    else:
+        for c in pending:
+            train_student(c, progress=False, log=log)
+    shipped = {}
+    for v, tcfg in zip(cfg.variants, tcfgs):
+        done = finished_run(tcfg)
         sid = f"{v}-shipped"
         target = paths.WEIGHTS_DIR / paths.SHIPPED_STUDENTS[sid]
         with atomic_path(target) as tmp:

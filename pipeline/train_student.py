@@ -49,6 +49,7 @@ from fr3d_core.student.model import Forecaster
 from pipeline import paths
 from pipeline.atomic import write_json
 from pipeline.devices import resolve_device
+from pipeline.interrupts import Interrupted, sigterm_as_interrupt
 from pipeline.locks import hold_lock
 from pipeline.schedules import Schedule
 from pipeline.stores import resolve_stores
@@ -447,13 +448,16 @@ def expand_variants(names) -> list[str]:
     return [get_variant(n).name for n in names]
 
 
+def planned_run(cfg: StudentTrainConfig) -> Path:
+    """The run folder ``cfg`` trains in (from its config and its stores' identities)."""
+    stores = resolve_stores(cfg.train, cfg.teacher_weights)
+    return run_dir(cfg, [TS.validate_token_store(s) for s in stores])
+
+
 def finished_run(cfg: StudentTrainConfig) -> Path | None:
     """The final weights of ``cfg``'s run if it already trained to the end, else None."""
-    stores = resolve_stores(cfg.train, cfg.teacher_weights)
-    attrs = [TS.validate_token_store(s) for s in stores]
-    run = run_dir(cfg, attrs)
-    final = run / "student.safetensors"
-    ck = last_checkpoint(run)
+    final = planned_run(cfg) / "student.safetensors"
+    ck = last_checkpoint(final.parent)
     return final if final.exists() and ck is not None and int(ck[1]["step"]) >= cfg.steps else None
 
 
@@ -479,21 +483,37 @@ def launch_torchrun(cfg: StudentTrainConfig, nproc: int, log=print) -> dict:
 
 
 def train_variants(variants=("A6",), schedule: str = "demo", overrides: dict | None = None, nproc: int = 1,
-                   progress: bool = True, log=print, **fields) -> list[dict]:
-    """Train each variant with one schedule (skipping finished runs); returns one summary per variant."""
-    out = []
-    for v in expand_variants(variants):
+                   progress: bool = True, log=print, at_once: int = 1, **fields) -> list[dict]:
+    """Train each variant with one schedule (skipping finished runs); returns one summary per variant.
+
+    ``at_once`` > 1 trains that many variants at the same time, one process each, the cores shared out as torch
+    threads (``pipeline.concurrent_training``); ``nproc`` > 1 trains each variant on that many data-parallel
+    ranks instead. The runs, their folders and their weights are the same either way."""
+    if at_once > 1 and nproc > 1:
+        raise ValueError(f"train several variants at once (at_once={at_once}) or each on several ranks "
+                         f"(nproc={nproc}), not both")
+    out, pending = {}, []
+    names = expand_variants(variants)
+    for v in names:
         cfg = schedule_config(v, schedule, **fields, **(overrides or {}))
         done = finished_run(cfg)
         if done is not None:
             log(f"{v}: already trained ({done})")
-            out.append({"variant": v, "weights": str(done), "run": str(done.parent), "steps": cfg.steps,
-                        "skipped": True, "last": _last_logged(done.parent)})
-            continue
-        r = launch_torchrun(cfg, nproc, log) if nproc > 1 else train_student(cfg, progress=progress, log=log)
+            out[v] = {"variant": v, "weights": str(done), "run": str(done.parent), "steps": cfg.steps,
+                      "skipped": True, "last": _last_logged(done.parent)}
+        else:
+            pending.append(cfg)
+    if at_once > 1 and len(pending) > 1:
+        from pipeline.concurrent_training import train_at_once
+
+        trained = train_at_once([(c, planned_run(c)) for c in pending], at_once, progress=progress, log=log)
+    else:
+        trained = [launch_torchrun(c, nproc, log) if nproc > 1 else train_student(c, progress=progress, log=log)
+                   for c in pending]
+    for c, r in zip(pending, trained):
         r.setdefault("last", _last_logged(Path(r["run"])))
-        out.append(r)
-    return out
+        out[c.variant] = r
+    return [out[v] for v in names]
 
 
 def _last_logged(run: Path) -> dict:
@@ -517,11 +537,17 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(description="train one student from a JSON StudentTrainConfig (torchrun-ready)")
     p.add_argument("--config", required=True, help="JSON file with StudentTrainConfig fields")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (the launcher shows one)")
     args = p.parse_args(argv)
     rank0 = os.environ.get("RANK", "0") == "0"
     # Messages to stderr, which the launcher passes through as they come; stdout holds only the summary line.
-    r = train_student(config_from_json(args.config), progress=rank0,
-                      log=(lambda *a: print(*a, file=sys.stderr, flush=True)) if rank0 else (lambda *_: None))
+    try:
+        with sigterm_as_interrupt():  # SIGTERM (from a launcher) stops after the current step, as ctrl-C does
+            r = train_student(config_from_json(args.config), progress=rank0 and not args.no_progress,
+                              log=(lambda *a: print(*a, file=sys.stderr, flush=True)) if rank0 else (lambda *_: None))
+    except Interrupted as e:  # a stop on purpose: one line, as `fr3d` gives it, not a traceback
+        print(f"interrupted: {e}", file=sys.stderr, flush=True)
+        return 2
     if dist.is_initialized():
         dist.destroy_process_group()
     if r["rank"] == 0:

@@ -210,6 +210,18 @@ class MetricsLog:
         with open(path, newline="") as f:
             return list(csv.DictReader(f))
 
+    @staticmethod
+    def wall_seconds(rows: Sequence[dict]) -> float:
+        """Training time over every session of a run: each resume restarts the ``seconds`` clock, so the
+        sessions' last rows are summed (the steps between a session's last row and its stop are not counted)."""
+        total, last = 0.0, 0.0
+        for r in rows:
+            t = float(r["seconds"])
+            if t < last:
+                total += last
+            last = t
+        return total + last if rows else float("nan")
+
 
 def plot_loss(csv_path: Path, png_path: Path, keys: Sequence[str], title: str, log_y: bool = True) -> None:
     """Loss curves of the given CSV columns against step, as a PNG."""

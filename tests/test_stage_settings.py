@@ -67,9 +67,10 @@ STAGES = [
         cli_sets=frozenset({"model_overrides", "variant"}),
         flow_sets=PROGRAMMATIC | {"variant"},
         # variants: the list looped over; schedule: a named recipe that sets steps, batch, lr, ... (the fields
-        # it sets are still each a flag); nproc: how many torchrun processes share one run, not what it trains
-        cli_extra=DISPLAY | {"variants", "schedule", "nproc"},
-        flow_extra=frozenset({"variants", "schedule", "nproc"}),
+        # it sets are still each a flag); nproc: how many torchrun processes share one run, at_once: how many
+        # runs share the machine; neither is what a run trains
+        cli_extra=DISPLAY | {"variants", "schedule", "nproc", "at_once"},
+        flow_extra=frozenset({"variants", "schedule", "nproc", "at_once"}),
         from_schedule=frozenset({"steps", "batch", "lr", "warmup_steps", "min_lr_ratio"}),
     ),
     Stage(

@@ -18,7 +18,7 @@ def _train(args) -> int:
     fields = fields_from_args(StudentTrainConfig, args)
     fields.pop("variant", None)
     results = train_variants(variants=args.variants, schedule=args.schedule, nproc=args.nproc,
-                             overrides=fields, progress=not args.no_progress)
+                             at_once=args.at_once, overrides=fields, progress=not args.no_progress)
     for r in results:
         last = r.get("last") or {}
         print(f"{r['variant']}: {r['weights']} (loss {last.get('loss', float('nan')):.4f} at step {r['steps']})")
@@ -47,5 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_arguments(p, StudentTrainConfig, skip=("variant", *PROGRAMMATIC), choices={"preset": sorted(PRESETS)},
                          unset={f: "the schedule's" for f in SCHEDULED_FIELDS}, nested=("loss",))
     p.add_argument("--nproc", type=int, default=1, help="data-parallel processes (torchrun; gloo on CPU, nccl on GPU)")
+    p.add_argument("--at-once", type=int, default=1,
+                   help="train this many variants at the same time, one process each, the cores shared out as "
+                   "torch threads (the tiny students barely use a second thread on a few cores)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)

@@ -212,6 +212,10 @@ def test_train_and_evaluate_flows_skip_finished_work(trained, tmp_path):
     first = train_student_flow(**kw)
     again = train_student_flow(**kw)
     assert first[0]["weights"] == again[0]["weights"] and again[0].get("skipped")
+    # side by side (the demo's way): one task, a process per variant, a summary per variant in order
+    both = train_student_flow(**{**kw, "variants": ["A2", "A6"], "steps": 3, "at_once": 2})
+    assert [r["variant"] for r in both] == ["A2", "A6"] and not any(r.get("skipped") for r in both)
+    assert all(Path(r["weights"]).exists() and r["steps"] == 3 for r in both)
     r = evaluate_rollouts_flow(splits=["val"], students={"A2": first[0]["weights"]},
                                teacher_weights=str(weights), tag="flow", stride=2, runtime=False,
                                horizons=[0.2, 0.6])

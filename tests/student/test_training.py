@@ -251,6 +251,13 @@ def test_an_interrupted_run_keeps_its_last_step_and_resumes_exactly(stores, tmp_
     assert (Path(full["run"]) / "loss.png").stat().st_size > 1000
 
 
+def test_the_wall_time_of_a_resumed_run_sums_its_sessions():
+    rows = [{"seconds": s} for s in ("1.0", "2.5", "0.7", "1.9", "3.0")]  # stopped after 2.5 s, resumed
+    assert MetricsLog.wall_seconds(rows) == pytest.approx(5.5)
+    assert MetricsLog.wall_seconds(rows[:2]) == pytest.approx(2.5)
+    assert np.isnan(MetricsLog.wall_seconds([]))
+
+
 def test_a_run_without_its_last_link_resumes_from_its_newest_checkpoint(stores, tmp_path, monkeypatch):
     full = ts.train_student(_cfg(stores, tmp_path / "full"), **quiet)
     restore = _stop_at_read(monkeypatch, 4)
