@@ -17,6 +17,11 @@ MICRO = dict(enc_dim=32, enc_depth=1, enc_heads=2, ray_enc_depth=1, dec_dim=32, 
              dpt_head_dim=8)
 
 
+# A student small enough for a test step in milliseconds (StudentTrainConfig.model_overrides)
+TINY_STUDENT = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
+                "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
+
+
 def micro_config() -> TeacherConfig:
     return dataclasses.replace(CUT3R_TINY, name="cut3r-micro", **MICRO)
 

@@ -29,11 +29,9 @@ from pipeline.evaluate import EvalConfig, evaluate_rollouts
 from pipeline.extract import ExtractConfig, extract_tokens
 from pipeline.ingest import ingest_frames, manifest_path
 from pipeline.stores import resolve_stores
-from tests.factories import micro_teacher_file
+from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
 
 quiet = dict(progress=False, log=lambda *_: None)
-TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
-        "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
 
 
 @pytest.fixture

@@ -13,10 +13,7 @@ from pipeline.cli import main as cli_main
 from pipeline.extract import ExtractConfig, extract_tokens
 from pipeline.ingest import ingest_frames
 from pipeline.stores import store_path
-from tests.factories import micro_teacher_file
-
-TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
-        "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
+from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
 
 
 def test_study_table_for_two_codecs(tiny_world_copy, roots, tmp_path, capsys):

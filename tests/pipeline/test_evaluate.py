@@ -20,11 +20,9 @@ from pipeline.evaluate import EvalConfig, evaluate_rollouts
 from pipeline.extract import ExtractConfig, extract_tokens
 from pipeline.ingest import dataset_root_of, ingest_frames, load_manifest
 from pipeline.train_student import StudentTrainConfig, train_student
-from tests.factories import micro_teacher_file
+from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
 
 quiet = dict(progress=False, log=lambda *_: None)
-TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
-        "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
 COLUMNS = ["dataset", "split", "method", "label", "role", "horizon", "seconds", "steps", "region", "metric", "value", "n"]
 
 
@@ -408,7 +406,6 @@ def test_learning_curve_scores_every_checkpoint_as_the_evaluation_does(trained, 
     png = tmp_path / "curve.png"
     plot_curve(rows, png, "test")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-
 
 
 def test_shipped_students_of_the_stores_teacher_are_evaluated_first_with_the_roles(trained, tmp_path, monkeypatch):

@@ -17,11 +17,9 @@ from pipeline.extract import ExtractConfig, extract_tokens
 from pipeline.ingest import ingest_frames
 from pipeline.train_student import StudentTrainConfig, train_student
 from pipeline.zeroshot import PROTOCOLS, present, protocol_config
-from tests.factories import micro_teacher_file
+from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
 
 quiet = dict(progress=False, log=lambda *_: None)
-TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
-        "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
 # The fixture datasets and what the protocol makes of them: (dataset, split) -> horizon labels. Frames: KITTI
 # 27 (Eigen test frames every 3rd: anchors 3 and 6 leave room for 4 context frames and 2 s), nuScenes 35 sweeps
 # at 12 Hz (4 context + 2.5 s = 30 sweeps), Waymo 24 frames of two cameras (two sequences: an interval).

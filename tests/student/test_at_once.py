@@ -19,16 +19,9 @@ from pipeline import train_student as ts
 from pipeline.concurrent_training import threads_each
 from pipeline.machine import usable_cores
 from pipeline.training_run import MetricsLog, last_checkpoint
-from tests.factories import fake_token_store
+from tests.factories import fake_token_store, TINY_STUDENT as TINY
 
 ROOT = Path(__file__).resolve().parents[2]
-TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
-        "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
-
-
-@pytest.fixture
-def stores(tmp_path):
-    return [fake_token_store(tmp_path / "a.zarr", [9, 12, 5]), fake_token_store(tmp_path / "b.zarr", [10], seed=1)]
 
 
 def _fields(stores, out, **kw):

@@ -14,7 +14,7 @@ import torch
 
 from fr3d_core.student.checkpoint import load_student
 from pipeline import train_student as ts
-from tests.student.test_training import _cfg, stores  # noqa: F401 - the fixture is used by name
+from tests.student.test_training import _cfg
 
 TORCHRUN_TIMEOUT_S = 420  # two ranks start twice and train 6 tiny steps; this only bounds a hang
 

@@ -28,17 +28,9 @@ from pipeline.interrupts import Interrupted
 from pipeline.schedules import LRSchedule, Schedule
 from pipeline.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
 from pipeline.training_run import MetricsLog, MetricsSpec, TrainingLoop, resume_checkpoint
-from tests.factories import fake_token_store
+from tests.factories import fake_token_store, TINY_STUDENT as TINY
 
 quiet = {"progress": False, "log": lambda *_: None}
-
-TINY = {"spatial_hidden": 16, "spatial_layers": 2, "spatial_heads": 2, "pose_hidden": 8, "pose_layers": 2,
-        "pose_heads": 2, "cross_layers": 2, "mlp_ratio": 2.0}
-
-
-@pytest.fixture
-def stores(tmp_path):
-    return [fake_token_store(tmp_path / "a.zarr", [9, 12, 5]), fake_token_store(tmp_path / "b.zarr", [10], seed=1)]
 
 
 def _cfg(stores, out, **kw):
