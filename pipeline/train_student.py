@@ -42,7 +42,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
 import cache_schema.token_store as TS
-from fr3d_core.losses.distill import DistillLossWeights, depth_term, distill_loss
+from fr3d_core.losses.distill import DistillLossWeights, channel_weights, depth_term, distill_loss
 from fr3d_core.student.checkpoint import load_student, save_student
 from fr3d_core.student.config import VARIANTS, for_tokens, get_preset, get_variant
 from fr3d_core.student.model import Forecaster
@@ -120,6 +120,8 @@ def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
     d = asdict(cfg)
     if not d["loss"]["depth_weight"]:
         del d["loss"]["depth_weight"]  # added later: runs without it keep the folders they had
+    if d["loss"]["encoder_weight"] == 1.0:
+        del d["loss"]["encoder_weight"]  # likewise
     if d["rollout_loss"] == "last":
         del d["rollout_loss"]  # likewise
     if not d["extra_strides"]:
@@ -200,7 +202,8 @@ class GradedRollout(nn.Module):
 
 def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
                 weights: DistillLossWeights, forward=None, depth_of=None,
-                rollout_loss: str = "last", mean_k: float | None = None) -> tuple[torch.Tensor, dict]:
+                rollout_loss: str = "last", mean_k: float | None = None,
+                channels: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """Loss of one batch of windows of horizon k (one int for the batch, or one per window (B,)).
 
     ``rollout_loss="last"``: roll k - 1 steps without gradients, then grade the prediction of frame N + k - 1.
@@ -215,6 +218,7 @@ def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
         forward: the graded call, ``model`` or a DDP wrapper of it ("last"), :class:`GradedRollout` of
             ``model`` or a DDP wrapper of that ("all"); default: built here.
         depth_of: the frozen teacher's depth from teacher-space spatial tokens, for ``weights.depth_weight``.
+        channels: weights of the spatial channels (``channel_weights``, for ``weights.encoder_weight``).
     """
     if rollout_loss not in ROLLOUT_LOSSES:
         raise ValueError(f"rollout_loss must be one of {ROLLOUT_LOSSES}, got {rollout_loss!r}")
@@ -230,7 +234,7 @@ def window_loss(model: Forecaster, pose: torch.Tensor, spatial: torch.Tensor, k,
         else spatial.shape[0]
     loss, parts = 0.0, {}
     for pz, ps, tz, ts_ in graded:
-        part_loss, part = distill_loss(pz if model.config.pose_stream else None, ps, tz, ts_, weights)
+        part_loss, part = distill_loss(pz if model.config.pose_stream else None, ps, tz, ts_, weights, channels)
         if weights.depth_weight:
             # the heads read teacher-space tokens: undo the model's per-channel standardisation first
             d = depth_term(depth_of, *(s * model.spatial_std + model.spatial_mean for s in (ps, ts_)))
@@ -402,11 +406,13 @@ def _train_in(run: Path, cfg: StudentTrainConfig, windows: TokenWindows, rank: i
         forward = DistributedDataParallel(forward, device_ids=[device.index] if device.type == "cuda" else None)
 
     depth_of = _teacher_depth(windows, cfg.teacher_weights, device) if cfg.loss.depth_weight else None
+    channels = None if cfg.loss.encoder_weight == 1.0 else channel_weights(
+        model.config.spatial_dim, windows.attrs[0]["teacher_config"]["enc_dim"], cfg.loss.encoder_weight)
 
     def micro_loss(micro) -> tuple[torch.Tensor, dict]:
         k, pose, spatial, mean_k = micro
         return window_loss(model, torch.from_numpy(pose).to(device), torch.from_numpy(spatial).to(device), k,
-                           cfg.loss, forward, depth_of, cfg.rollout_loss, mean_k)
+                           cfg.loss, forward, depth_of, cfg.rollout_loss, mean_k, channels)
 
     loop = TrainingLoop(cfg, run, model, opt, partial(_micro_batches, windows, cfg, rank, world), micro_loss,
                         lambda p: save_student(model, p, info), _metrics(cfg), batch_stats=_mean_horizon,

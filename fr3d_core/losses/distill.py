@@ -20,6 +20,21 @@ class DistillLossWeights:
     # 0 = off (the paper's loss). docs/student.md: 73-80 % of the students' depth error comes from the encoder
     # channels, a third of the spatial channels, which token-space SmoothL1 weighs like the rest.
     depth_weight: float = 0.0
+    # weight of the encoder's channels (the first enc_dim of the spatial tokens, what the depth head reads most)
+    # against the decoder hooks' in the spatial SmoothL1; the weights are scaled to a mean of 1 over the
+    # channels, so 1 (the paper's loss) is the plain mean
+    encoder_weight: float = 1.0
+
+
+def channel_weights(n_channels: int, enc_dim: int, encoder_weight: float) -> Tensor | None:
+    """Per-channel weights of the spatial SmoothL1 (mean 1), None for the plain mean."""
+    if encoder_weight == 1.0:
+        return None
+    if not 0 < enc_dim <= n_channels or encoder_weight < 0:
+        raise ValueError(f"encoder weight {encoder_weight} over {enc_dim} of {n_channels} channels")
+    w = torch.ones(n_channels)
+    w[:enc_dim] = encoder_weight
+    return w * (n_channels / w.sum())
 
 
 def depth_term(depth_of: Callable[[Tensor], Tensor], pred_spatial: Tensor, tgt_spatial: Tensor) -> Tensor:
@@ -31,17 +46,23 @@ def depth_term(depth_of: Callable[[Tensor], Tensor], pred_spatial: Tensor, tgt_s
 
 
 def distill_loss(pred_pose: Tensor | None, pred_spatial: Tensor, tgt_pose: Tensor, tgt_spatial: Tensor,
-                 w: DistillLossWeights = DistillLossWeights()) -> tuple[Tensor, dict[str, float]]:
+                 w: DistillLossWeights = DistillLossWeights(),
+                 channels: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
     """SmoothL1 on the spatial tokens (mean over locations and channels) + lambda * SmoothL1 on the pose token.
 
     Args:
         pred_pose, tgt_pose: (B, C_z); ``pred_pose=None`` (no pose stream) drops the pose term.
         pred_spatial, tgt_spatial: (B, h, w, C_s).
+        channels: (C_s,) weights of the spatial channels, mean 1 (:func:`channel_weights`); None: equal.
 
     Returns:
         the total and its parts as floats (spatial, pose, loss).
     """
-    spatial = F.smooth_l1_loss(pred_spatial, tgt_spatial, beta=w.beta)
+    if channels is None:
+        spatial = F.smooth_l1_loss(pred_spatial, tgt_spatial, beta=w.beta)
+    else:
+        spatial = (F.smooth_l1_loss(pred_spatial, tgt_spatial, beta=w.beta, reduction="none")
+                   * channels.to(pred_spatial)).mean()
     if pred_pose is None:
         s = float(spatial.detach())
         return spatial, {"loss": s, "spatial": s, "pose": float("nan")}

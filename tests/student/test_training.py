@@ -494,6 +494,40 @@ def test_depth_term_pulls_the_decoded_depth_of_the_forecast_to_the_teachers():
     assert float(d) > 0 and pred.grad is not None and float(pred.grad.abs().sum()) > 0
 
 
+def test_the_encoder_weight_scales_the_encoder_channels_errors_and_keeps_the_loss_scale():
+    from fr3d_core.losses.distill import channel_weights
+
+    assert channel_weights(6, 2, 1.0) is None  # the paper's plain mean
+    w = channel_weights(6, 2, 4.0)
+    assert w.mean() == pytest.approx(1.0) and float(w[0] / w[5]) == pytest.approx(4.0)
+    torch.manual_seed(0)
+    tgt = torch.randn(2, 3, 4, 6)
+    only_enc, only_dec = tgt.clone(), tgt.clone()
+    only_enc[..., :2] += 1.0  # the same error, on the encoder's channels or on the others
+    only_dec[..., 2:4] += 1.0
+    z = torch.zeros(2, 5)
+    plain = [distill_loss(None, p, z, tgt)[0] for p in (only_enc, only_dec)]
+    weighted = [distill_loss(None, p, z, tgt, channels=w)[0] for p in (only_enc, only_dec)]
+    assert plain[0] == pytest.approx(float(plain[1]))
+    assert float(weighted[0]) == pytest.approx(4 * float(weighted[1]))
+    assert float(distill_loss(None, only_enc, z, tgt, channels=torch.ones(6))[0]) == pytest.approx(float(plain[0]))
+    with pytest.raises(ValueError, match="encoder weight"):
+        channel_weights(6, 7, 2.0)
+
+
+def test_an_encoder_weighted_run_gets_its_own_key_and_trains(stores, tmp_path):
+    attrs = [{"dataset": "synthetic", "split": "train", "weights_sha256": "ab", "input_size": [144, 224],
+              "manifest_fingerprint": "x"}]
+    demo = ts.schedule_config("A6", "demo")
+    heavy = replace(demo, loss=DistillLossWeights(encoder_weight=3.0))
+    assert ts.run_key(replace(demo, loss=DistillLossWeights(encoder_weight=1.0)), attrs) == "489c55fed458"
+    assert ts.run_key(heavy, attrs) != "489c55fed458"
+    cfg = _cfg(stores, tmp_path / "enc", steps=2, loss=DistillLossWeights(encoder_weight=3.0))
+    r = ts.train_student(cfg, **quiet)
+    plain = ts.train_student(_cfg(stores, tmp_path / "plain", steps=2), **quiet)
+    assert not _same_weights(r["weights"], plain["weights"])
+
+
 def test_no_student_is_trained_in_a_cache_without_training_stores(roots):
     """A cache holding only an evaluation split (e.g. val drawn with another world seed) has no trained
     students: the evaluation then runs the baselines and the named or shipped students, not an error about
