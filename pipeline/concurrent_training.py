@@ -7,6 +7,9 @@ side by side on one thread each finish in about the time of the longer one. Each
 here is the same run, same folder, resumable the same way, as one trained alone; ``threads`` is placement, not
 part of the run's key.
 
+When the last run is left with nothing waiting, it is told (SIGUSR1) to take every core: the ship's A6, trained
+with the rollout loss ``all``, does use a second thread (3.9 s a step on two, 5.6 s on one).
+
 The children's messages come back through ``log`` with the variant in front; one progress bar counts the steps
 of all of them from their ``loss.csv``. Ctrl-C or SIGTERM reaches every child (each stops after its current
 step with a checkpoint); a child that fails is named once the others have finished.
@@ -43,6 +46,8 @@ class _Child:
     config: str
     stdout: list[str]
     readers: list[threading.Thread]
+    grown: threading.Event
+    chosen: bool  # its threads were chosen here (not named by its config), so it may take more
 
     def done_steps(self) -> int:
         rows = MetricsLog.read(self.run / "loss.csv") if (self.run / "loss.csv").exists() else []
@@ -54,13 +59,23 @@ def threads_each(n_runs: int) -> int:
     return max(1, usable_cores() // max(1, n_runs))
 
 
-def _forward(stream, prefix: str, sink) -> None:
+GREW = "now on "  # how a child's message that it took every core begins (pipeline.train_student._take_every_core)
+
+
+def _forward(stream, prefix: str, sink, grown: threading.Event | None = None) -> None:
     for line in iter(stream.readline, ""):
+        if grown is not None and line.startswith(GREW):
+            grown.set()
         sink(prefix + line.rstrip("\n"))
     stream.close()
 
 
+def _ignore_usr1() -> None:  # in the child before exec: a SIGUSR1 before its handler exists must not kill it
+    signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+
+
 def _start(cfg, run: Path, threads: int, log) -> _Child:
+    chosen = not cfg.threads
     cfg = replace(cfg, threads=cfg.threads or threads)
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
         json.dump({"config": asdict(cfg)}, f)
@@ -69,14 +84,23 @@ def _start(cfg, run: Path, threads: int, log) -> _Child:
     # second signal could cut a child's last checkpoint short).
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.train_student", "--config", f.name, "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=_ROOT, env=env,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_ignore_usr1 if hasattr(signal, "SIGUSR1") else None)
     stdout: list[str] = []
-    readers = [threading.Thread(target=_forward, args=(proc.stderr, f"{cfg.variant}: ", log), daemon=True),
+    grown = threading.Event()
+    readers = [threading.Thread(target=_forward, args=(proc.stderr, f"{cfg.variant}: ", log, grown), daemon=True),
                threading.Thread(target=_forward, args=(proc.stdout, "", stdout.append), daemon=True)]
     for t in readers:
         t.start()
     log(f"{cfg.variant}: training in process {proc.pid} on {cfg.threads} thread(s), run {run}")
-    return _Child(cfg.variant, run, cfg.steps, proc, f.name, stdout, readers)
+    return _Child(cfg.variant, run, cfg.steps, proc, f.name, stdout, readers, grown, chosen)
+
+
+def _grow(child: _Child) -> None:
+    """Tell a run that it is the last one: it then sets torch's threads to every core (SIGUSR1, sent again at
+    every poll until the child says so: it ignores the signal until its handler is in place)."""
+    if hasattr(signal, "SIGUSR1") and child.chosen and threads_each(1) > 1 and not child.grown.is_set():
+        with contextlib.suppress(ProcessLookupError):
+            child.proc.send_signal(signal.SIGUSR1)
 
 
 def _finish(child: _Child) -> dict | None:
@@ -115,6 +139,8 @@ def train_at_once(planned: list[tuple], at_once: int, progress: bool = True, log
                 time.sleep(POLL_S)
                 for i in [i for i, c in running.items() if c.proc.poll() is not None]:
                     results[i] = _finish(running.pop(i))
+                if results and not waiting and len(running) == 1:  # the last run takes every core
+                    _grow(next(iter(running.values())))
                 bar.n = sum(planned[i][0].steps for i in results) + sum(c.done_steps() for c in running.values())
                 bar.refresh()
     except BaseException as e:

@@ -30,6 +30,7 @@ import contextlib
 import hashlib
 import json
 import os
+import signal
 import sys
 from dataclasses import asdict, dataclass, field
 from functools import partial
@@ -537,6 +538,14 @@ def config_from_json(path: str | Path) -> StudentTrainConfig:
     return StudentTrainConfig(**d)
 
 
+def _take_every_core() -> None:
+    from pipeline.machine import usable_cores
+
+    if torch.get_num_threads() < usable_cores():
+        torch.set_num_threads(usable_cores())
+        print(f"now on {usable_cores()} torch threads", file=sys.stderr, flush=True)  # concurrent_training.GREW
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m pipeline.train_student --config run.json`` (what torchrun launches on every rank)."""
     import argparse
@@ -547,6 +556,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     rank0 = os.environ.get("RANK", "0") == "0"
     # Messages to stderr, which the launcher passes through as they come; stdout holds only the summary line.
+    if hasattr(signal, "SIGUSR1"):
+        # from a launcher of several runs (pipeline.concurrent_training): the others have finished, take every core
+        signal.signal(signal.SIGUSR1, lambda *_: _take_every_core())
     try:
         with sigterm_as_interrupt():  # SIGTERM (from a launcher) stops after the current step, as ctrl-C does
             r = train_student(config_from_json(args.config), progress=rank0 and not args.no_progress,

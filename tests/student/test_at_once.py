@@ -126,3 +126,21 @@ def test_sigterm_stops_every_run_with_a_checkpoint_and_the_same_command_resumes(
     assert rc == 2
     assert sorted(int(m[1]) for x in again for m in [re.search(r"resuming from step (\d+)", x)] if m) == \
         sorted(steps.values())
+
+
+@pytest.mark.skipif(usable_cores() < 2, reason="needs two cores to share")
+def test_the_last_run_left_takes_every_core(tmp_path):
+    """A2's process fails at once (another writer holds its run), so A6 is the last one running: the launcher
+    tells it to take every core and it says so."""
+    from pipeline.locks import hold_lock
+
+    store = fake_token_store(tmp_path / "long.zarr", [20])
+    out = tmp_path / "runs"
+    a2 = ts.schedule_config("A2", "demo", steps=100000, batch=2, train=(str(store),), out=str(out))
+    cmd = [sys.executable, "-m", "pipeline.cli", "train-student", "--variants", "A2", "A6", "--at-once", "2",
+           "--steps", "100000", "--batch", "2", "--train", str(store), "--out", str(out), "--no-progress"]
+    with hold_lock(ts.planned_run(a2), "student training run"):
+        lines, rc = _run_until(cmd, lambda ls: any(x.startswith("A6: now on") for x in ls))
+    assert rc == 2
+    assert any(re.fullmatch(rf"A6: now on {usable_cores()} torch threads", x.strip()) for x in lines), lines[-20:]
+    assert any(x.startswith("A6: training in process") and "on 1 thread" in x for x in lines)
