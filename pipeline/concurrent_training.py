@@ -23,10 +23,9 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pipeline.interrupts import Interrupted, sigterm_as_interrupt
@@ -75,14 +74,15 @@ def _ignore_usr1() -> None:  # in the child before exec: a SIGUSR1 before its ha
 
 
 def _start(cfg, run: Path, threads: int, log) -> _Child:
+    from pipeline.train_student import config_file
+
     chosen = not cfg.threads
     cfg = replace(cfg, threads=cfg.threads or threads)
-    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
-        json.dump({"config": asdict(cfg)}, f)
+    config = config_file(cfg)
     env = {**os.environ, "OMP_NUM_THREADS": str(cfg.threads), "MKL_NUM_THREADS": str(cfg.threads)}
     # A session of its own: a ctrl-C at the terminal reaches the parent only, which passes one SIGTERM on (a
     # second signal could cut a child's last checkpoint short).
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.train_student", "--config", f.name, "--no-progress"],
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.train_student", "--config", config, "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=_ROOT, env=env,
                             start_new_session=True, preexec_fn=_ignore_usr1 if hasattr(signal, "SIGUSR1") else None)
     stdout: list[str] = []
@@ -92,7 +92,7 @@ def _start(cfg, run: Path, threads: int, log) -> _Child:
     for t in readers:
         t.start()
     log(f"{cfg.variant}: training in process {proc.pid} on {cfg.threads} thread(s), run {run}")
-    return _Child(cfg.variant, run, cfg.steps, proc, f.name, stdout, readers, grown, chosen)
+    return _Child(cfg.variant, run, cfg.steps, proc, config, stdout, readers, grown, chosen)
 
 
 def _grow(child: _Child) -> None:

@@ -151,22 +151,15 @@ def ship_students(cfg: ShipConfig, log=print) -> dict:
     from pipeline.evaluate import EvalConfig, run_evaluation
     from pipeline.learning_curve import learning_curve
     from pipeline.diagnose import DiagnoseConfig
-    from pipeline.concurrent_training import train_at_once
-    from pipeline.train_student import finished_run, planned_run, train_student
+    from pipeline.train_student import train_configs
 
     for v in cfg.variants:
         if f"{v}-shipped" not in paths.SHIPPED_STUDENTS:
             raise ValueError(f"no shipped student of variant {v}; shipped: {', '.join(paths.SHIPPED_STUDENTS)}")
     tcfgs = [ship_config(v, cfg.seed, cfg.rollout_loss, cfg.extra_strides) for v in cfg.variants]
-    pending = [c for c in tcfgs if finished_run(c) is None]
-    if cfg.at_once > 1 and len(pending) > 1:
-        train_at_once([(c, planned_run(c)) for c in pending], cfg.at_once, progress=False, log=log)
-    else:
-        for c in pending:
-            train_student(c, progress=False, log=log)
     shipped = {}
-    for v, tcfg in zip(cfg.variants, tcfgs):
-        done = finished_run(tcfg)
+    for v, r in zip(cfg.variants, train_configs(tcfgs, at_once=cfg.at_once, progress=False, log=log)):
+        done = Path(r["weights"])
         sid = f"{v}-shipped"
         target = paths.WEIGHTS_DIR / paths.SHIPPED_STUDENTS[sid]
         with atomic_path(target) as tmp:

@@ -468,22 +468,30 @@ def finished_run(cfg: StudentTrainConfig) -> Path | None:
     return final if final.exists() and ck is not None and int(ck[1]["step"]) >= cfg.steps else None
 
 
+def config_file(cfg: StudentTrainConfig) -> str:
+    """A temporary JSON file of ``cfg`` for the entry point ``python -m pipeline.train_student --config``
+    (the caller removes it)."""
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+        json.dump({"config": asdict(cfg)}, f)
+    return f.name
+
+
 def launch_torchrun(cfg: StudentTrainConfig, nproc: int, log=print) -> dict:
     """Run ``train_student(cfg)`` on ``nproc`` data-parallel processes with torchrun; returns rank 0's summary."""
     import subprocess
-    import tempfile
 
     resolve_device(cfg.device)  # an absent GPU is one line here, not a traceback from every rank
-    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
-        json.dump({"config": asdict(cfg)}, f)
+    config = config_file(cfg)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-           "-m", "pipeline.train_student", "--config", f.name]
+           "-m", "pipeline.train_student", "--config", config]
     log("launching: " + " ".join(cmd))
     # The ranks' stderr (rank 0's progress bar, torchrun's messages, tracebacks) goes straight to ours as it is
     # written; stdout is kept for the summary line rank 0 prints last.
     proc = subprocess.run(cmd, check=False, stdout=subprocess.PIPE, text=True,
                           cwd=Path(__file__).resolve().parents[1])
-    os.unlink(f.name)
+    os.unlink(config)
     if proc.returncode:
         raise RuntimeError(f"torchrun failed ({proc.returncode}); its ranks' messages are above")
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -496,31 +504,38 @@ def train_variants(variants=("A6",), schedule: str = "demo", overrides: dict | N
     ``at_once`` > 1 trains that many variants at the same time, one process each, the cores shared out as torch
     threads (``pipeline.concurrent_training``); ``nproc`` > 1 trains each variant on that many data-parallel
     ranks instead. The runs, their folders and their weights are the same either way."""
+    cfgs = [schedule_config(v, schedule, **fields, **(overrides or {})) for v in expand_variants(variants)]
+    return train_configs(cfgs, nproc=nproc, at_once=at_once, progress=progress, log=log)
+
+
+def train_configs(cfgs: list[StudentTrainConfig], nproc: int = 1, at_once: int = 1, progress: bool = True,
+                  log=print) -> list[dict]:
+    """Train the runs of ``cfgs`` (skipping finished ones), up to ``at_once`` side by side or each on ``nproc``
+    ranks; one summary per config, in order."""
     if at_once > 1 and nproc > 1:
         raise ValueError(f"train several variants at once (at_once={at_once}) or each on several ranks "
                          f"(nproc={nproc}), not both")
     out, pending = {}, []
-    names = expand_variants(variants)
-    for v in names:
-        cfg = schedule_config(v, schedule, **fields, **(overrides or {}))
+    for i, cfg in enumerate(cfgs):
         done = finished_run(cfg)
         if done is not None:
-            log(f"{v}: already trained ({done})")
-            out[v] = {"variant": v, "weights": str(done), "run": str(done.parent), "steps": cfg.steps,
+            log(f"{cfg.variant}: already trained ({done})")
+            out[i] = {"variant": cfg.variant, "weights": str(done), "run": str(done.parent), "steps": cfg.steps,
                       "skipped": True, "last": _last_logged(done.parent)}
         else:
-            pending.append(cfg)
+            pending.append(i)
     if at_once > 1 and len(pending) > 1:
         from pipeline.concurrent_training import train_at_once
 
-        trained = train_at_once([(c, planned_run(c)) for c in pending], at_once, progress=progress, log=log)
+        trained = train_at_once([(cfgs[i], planned_run(cfgs[i])) for i in pending], at_once, progress=progress,
+                                log=log)
     else:
-        trained = [launch_torchrun(c, nproc, log) if nproc > 1 else train_student(c, progress=progress, log=log)
-                   for c in pending]
-    for c, r in zip(pending, trained):
+        trained = [launch_torchrun(cfgs[i], nproc, log) if nproc > 1 else
+                   train_student(cfgs[i], progress=progress, log=log) for i in pending]
+    for i, r in zip(pending, trained):
         r.setdefault("last", _last_logged(Path(r["run"])))
-        out[c.variant] = r
-    return [out[v] for v in names]
+        out[i] = r
+    return [out[i] for i in range(len(cfgs))]
 
 
 def _last_logged(run: Path) -> dict:
