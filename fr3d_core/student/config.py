@@ -122,7 +122,11 @@ FR3D_TINY = StudentConfig(
     spatial_heads=4, pose_hidden=128, pose_layers=2, pose_heads=4, cross_layers=2, mlp_ratio=2.0, dropout=0.0,
 )
 
-PRESETS: dict[str, StudentConfig] = {c.name: c for c in (FR3D_PAPER, FR3D_TINY)}
+# Twice fr3d-tiny's widths, for the question whether the tiny student's 128-wide bottleneck under 416-channel tokens
+# is what holds it near Copy Last (docs/student.md, "A wider student").
+FR3D_SMALL = dataclasses.replace(FR3D_TINY, name="fr3d-small", spatial_hidden=256, pose_hidden=256)
+
+PRESETS: dict[str, StudentConfig] = {c.name: c for c in (FR3D_PAPER, FR3D_TINY, FR3D_SMALL)}
 
 
 def get_preset(name: str) -> StudentConfig:
