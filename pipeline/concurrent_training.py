@@ -138,7 +138,12 @@ def train_at_once(planned: list[tuple], at_once: int, progress: bool = True, log
                     running[i] = _start(*planned[i], threads, log)
                 time.sleep(POLL_S)
                 for i in [i for i, c in running.items() if c.proc.poll() is not None]:
-                    results[i] = _finish(running.pop(i))
+                    child = running.pop(i)
+                    results[i] = _finish(child)
+                    if results[i] is None:
+                        rc = child.proc.returncode
+                        log(f"{child.variant}: its process ended with exit code {rc}"
+                            + (f" ({signal.Signals(-rc).name})" if rc < 0 else ""))
                 if results and not waiting and len(running) == 1:  # the last run takes every core
                     _grow(next(iter(running.values())))
                 bar.n = sum(planned[i][0].steps for i in results) + sum(c.done_steps() for c in running.values())

@@ -581,6 +581,11 @@ def main(argv: list[str] | None = None) -> int:
     except Interrupted as e:  # a stop on purpose: one line, as `fr3d` gives it, not a traceback
         print(f"interrupted: {e}", file=sys.stderr, flush=True)
         return 2
+    finally:
+        if hasattr(signal, "SIGUSR1"):
+            # The launcher resends SIGUSR1 until this run confirms; at shutdown Python gives the signal its
+            # default action back (death), so a late one would kill a finished run (tests/student/test_at_once.py).
+            signal.signal(signal.SIGUSR1, signal.SIG_IGN)
     if dist.is_initialized():
         dist.destroy_process_group()
     if r["rank"] == 0:

@@ -3,6 +3,8 @@ the same runs as trained one after another, failures named, a stop keeps every r
 
 from __future__ import annotations
 
+import contextlib
+import json
 import re
 import signal
 import subprocess
@@ -64,6 +66,7 @@ def test_a_failing_variant_is_named_and_the_others_still_finish(stores, tmp_path
             pytest.raises(RuntimeError, match=r"training failed for A6; the messages of each are above"):
         ts.train_variants(["A2", "A6"], "demo", overrides=fields, at_once=2, progress=False, log=lines.append)
     assert any(x.startswith("A6: ") and "LockedError" in x or "held" in x for x in lines), lines
+    assert "A6: its process ended with exit code 1" in lines, lines
     a2 = ts.finished_run(ts.schedule_config("A2", "demo", **fields))
     assert a2 is not None and a2.exists()
 
@@ -144,3 +147,24 @@ def test_the_last_run_left_takes_every_core(tmp_path):
     assert rc == 2
     assert any(re.fullmatch(rf"A6: now on {usable_cores()} torch threads", x.strip()) for x in lines), lines[-20:]
     assert any(x.startswith("A6: training in process") and "on 1 thread" in x for x in lines)
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGUSR1"), reason="SIGUSR1 is POSIX")
+def test_a_run_told_to_grow_at_any_moment_of_its_life_still_finishes(stores, tmp_path):
+    """The launcher resends "take every core" until the last run confirms, so the signal can reach a run at
+    any moment, its interpreter's shutdown included (where Python gives SIGUSR1 back its default: death).
+    A run flooded with it from its start to its exit must finish with its summary, as the launcher reads it."""
+    from pipeline.concurrent_training import _ignore_usr1
+
+    cfg = ts.schedule_config("A2", "demo", **_fields(stores, tmp_path, steps=2, threads=None))
+    config = ts.config_file(cfg)
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.train_student", "--config", config, "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            preexec_fn=_ignore_usr1)
+    while proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGUSR1)
+        time.sleep(0.002)
+    out, err = proc.communicate()
+    assert proc.returncode == 0, (proc.returncode, err[-2000:])
+    assert json.loads(out.splitlines()[-1])["steps"] == 2
