@@ -561,6 +561,22 @@ def _take_every_core() -> None:
         print(f"now on {usable_cores()} torch threads", file=sys.stderr, flush=True)  # concurrent_training.GREW
 
 
+@contextlib.contextmanager
+def _growing_on_usr1():
+    """Within the block, SIGUSR1 (from a launcher of several runs, pipeline.concurrent_training: the others have
+    finished) makes this run take every core; after it the signal is ignored. The launcher resends it until the
+    run confirms, and at shutdown Python gives SIGUSR1 its default action back (death), so a late one would kill
+    a finished run (tests/student/test_at_once.py)."""
+    if not hasattr(signal, "SIGUSR1"):
+        yield
+        return
+    signal.signal(signal.SIGUSR1, lambda *_: _take_every_core())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m pipeline.train_student --config run.json`` (what torchrun launches on every rank)."""
     import argparse
@@ -571,21 +587,14 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     rank0 = os.environ.get("RANK", "0") == "0"
     # Messages to stderr, which the launcher passes through as they come; stdout holds only the summary line.
-    if hasattr(signal, "SIGUSR1"):
-        # from a launcher of several runs (pipeline.concurrent_training): the others have finished, take every core
-        signal.signal(signal.SIGUSR1, lambda *_: _take_every_core())
     try:
-        with sigterm_as_interrupt():  # SIGTERM (from a launcher) stops after the current step, as ctrl-C does
+        # SIGTERM (from a launcher) stops after the current step, as ctrl-C does
+        with _growing_on_usr1(), sigterm_as_interrupt():
             r = train_student(config_from_json(args.config), progress=rank0 and not args.no_progress,
                               log=(lambda *a: print(*a, file=sys.stderr, flush=True)) if rank0 else (lambda *_: None))
     except Interrupted as e:  # a stop on purpose: one line, as `fr3d` gives it, not a traceback
         print(f"interrupted: {e}", file=sys.stderr, flush=True)
         return 2
-    finally:
-        if hasattr(signal, "SIGUSR1"):
-            # The launcher resends SIGUSR1 until this run confirms; at shutdown Python gives the signal its
-            # default action back (death), so a late one would kill a finished run (tests/student/test_at_once.py).
-            signal.signal(signal.SIGUSR1, signal.SIG_IGN)
     if dist.is_initialized():
         dist.destroy_process_group()
     if r["rank"] == 0:

@@ -166,5 +166,6 @@ def test_a_run_told_to_grow_at_any_moment_of_its_life_still_finishes(stores, tmp
             proc.send_signal(signal.SIGUSR1)
         time.sleep(0.002)
     out, err = proc.communicate()
+    Path(config).unlink()
     assert proc.returncode == 0, (proc.returncode, err[-2000:])
     assert json.loads(out.splitlines()[-1])["steps"] == 2
