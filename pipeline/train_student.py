@@ -52,6 +52,7 @@ from pipeline.atomic import write_json
 from pipeline.devices import resolve_device
 from pipeline.interrupts import Interrupted, sigterm_as_interrupt
 from pipeline.locks import hold_lock
+from pipeline.machine import usable_cores
 from pipeline.schedules import Schedule
 from pipeline.stores import resolve_stores
 from pipeline.token_windows import TokenWindows, batch_indices, token_statistics
@@ -554,11 +555,13 @@ def config_from_json(path: str | Path) -> StudentTrainConfig:
 
 
 def _take_every_core() -> None:
-    from pipeline.machine import usable_cores
-
+    # usable_cores is imported with the module, not here: a handler that imports can land while the main
+    # thread is half-way through importing pipeline.machine ("partially initialized module")
     if torch.get_num_threads() < usable_cores():
         torch.set_num_threads(usable_cores())
-        print(f"now on {usable_cores()} torch threads", file=sys.stderr, flush=True)  # concurrent_training.GREW
+        # straight to the file descriptor: a print would raise "reentrant call" when the signal lands while
+        # the main thread is writing to the buffered sys.stderr (a log line)
+        os.write(sys.stderr.fileno(), f"now on {usable_cores()} torch threads\n".encode())  # concurrent_training.GREW
 
 
 @contextlib.contextmanager

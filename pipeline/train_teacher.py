@@ -202,17 +202,23 @@ def build_teacher(cfg: TeacherTrainConfig, log=print) -> Teacher:
     return model
 
 
-def prompt_readouts(model: Teacher, batch: dict[str, torch.Tensor], grad_through_images: bool) -> dict:
+def prompt_readouts(model: Teacher, batch: dict[str, torch.Tensor], grad_through_images: bool,
+                    state_memory: tuple | None = None) -> dict:
     """What CUT3R-Prompt decodes in the batch's windows: the teacher steps through frames 0..s of each window
     (``prompt_from``), then its state and memory are read out with the GT ray map of each ``prompt_frames``
     camera (relative to the window's first frame, as the state's world is), nothing written back. Returns the
-    decode dicts stacked on a time axis (B, Q, ...); the image steps run without gradients unless asked."""
+    decode dicts stacked on a time axis (B, Q, ...); the image steps run without gradients unless asked.
+    ``state_memory``: the state and memory after frame s where the caller has them (the image views' own
+    forward, ``Teacher.forward(state_after=s)``), so the frames are not stepped through again."""
     images, s_obs, frames = batch["images"], int(batch["prompt_from"]), batch["prompt_frames"].tolist()
     B, _, _, H, W = images.shape
-    with contextlib.nullcontext() if grad_through_images else torch.no_grad():
-        state, memory = model.init_state(B)
-        for t in range(s_obs + 1):
-            _, state, memory = model.step(state, memory, model.encode(images[:, t]))
+    if state_memory is not None:
+        state, memory = state_memory
+    else:
+        with contextlib.nullcontext() if grad_through_images else torch.no_grad():
+            state, memory = model.init_state(B)
+            for t in range(s_obs + 1):
+                _, state, memory = model.step(state, memory, model.encode(images[:, t]))
     outs = [model.query(state, memory, build_raymap(batch["rel_c2w"][:, q], batch["K"][:, q], H, W),
                         with_intrinsics=False) for q in frames]
     return {k: torch.stack([o[k] for o in outs], 1) for k in outs[0]}
@@ -225,14 +231,17 @@ def batch_loss(model: Teacher, batch: dict[str, torch.Tensor], cfg: TeacherTrain
     (``prompt`` in the log) is added with ``prompt_weight``; with ``ray_path_only`` it is the whole loss and
     the other parts logged are the readouts'."""
     batch = {k: v.to(device) for k, v in batch.items()}
-    loss, parts = batch["images"].new_zeros(()), {}
+    loss, parts, kept = batch["images"].new_zeros(()), {}, None
     if not cfg.ray_path_only:
+        s_obs = int(batch["prompt_from"]) if cfg.prompt_views else None
         with autocast(device, cfg.bf16):
-            out = model(batch["images"])
+            out = model(batch["images"], state_after=s_obs)
+        if s_obs is not None:
+            kept = (out.pop("state"), out.pop("memory"))
         loss, parts = teacher_loss({k: v.float() for k, v in out.items()}, batch, cfg.loss)
     if cfg.prompt_views:
         with autocast(device, cfg.bf16):
-            out = prompt_readouts(model, batch, grad_through_images=not cfg.ray_path_only)
+            out = prompt_readouts(model, batch, grad_through_images=not cfg.ray_path_only, state_memory=kept)
         q = batch["prompt_frames"]
         gt = {k: batch[k][:, q] for k in ("depth", "K", "rel_c2w", "rgb")}
         p_loss, p_parts = teacher_loss({k: v.float() for k, v in out.items()}, gt, cfg.loss)

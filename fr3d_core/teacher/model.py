@@ -248,11 +248,14 @@ class Teacher(nn.Module):
         tokens, _ = self._read_out(state, memory, encoded, encoded.tokens.mean(dim=1))
         return self.decode(tokens, with_intrinsics)
 
-    def forward(self, images: Tensor) -> dict[str, Tensor]:
+    def forward(self, images: Tensor, state_after: int | None = None) -> dict[str, Tensor]:
         """Whole sequence: encode every frame, step through time, decode every frame.
 
         Args:
             images: (B, T, 3, H, W) in [-1, 1].
+            state_after: also return the state and pose memory after this frame (0-based) as ``"state"`` and
+                ``"memory"``, in the same graph, so a readout of them (:meth:`query`) trains through the image
+                steps without running them twice.
 
         Returns:
             The :meth:`decode` dict with a time axis after the batch axis, e.g. depth (B, T, H, W).
@@ -268,10 +271,13 @@ class Teacher(nn.Module):
             tokens, state, memory = self.step(state, memory, frame)
             poses.append(tokens.pose)
             spatials.append(tokens.spatial)
+            if t == state_after:
+                kept = {"state": state, "memory": memory}
         stacked = FrameTokens(
             pose=torch.stack(poses, 1).flatten(0, 1), spatial=torch.stack(spatials, 1).flatten(0, 1)
         )
-        return {k: v.unflatten(0, (B, T)) for k, v in self.decode(stacked).items()}
+        out = {k: v.unflatten(0, (B, T)) for k, v in self.decode(stacked).items()}
+        return {**out, **kept} if state_after is not None else out
 
     # ------------------------------------------------------------------------------------ utils
 

@@ -13,6 +13,7 @@ import torch
 
 from cache_schema.errors import ValidationError
 from fr3d_core import rigid
+from fr3d_core.losses.teacher import teacher_loss
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline import train_teacher as tt
 from pipeline.ingest import ingest_frames
@@ -288,6 +289,35 @@ def test_prompt_readouts_are_the_evaluations_state_queries(ingested, tmp_path):
     # a config without prompts draws the windows it always drew
     plain = tt.make_batch(seqs, _cfg(tmp_path, init=str(init), model_overrides={}, window_lengths=(4,)), 0)
     assert torch.equal(plain["images"], batch["images"]) and "prompt_frames" not in plain
+
+
+def test_the_joint_prompt_loss_reads_the_image_pass_state_as_a_second_pass_would(ingested, tmp_path):
+    """The full fine-tune reads the prompts out of the image views' own forward (no second pass over the
+    frames): same loss, same gradient as stepping frames 0..s again with gradients."""
+    from tests.factories import micro_teacher_file
+
+    init = micro_teacher_file(tmp_path / "init.safetensors", seed=5)
+    cfg = _cfg(tmp_path, init=str(init), model_overrides={}, window_lengths=(4,), prompt_views=2)
+    batch = tt.make_batch(tt.load_training_sequences(cfg.data, 224, log=lambda *_: None), cfg, 1)
+    model = load_teacher(init, frozen=False)
+    encode, calls = model.encode, []
+    model.encode = lambda images: calls.append(len(images)) or encode(images)
+    loss, parts = tt.batch_loss(model, batch, cfg, torch.device("cpu"))
+    del model.encode
+    assert calls == [batch["images"].shape[0] * batch["images"].shape[1]]  # one batched pass over the frames
+    loss.backward()
+    grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    model.zero_grad(set_to_none=True)
+    out = model(batch["images"])
+    again, _ = teacher_loss(out, batch, cfg.loss)
+    q = batch["prompt_frames"]
+    readouts = tt.prompt_readouts(model, batch, grad_through_images=True)
+    p_loss, _ = teacher_loss(readouts, {k: batch[k][:, q] for k in ("depth", "K", "rel_c2w", "rgb")}, cfg.loss)
+    (again + cfg.prompt_weight * p_loss).backward()
+    expected = float((again + cfg.prompt_weight * p_loss).detach())
+    assert parts["prompt"] > 0 and float(loss.detach()) == pytest.approx(expected, rel=1e-5)
+    assert grads.keys() == {n for n, p in model.named_parameters() if p.grad is not None}
+    assert all(torch.allclose(grads[n], p.grad, rtol=1e-4, atol=1e-7) for n, p in model.named_parameters() if n in grads)
 
 
 def test_ray_path_settings_are_checked_and_keyed_only_when_used(ingested, tmp_path):
