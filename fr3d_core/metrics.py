@@ -159,6 +159,31 @@ def pose_errors(pred_c2w: np.ndarray, gt_c2w: np.ndarray, align: bool = True) ->
     return {"ate": ate, "rpe_t": rpe_t, "rpe_r": rpe_r, "n": int(len(P))}
 
 
+def step_lengths(c2w: np.ndarray) -> np.ndarray:
+    """(N - 1,) length of the camera's translation from each frame to the next, in its own frame (N, 4, 4)."""
+    c2w = np.asarray(c2w, dtype=np.float64)
+    return np.linalg.norm((np.linalg.inv(c2w[:-1]) @ c2w[1:])[:, :3, 3], axis=1)
+
+
+def step_motion_ratio(pred_c2w: np.ndarray, gt_c2w: np.ndarray, min_step: float = 1e-3) -> np.ndarray:
+    """Per frame step, the length of the predicted camera translation over the true one, unaligned.
+
+    A trajectory that stalls (a pose memory asked to extrapolate past its training windows) shows as ratios
+    falling to 0 where Sim(3)-aligned ATE mixes it with every other error. Steps where the true camera moves
+    less than ``min_step`` are NaN.
+
+    Args:
+        pred_c2w, gt_c2w: (N, 4, 4) camera-to-world trajectories, same frames, N >= 2.
+
+    Returns:
+        (N - 1,) ratios, entry i for the step from frame i to frame i + 1.
+    """
+    if np.shape(pred_c2w) != np.shape(gt_c2w) or len(gt_c2w) < 2:
+        raise ValueError(f"need two (N>=2, 4, 4) trajectories, got {np.shape(pred_c2w)} and {np.shape(gt_c2w)}")
+    pred, gt = step_lengths(pred_c2w), step_lengths(gt_c2w)
+    return np.where(gt >= min_step, pred / np.maximum(gt, min_step), np.nan)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Forecast consistency: depth scale drift and depth change between horizons.
 

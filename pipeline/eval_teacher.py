@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from fr3d_core.geometry import relative_to_first
-from fr3d_core.metrics import depth_errors, pose_errors
+from fr3d_core.metrics import depth_errors, pose_errors, step_lengths, step_motion_ratio
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline import images, paths
 from pipeline.atomic import write_json
@@ -32,6 +32,10 @@ class EvalTeacherConfig:
     max_sequences: int | None = None  # only the first N sequences of each split (None: all)
     max_depth: float = 80.0  # metres: pixels with ground truth beyond it are not scored
     device: str = "cpu"  # where the teacher runs: cpu, cuda or cuda:N (fp32 on both)
+    # the per-step motion ratio (predicted over true translation per frame) is reported as medians over the
+    # steps into frames 1..late_from-1 and late_from..; 16: the longest window the shipped teacher's first
+    # 1,700 steps trained on, past which its poses stalled (weights/cut3r-tiny-synthetic.md)
+    late_from: int = 16
     # results JSON, with a PNG per split beside it (None: $FR3D_CACHE/results/teacher/<weights stem>.json)
     out: str | None = None
 
@@ -47,9 +51,11 @@ class _Scores:
     depth: dict[str, dict[str, list[float]]] = field(
         default_factory=lambda: {a: {"abs_rel": [], "delta1": []} for a in DEPTH_ALIGNMENTS})
     pose: dict[str, list[float]] = field(default_factory=lambda: {"ate": [], "rpe_t": [], "rpe_r": []})
+    motion: dict[str, list[float]] = field(default_factory=lambda: {"early": [], "late": []})
+    steps: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (predicted, true) step lengths
     frames: int = 0
 
-    def add(self, depth: np.ndarray, s: dict, camera_pose: np.ndarray, max_depth: float) -> None:
+    def add(self, depth: np.ndarray, s: dict, camera_pose: np.ndarray, max_depth: float, late_from: int) -> None:
         """Score one sequence's predicted depth (T, H, W) and poses against its ground truth ``s``."""
         for t in range(len(depth)):
             for a in DEPTH_ALIGNMENTS:
@@ -60,11 +66,30 @@ class _Scores:
         p = pose_errors(camera_pose.astype(np.float64), relative_to_first(s["c2w"]))
         for k in self.pose:
             self.pose[k].append(p[k])
+        ratio = step_motion_ratio(camera_pose, s["c2w"])  # step i ends at frame i + 1
+        self.motion["early"] += ratio[: late_from - 1].tolist()
+        self.motion["late"] += ratio[late_from - 1:].tolist()
+        self.steps.append((step_lengths(camera_pose), step_lengths(s["c2w"])))
         self.frames += len(depth)
 
     def means(self) -> dict:
+        def median(v):  # None where the split has no such step (sequences shorter than late_from)
+            v = np.asarray(v, dtype=float)
+            return float(np.nanmedian(v)) if np.isfinite(v).any() else None
+
         return {"depth": {a: {k: float(np.mean(v)) for k, v in m.items()} for a, m in self.depth.items()},
-                "pose": {k: float(np.mean(v)) for k, v in self.pose.items()}, "frames": self.frames}
+                "pose": {k: float(np.mean(v)) for k, v in self.pose.items()},
+                "motion_ratio": {k: median(v) for k, v in self.motion.items()},
+                "motion_corr": _correlation(*(np.concatenate(x) for x in zip(*self.steps))),
+                "frames": self.frames}
+
+
+def _correlation(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Pearson correlation of the predicted and true step lengths over a split's steps: whether the teacher
+    tells fast from slow (an average path for every sequence scores about 0 whatever its length)."""
+    if len(a) < 2 or a.std() == 0 or b.std() == 0:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
 
 
 def _panel(s: dict, depth: np.ndarray) -> list[list[np.ndarray]]:
@@ -85,10 +110,11 @@ def _score_split(model, cfg: EvalTeacherConfig, split: str, device: torch.device
         x = torch.from_numpy(s["rgb"]).float()[None].to(device) / 127.5 - 1.0  # (1, T, 3, H, W)
         pred = model(x)
         depth = pred["depth"][0].cpu().numpy()
-        scores.add(depth, s, pred["camera_pose"][0].cpu().numpy(), cfg.max_depth)
+        scores.add(depth, s, pred["camera_pose"][0].cpu().numpy(), cfg.max_depth, cfg.late_from)
         if panel is None:
             panel = _panel(s, depth)
-    return {**scores.means(), "sequences": len(ids), "input_size": list(s["rgb"].shape[-2:])}, panel
+    return {**scores.means(), "sequences": len(ids), "input_size": list(s["rgb"].shape[-2:]),
+            "late_from": cfg.late_from}, panel
 
 
 @torch.no_grad()
@@ -98,8 +124,10 @@ def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, **settings)
     ``cfg`` is an :class:`EvalTeacherConfig`, or the weights with the other fields as keywords
     (``evaluate_teacher(weights, splits=("val",))``).
 
-    Returns ``{split: {"depth": {align: {abs_rel, delta1}}, "pose": {ate, rpe_t, rpe_r}, "frames", ...}}``
-    (means over frames for depth, over sequences for pose), also written as JSON to ``cfg.out_path()``, with a
+    Returns ``{split: {"depth": {align: {abs_rel, delta1}}, "pose": {ate, rpe_t, rpe_r}, "motion_ratio":
+    {early, late}, "motion_corr", "frames", ...}}`` (means over frames for depth, over sequences for pose; the
+    motion ratio's medians over the steps before and from frame ``late_from``; the correlation of predicted and
+    true step lengths over the split), also written as JSON to ``cfg.out_path()``, with a
     PNG per split beside it (rows: RGB, GT depth, predicted depth for four frames of the first sequence).
     """
     if not isinstance(cfg, EvalTeacherConfig):
@@ -117,23 +145,31 @@ def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, **settings)
         r = results[split]
         log(f"teacher on {cfg.dataset}/{split}: AbsRel {r['depth']['scale_shift']['abs_rel']:.3f} / "
             f"d1 {r['depth']['scale_shift']['delta1']:.3f} (scale+shift), metric AbsRel "
-            f"{r['depth']['none']['abs_rel']:.3f}, ATE {r['pose']['ate']:.3f} m "
+            f"{r['depth']['none']['abs_rel']:.3f}, ATE {r['pose']['ate']:.3f} m, motion ratio "
+            f"{r['motion_ratio']['early'] or float('nan'):.2f} before / {r['motion_ratio']['late'] or float('nan'):.2f} "
+            f"from frame {cfg.late_from} "
             f"({r['frames']} frames, {time.perf_counter() - t0:.1f} s)")
     write_json(target, {"weights": str(cfg.weights), "dataset": cfg.dataset, "max_depth": cfg.max_depth,
                         "splits": results})
     return results
 
 
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
 def results_markdown(results: dict) -> str:
     """A Markdown table of :func:`evaluate_teacher`'s output."""
     lines = ["| split | AbsRel (s+s) | d1 (s+s) | AbsRel (median) | d1 (median) | AbsRel (metric) | d1 (metric) "
-             "| ATE m | RPE_t m | RPE_R deg | frames |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| ATE m | RPE_t m | RPE_R deg | motion ratio (early / late) | motion corr. | frames |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for split, r in results.items():
         d = r["depth"]
+        ratio = " / ".join(_fmt(v) for v in r.get("motion_ratio", {}).values()) or "-"
         lines.append(
             f"| {split} | {d['scale_shift']['abs_rel']:.3f} | {d['scale_shift']['delta1']:.3f} | "
             f"{d['median']['abs_rel']:.3f} | {d['median']['delta1']:.3f} | {d['none']['abs_rel']:.3f} | "
             f"{d['none']['delta1']:.3f} | {r['pose']['ate']:.3f} | {r['pose']['rpe_t']:.3f} | "
-            f"{r['pose']['rpe_r']:.2f} | {r['frames']} |"
+            f"{r['pose']['rpe_r']:.2f} | {ratio} | {_fmt(r.get('motion_corr'))} | {r['frames']} |"
         )
     return "\n".join(lines)

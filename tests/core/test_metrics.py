@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fr3d_core.metrics import depth_errors, pose_errors, umeyama
+from fr3d_core.metrics import depth_errors, pose_errors, step_lengths, step_motion_ratio, umeyama
 
 
 def test_depth_known_scale_and_shift_is_removed():
@@ -102,3 +102,17 @@ def test_pose_hand_computed_errors():
     assert e["rpe_r"] == pytest.approx(np.sqrt((0 + 100) / 2))
     with pytest.raises(ValueError):
         pose_errors(gt[:1], gt[:1])
+
+
+def test_step_motion_ratio_sees_a_trajectory_that_stalls():
+    gt = np.tile(np.eye(4), (6, 1, 1))
+    gt[:, 2, 3] = np.arange(6) * 2.0  # 2 m a frame forward
+    pred = gt.copy()
+    pred[:, 2, 3] = [0, 1, 2, 3, 3, 3]  # half the speed, then standing still from frame 3 on
+    r = step_motion_ratio(pred, gt)
+    assert r.shape == (5,) and np.allclose(r, [0.5, 0.5, 0.5, 0, 0])
+    assert np.allclose(step_lengths(gt), 2.0)
+    still = np.tile(np.eye(4), (3, 1, 1))
+    assert np.isnan(step_motion_ratio(still, still)).all()  # no true motion: no ratio
+    with pytest.raises(ValueError):
+        step_motion_ratio(pred[:3], gt)
