@@ -43,4 +43,4 @@ def test_motion_correlation_tells_an_average_path_from_one_that_follows_the_came
     true = np.array([0.2, 1.0, 0.5, 1.5, 0.0])
     assert _correlation(0.5 * true + 0.1, true) == pytest.approx(1.0)  # right up to scale: 1
     assert _correlation(np.full(5, 0.8), true) is None  # one length for every step: no correlation to speak of
-    assert _correlation(true[::-1].copy(), true) < 0
+    assert _correlation(2.0 - true, true) == pytest.approx(-1.0)  # fast where the camera is slow
