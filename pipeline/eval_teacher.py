@@ -146,8 +146,7 @@ def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, **settings)
         log(f"teacher on {cfg.dataset}/{split}: AbsRel {r['depth']['scale_shift']['abs_rel']:.3f} / "
             f"d1 {r['depth']['scale_shift']['delta1']:.3f} (scale+shift), metric AbsRel "
             f"{r['depth']['none']['abs_rel']:.3f}, ATE {r['pose']['ate']:.3f} m, motion ratio "
-            f"{r['motion_ratio']['early'] or float('nan'):.2f} before / {r['motion_ratio']['late'] or float('nan'):.2f} "
-            f"from frame {cfg.late_from} "
+            f"{_fmt(r['motion_ratio']['early'])} before / {_fmt(r['motion_ratio']['late'])} from frame {cfg.late_from} "
             f"({r['frames']} frames, {time.perf_counter() - t0:.1f} s)")
     write_json(target, {"weights": str(cfg.weights), "dataset": cfg.dataset, "max_depth": cfg.max_depth,
                         "splits": results})
