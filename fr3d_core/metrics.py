@@ -180,7 +180,11 @@ def step_motion_ratio(pred_c2w: np.ndarray, gt_c2w: np.ndarray, min_step: float 
     """
     if np.shape(pred_c2w) != np.shape(gt_c2w) or len(gt_c2w) < 2:
         raise ValueError(f"need two (N>=2, 4, 4) trajectories, got {np.shape(pred_c2w)} and {np.shape(gt_c2w)}")
-    pred, gt = step_lengths(pred_c2w), step_lengths(gt_c2w)
+    return length_ratio(step_lengths(pred_c2w), step_lengths(gt_c2w), min_step)
+
+
+def length_ratio(pred: np.ndarray, gt: np.ndarray, min_step: float = 1e-3) -> np.ndarray:
+    """:func:`step_motion_ratio` from step lengths already computed (:func:`step_lengths`)."""
     return np.where(gt >= min_step, pred / np.maximum(gt, min_step), np.nan)
 
 

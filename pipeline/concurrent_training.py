@@ -103,13 +103,16 @@ def _grow(child: _Child) -> None:
             child.proc.send_signal(signal.SIGUSR1)
 
 
-def _finish(child: _Child) -> dict | None:
+def _finish(child: _Child, log) -> dict | None:
+    """The finished child's summary, or None (logged with its exit code and signal) when it failed."""
     child.proc.wait()
     for t in child.readers:
         t.join()
     with contextlib.suppress(OSError):
         os.unlink(child.config)
-    if child.proc.returncode or not child.stdout:
+    rc = child.proc.returncode
+    if rc or not child.stdout:
+        log(f"{child.variant}: its process ended with exit code {rc}" + (f" ({signal.Signals(-rc).name})" if rc < 0 else ""))
         return None
     return json.loads(child.stdout[-1])
 
@@ -138,12 +141,7 @@ def train_at_once(planned: list[tuple], at_once: int, progress: bool = True, log
                     running[i] = _start(*planned[i], threads, log)
                 time.sleep(POLL_S)
                 for i in [i for i, c in running.items() if c.proc.poll() is not None]:
-                    child = running.pop(i)
-                    results[i] = _finish(child)
-                    if results[i] is None:
-                        rc = child.proc.returncode
-                        log(f"{child.variant}: its process ended with exit code {rc}"
-                            + (f" ({signal.Signals(-rc).name})" if rc < 0 else ""))
+                    results[i] = _finish(running.pop(i), log)
                 if results and not waiting and len(running) == 1:  # the last run takes every core
                     _grow(next(iter(running.values())))
                 bar.n = sum(planned[i][0].steps for i in results) + sum(c.done_steps() for c in running.values())
@@ -153,7 +151,7 @@ def train_at_once(planned: list[tuple], at_once: int, progress: bool = True, log
             with contextlib.suppress(ProcessLookupError):
                 c.proc.send_signal(signal.SIGTERM)
         for c in running.values():
-            _finish(c)
+            _finish(c, lambda *_: None)  # stopped on purpose: their exit codes say nothing new
         if isinstance(e, KeyboardInterrupt):
             raise Interrupted(f"stopped: {', '.join(c.variant for c in running.values())} kept a checkpoint of "
                               "the last step; the same command resumes") from None

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from fr3d_core.geometry import relative_to_first
-from fr3d_core.metrics import depth_errors, pose_errors, step_lengths, step_motion_ratio
+from fr3d_core.metrics import depth_errors, length_ratio, pose_errors, step_lengths
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline import images, paths
 from pipeline.atomic import write_json
@@ -66,10 +66,11 @@ class _Scores:
         p = pose_errors(camera_pose.astype(np.float64), relative_to_first(s["c2w"]))
         for k in self.pose:
             self.pose[k].append(p[k])
-        ratio = step_motion_ratio(camera_pose, s["c2w"])  # step i ends at frame i + 1
+        lengths = step_lengths(camera_pose), step_lengths(s["c2w"])
+        ratio = length_ratio(*lengths)  # step i ends at frame i + 1
         self.motion["early"] += ratio[: late_from - 1].tolist()
         self.motion["late"] += ratio[late_from - 1:].tolist()
-        self.steps.append((step_lengths(camera_pose), step_lengths(s["c2w"])))
+        self.steps.append(lengths)
         self.frames += len(depth)
 
     def means(self) -> dict:

@@ -557,11 +557,12 @@ def config_from_json(path: str | Path) -> StudentTrainConfig:
 def _take_every_core() -> None:
     # usable_cores is imported with the module, not here: a handler that imports can land while the main
     # thread is half-way through importing pipeline.machine ("partially initialized module")
-    if torch.get_num_threads() < usable_cores():
-        torch.set_num_threads(usable_cores())
+    cores = usable_cores()
+    if torch.get_num_threads() < cores:
+        torch.set_num_threads(cores)
         # straight to the file descriptor: a print would raise "reentrant call" when the signal lands while
         # the main thread is writing to the buffered sys.stderr (a log line)
-        os.write(sys.stderr.fileno(), f"now on {usable_cores()} torch threads\n".encode())  # concurrent_training.GREW
+        os.write(sys.stderr.fileno(), f"now on {cores} torch threads\n".encode())  # concurrent_training.GREW
 
 
 @contextlib.contextmanager
