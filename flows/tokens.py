@@ -30,8 +30,10 @@ from prefect_dask import DaskTaskRunner
 
 from pipeline.extract import (
     ExtractConfig,
+    environ_restored,
     extract_sequence,
     finalize_extraction,
+    local_cluster as _local_cluster,
     local_cluster_kwargs,
     plan_extraction,
     sequence_line,
@@ -65,13 +67,8 @@ def local_cluster(workers: int) -> Iterator[str]:
     would make per run: yields its scheduler's address for their ``scheduler``, closed on exit (also on an
     error). Its workers start (and import torch) once instead of once per split, and use this process's
     Prefect API; enter it inside a flow, where that API is known."""
-    from distributed import LocalCluster
-
-    cluster = LocalCluster(**local_cluster_kwargs(workers), env=_worker_env())
-    try:
+    with _local_cluster(workers, env=_worker_env()) as cluster:
         yield cluster.scheduler_address
-    finally:
-        cluster.close()
 
 
 def _runner(cfg: ExtractConfig) -> DaskTaskRunner:
@@ -107,8 +104,9 @@ def extract_tokens_flow(
         results = []
         if plan.todo:
             parallel = _extract_parallel.with_options(task_runner=_runner(cfg))
-            results = parallel(str(plan.store), plan.todo, plan.worker_threads(on_dask=True), plan.device,
-                               plan.label)
+            with environ_restored():  # the runner's own local cluster writes into os.environ too
+                results = parallel(str(plan.store), plan.todo, plan.worker_threads(on_dask=True), plan.device,
+                                   plan.label)
         summary = finalize_extraction(plan, results, time.perf_counter() - t0)
     logger.info(summary.line())
     return {**asdict(summary), "config": asdict(cfg)}

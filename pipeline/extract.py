@@ -213,6 +213,35 @@ def local_cluster_kwargs(workers: int) -> dict:
     return {"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None}
 
 
+@contextlib.contextmanager
+def environ_restored() -> Iterator[None]:
+    """Put this process's environment back as it was on exit. Dask's nanny writes its workers' pre-spawn
+    environment (``MALLOC_TRIM_THRESHOLD_=65536``, ``OMP_NUM_THREADS=1``, ...) into the *parent's*
+    ``os.environ`` before each spawn (distributed.yaml: "this leaks variables into the nanny process"), and
+    every process started later inherits it: the demo's students, trained in subprocesses after its
+    extraction, spent a third of their time in the kernel returning freed memory (docs/performance.md)."""
+    saved = os.environ.copy()
+    try:
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+@contextlib.contextmanager
+def local_cluster(workers: int, env: dict[str, str] | None = None):
+    """A local Dask cluster of ``workers`` processes (``env``: variables for them), closed on exit and leaving
+    this process's environment as it found it."""
+    from distributed import LocalCluster
+
+    with environ_restored():
+        cluster = LocalCluster(**local_cluster_kwargs(workers), env=env or {})
+        try:
+            yield cluster
+        finally:
+            cluster.close()
+
+
 # ------------------------------------------------------------------------------------------ planning
 
 
@@ -726,19 +755,15 @@ def _extract_in_process(plan: ExtractionPlan, done: Callable[[dict], None]) -> N
 
 def _extract_on_dask(plan: ExtractionPlan, done: Callable[[dict], None]) -> None:
     """On a local cluster of ``workers`` processes, or on the scheduler at ``scheduler``."""
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, as_completed
 
     cfg = plan.config
-    cluster = None if cfg.scheduler else LocalCluster(**local_cluster_kwargs(cfg.workers))
-    try:
-        with Client(cfg.scheduler or cluster) as client:
-            futs = [client.submit(extract_sequence, str(plan.store), i, plan.worker_threads(on_dask=True),
-                                  plan.device, pure=False) for i in plan.todo]
-            for fut in as_completed(futs):
-                done(fut.result())
-    finally:
-        if cluster is not None:
-            cluster.close()
+    cluster = contextlib.nullcontext(cfg.scheduler) if cfg.scheduler else local_cluster(cfg.workers)
+    with cluster as address, Client(address) as client:
+        futs = [client.submit(extract_sequence, str(plan.store), i, plan.worker_threads(on_dask=True),
+                              plan.device, pure=False) for i in plan.todo]
+        for fut in as_completed(futs):
+            done(fut.result())
 
 
 def extract_tokens(cfg: ExtractConfig, progress: bool = True, log=print) -> ExtractSummary:

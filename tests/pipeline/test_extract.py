@@ -4,6 +4,7 @@ the device setting, one declaration of every setting, and store lookup without b
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import inspect
 import json
 import os
@@ -194,8 +195,10 @@ def test_kill9_then_rerun_equals_uninterrupted(setup, roots, tmp_path):
     assert all(np.array_equal(resumed[k], fresh[k]) for k in TS.DIMS)
 
 
-def test_two_parallel_workers_lose_nothing(setup, tmp_path):
+def test_two_parallel_workers_lose_nothing(setup, tmp_path, monkeypatch):
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     par = extract_tokens(ExtractConfig(split="train", weights=str(setup), workers=2), **quiet)
+    assert "MALLOC_TRIM_THRESHOLD_" not in os.environ  # Dask's leak into this process is undone
     a = _arrays(par.store)
     os.environ["FR3D_CACHE"] = str(tmp_path / "cache_serial")
     ingest_frames("synthetic", splits=["train"], log=lambda *_: None)
@@ -346,3 +349,23 @@ def test_a_corrupt_identity_memo_is_hashed_again(setup, roots, monkeypatch, corr
     again = stores.teacher_identity(setup)
     assert built and again.sha256 == first.sha256 and again.config.to_dict() == first.config.to_dict()
     assert json.loads(memo.read_text())[key]["sha256"] == first.sha256  # the memo is whole again
+
+
+@pytest.mark.parametrize("home", ["pipeline.extract", "flows.tokens"])
+def test_a_local_cluster_leaves_the_environment_of_later_processes_as_it_was(home, monkeypatch):
+    """Dask's nanny writes its workers' pre-spawn variables (MALLOC_TRIM_THRESHOLD_=65536 among them) into this
+    process's environment; the demo's students, started after its extraction, inherited them and ran 1.5x
+    slower. Here a probe variable makes the leak certain, so the test sees it happen and be undone."""
+    import dask
+
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    before = dict(os.environ)
+    local_cluster = importlib.import_module(home).local_cluster
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.FR3D_LEAK_PROBE": "1"}):
+        with local_cluster(1):
+            leaked = {k: os.environ.get(k) for k in ("FR3D_LEAK_PROBE", "MALLOC_TRIM_THRESHOLD_")}
+    assert leaked["FR3D_LEAK_PROBE"] == "1"  # the leak happened while the cluster ran
+    assert dict(os.environ) == before
+    child = subprocess.run([sys.executable, "-c", "import os; print(os.environ.get('MALLOC_TRIM_THRESHOLD_'))"],
+                           capture_output=True, text=True, check=True)
+    assert child.stdout.strip() == "None"
