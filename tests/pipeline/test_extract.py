@@ -357,6 +357,7 @@ def test_a_local_cluster_leaves_the_environment_of_later_processes_as_it_was(hom
     process's environment; the demo's students, started after its extraction, inherited them and ran 1.5x
     slower. Here a probe variable makes the leak certain, so the test sees it happen and be undone."""
     import dask
+    import distributed  # noqa: F401  (its config defaults first: a set() before them would hide them)
 
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     before = dict(os.environ)
