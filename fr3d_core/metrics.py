@@ -270,10 +270,11 @@ except ImportError:  # pragma: no cover - depends on the environment
     _KDTree = None
 
 
-def _nearest(query: np.ndarray, ref: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
-    """Euclidean distance (Q,) and index (Q,) of each query point's nearest neighbour among ref (M, 3)."""
+def _nearest(query: np.ndarray, ref: np.ndarray, chunk: int = 2048, tree=None) -> tuple[np.ndarray, np.ndarray]:
+    """Euclidean distance (Q,) and index (Q,) of each query point's nearest neighbour among ref (M, 3).
+    ``tree``: ``_KDTree(ref)`` built once by a caller that queries the same ref many times (ICP)."""
     if _KDTree is not None:
-        d, i = _KDTree(ref).query(query, k=1)
+        d, i = (tree if tree is not None else _KDTree(ref)).query(query, k=1)
         return np.asarray(d, dtype=np.float64), np.asarray(i, dtype=np.int64)
     dist = np.empty(len(query))
     idx = np.empty(len(query), dtype=np.int64)
@@ -318,11 +319,12 @@ def icp(
     if len(src) == 0 or len(dst) == 0:
         raise ValueError("icp needs non-empty point sets")
     R, t = np.eye(3), dst.mean(0) - src.mean(0)
-    d, idx = _nearest(src @ R.T + t, dst)
+    tree = _KDTree(dst) if _KDTree is not None else None  # dst never moves: one tree for every iteration
+    d, idx = _nearest(src @ R.T + t, dst, tree=tree)
     rms = float(np.sqrt(np.mean(d**2)))
     for _ in range(iters):
         _, R, t = umeyama(src, dst[idx], with_scale=False)
-        d, idx = _nearest(src @ R.T + t, dst)
+        d, idx = _nearest(src @ R.T + t, dst, tree=tree)
         new = float(np.sqrt(np.mean(d**2)))
         done = abs(rms - new) < tol
         rms = new
