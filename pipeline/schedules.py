@@ -1,7 +1,7 @@
 """Training schedules as types: the learning-rate curve both trainers follow, and named training recipes.
 
     LRSchedule.of(cfg).at(step)      # the learning rate of a config's step
-    Schedule("demo", ..., steps=400, batch=16, lr=1e-3).fields()   # the config fields a recipe sets
+    Schedule("demo", ..., steps=300, batch=16, lr=1e-3).fields()   # the config fields a recipe sets
 
 The configs keep ``steps``, ``lr``, ``warmup_steps`` and ``min_lr_ratio`` as their own flat fields (they are
 what run folders are keyed by and what ``config.json`` holds); :class:`LRSchedule` is derived from them.

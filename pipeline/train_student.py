@@ -424,11 +424,12 @@ def _train_in(run: Path, cfg: StudentTrainConfig, windows: TokenWindows, rank: i
 
 
 # Named recipes. "demo" is what `make demo` / `make train` run on the synthetic caches; the paper's two
-# stages are here so a GPU user gets them by name.
+# stages are here so a GPU user gets them by name. The demo's 300 steps (400 until 2026-12-22) keep `make demo`
+# within 20 minutes here: on val they score as 400 did (docs/student.md, "The demo at 300 steps").
 SCHEDULES: dict[str, Schedule] = {s.name: s for s in (
     Schedule("demo", "minutes per variant on 2 CPU cores (make demo / make train)",
-             steps=400, batch=16, lr=1e-3, warmup_steps=20, min_lr_ratio=0.02),
-    Schedule("ship", "the shipped students (weights/, make reproduce): 3x the demo's steps at half its lr, "
+             steps=300, batch=16, lr=1e-3, warmup_steps=20, min_lr_ratio=0.02),
+    Schedule("ship", "the shipped students (weights/, make reproduce): 4x the demo's steps at half its lr, "
              "for the full world's 256 training sequences",
              steps=1200, batch=16, lr=5e-4, warmup_steps=50, min_lr_ratio=0.02),
     Schedule("long", "about 10x the demo (make train-long)",

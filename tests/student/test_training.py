@@ -385,7 +385,7 @@ def test_schedules_are_typed_recipes():
     demo = ts.SCHEDULES["demo"]
     assert isinstance(demo, Schedule) and demo.name == "demo"
     cfg = ts.schedule_config("A2", "demo", lr=5e-4)
-    assert (cfg.steps, cfg.batch, cfg.lr, cfg.warmup_steps, cfg.min_lr_ratio) == (400, 16, 5e-4, 20, 0.02)
+    assert (cfg.steps, cfg.batch, cfg.lr, cfg.warmup_steps, cfg.min_lr_ratio) == (300, 16, 5e-4, 20, 0.02)
     pre = ts.schedule_config("A6", "paper-pretrain")
     assert (pre.steps, pre.batch, pre.lr, pre.min_lr_ratio) == (100_000, 32, 1e-4, 0.0)
     lr = LRSchedule.of(cfg)
