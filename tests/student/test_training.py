@@ -364,7 +364,7 @@ def test_sigterm_stops_the_cli_with_a_checkpoint_of_the_last_step(tmp_path):
 def test_the_device_is_checked_and_not_part_of_the_run_key(stores, tmp_path):
     attrs = [{"dataset": "synthetic", "split": "train", "weights_sha256": "ab", "input_size": [144, 224],
               "manifest_fingerprint": "x"}]
-    demo = ts.schedule_config("A6", "demo")
+    demo = ts.schedule_config("A6", "demo", steps=400)  # the demo recipe as it was (400 steps until 2026-12-22)
     # the key of the demo run from before the device setting existed: existing run folders stay valid
     assert ts.run_key(demo, attrs) == ts.run_key(replace(demo, device="cuda:1"), attrs) == "489c55fed458"
     assert ts.run_key(replace(demo, lr=5e-4), attrs) != ts.run_key(demo, attrs)
@@ -518,7 +518,7 @@ def test_the_encoder_weight_scales_the_encoder_channels_errors_and_keeps_the_los
 def test_an_encoder_weighted_run_gets_its_own_key_and_trains(stores, tmp_path):
     attrs = [{"dataset": "synthetic", "split": "train", "weights_sha256": "ab", "input_size": [144, 224],
               "manifest_fingerprint": "x"}]
-    demo = ts.schedule_config("A6", "demo")
+    demo = ts.schedule_config("A6", "demo", steps=400)  # the 400-step demo recipe whose key is pinned below
     heavy = replace(demo, loss=DistillLossWeights(encoder_weight=3.0))
     assert ts.run_key(replace(demo, loss=DistillLossWeights(encoder_weight=1.0)), attrs) == "489c55fed458"
     assert ts.run_key(heavy, attrs) != "489c55fed458"
