@@ -229,9 +229,9 @@ def environ_restored() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def local_cluster(workers: int, env: dict[str, str] | None = None):
+def local_cluster(workers: int, env: dict[str, str] | None = None) -> Iterator:
     """A local Dask cluster of ``workers`` processes (``env``: variables for them), closed on exit and leaving
-    this process's environment as it found it."""
+    this process's environment as it was before the cluster started (every variable, not only Dask's)."""
     from distributed import LocalCluster
 
     with environ_restored():
