@@ -30,12 +30,10 @@ from prefect_dask import DaskTaskRunner
 
 from pipeline.extract import (
     ExtractConfig,
-    environ_restored,
     extract_sequence,
     finalize_extraction,
-    local_cluster as _local_cluster,
-    local_cluster_kwargs,
     plan_extraction,
+    scheduler_address,
     sequence_line,
 )
 
@@ -67,15 +65,8 @@ def local_cluster(workers: int) -> Iterator[str]:
     would make per run: yields its scheduler's address for their ``scheduler``, closed on exit (also on an
     error). Its workers start (and import torch) once instead of once per split, and use this process's
     Prefect API; enter it inside a flow, where that API is known."""
-    with _local_cluster(workers, env=_worker_env()) as cluster:
-        yield cluster.scheduler_address
-
-
-def _runner(cfg: ExtractConfig) -> DaskTaskRunner:
-    if cfg.scheduler:
-        return DaskTaskRunner(address=cfg.scheduler)
-    return DaskTaskRunner(cluster_class="distributed.LocalCluster",
-                          cluster_kwargs={**local_cluster_kwargs(cfg.workers), "env": _worker_env()})
+    with scheduler_address(None, workers, _worker_env()) as address:
+        yield address
 
 
 @flow(name="extract-tokens")
@@ -103,8 +94,9 @@ def extract_tokens_flow(
         t0 = time.perf_counter()
         results = []
         if plan.todo:
-            parallel = _extract_parallel.with_options(task_runner=_runner(cfg))
-            with environ_restored():  # the runner's own local cluster writes into os.environ too
+            # the cluster is made here, not by the task runner, so that it leaves os.environ as it found it
+            with scheduler_address(cfg.scheduler, cfg.workers, _worker_env()) as address:
+                parallel = _extract_parallel.with_options(task_runner=DaskTaskRunner(address=address))
                 results = parallel(str(plan.store), plan.todo, plan.worker_threads(on_dask=True), plan.device,
                                    plan.label)
         summary = finalize_extraction(plan, results, time.perf_counter() - t0)

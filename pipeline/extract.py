@@ -242,6 +242,17 @@ def local_cluster(workers: int, env: dict[str, str] | None = None) -> Iterator:
             cluster.close()
 
 
+@contextlib.contextmanager
+def scheduler_address(scheduler: str | None, workers: int, env: dict[str, str] | None = None) -> Iterator[str]:
+    """The Dask scheduler to extract on: ``scheduler`` when given, else that of a :func:`local_cluster` of
+    ``workers`` processes made for the block (every local cluster of the project is made here or there)."""
+    if scheduler:
+        yield scheduler
+        return
+    with local_cluster(workers, env) as cluster:
+        yield cluster.scheduler_address
+
+
 # ------------------------------------------------------------------------------------------ planning
 
 
@@ -758,8 +769,7 @@ def _extract_on_dask(plan: ExtractionPlan, done: Callable[[dict], None]) -> None
     from distributed import Client, as_completed
 
     cfg = plan.config
-    cluster = contextlib.nullcontext(cfg.scheduler) if cfg.scheduler else local_cluster(cfg.workers)
-    with cluster as address, Client(address) as client:
+    with scheduler_address(cfg.scheduler, cfg.workers) as address, Client(address) as client:
         futs = [client.submit(extract_sequence, str(plan.store), i, plan.worker_threads(on_dask=True),
                               plan.device, pure=False) for i in plan.todo]
         for fut in as_completed(futs):
