@@ -34,6 +34,7 @@ def evaluate_rollouts_flow(
     pictures: bool = True,
     runtime: bool = True,
     device: str = "cpu",
+    reuse: bool = True,
     tag: str = "val",
     out: str | None = None,
     zeroshot: bool = False,

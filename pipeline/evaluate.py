@@ -61,6 +61,7 @@ from pipeline.faults import fault_point
 from pipeline.devices import resolve_device
 from pipeline.frames import load_sequences, prepare_for_teacher, store_crop, teacher_images
 from pipeline.ingest import dataset_root_of, load_manifest, manifest_path
+from pipeline.record_cache import SplitEntries
 from pipeline.report import NONFINITE, diverged_methods
 from pipeline.stores import frozen_teacher, resolve_stores, store_teacher
 
@@ -96,6 +97,9 @@ class EvalConfig:
     pictures: bool = True  # PNG pictures next to the tables
     runtime: bool = True  # time a rollout of the FR3D under test (context, forecast, decode, memory)
     device: str = "cpu"  # where the teacher and the students run: cpu, cuda or cuda:N
+    # reuse the records a run with the same inputs left (pipeline.record_cache: keyed by the tokens, GT, teacher,
+    # method, settings and code, so never stale); False: compute every method on every sequence again
+    reuse: bool = True
     tag: str = "val"  # results folder name
     out: str | None = None  # results folder (None: $FR3D_CACHE/results/rollouts/<tag>)
     # every zero-shot dataset/split with a manifest and token stores, each by its dataset's protocol (which sets
@@ -399,6 +403,7 @@ def evaluate_split(cfg: EvalConfig, split: str, students: list[StudentMethod], l
     step_s = check_students(students, cfg, src.attrs, src.store)
     methods = methods_in_run_order(cfg, students)
     context = students[0].model.config.context if students else 4
+    entries = SplitEntries.of(cfg, src, methods)
     records, sample, strides, n = [], None, set(), 0
     for seq in tqdm(src.sequences(), desc=f"evaluate {cfg.dataset}/{split}", unit="seq", disable=not progress):
         budget = None if cfg.max_windows is None else cfg.max_windows - n
@@ -409,15 +414,24 @@ def evaluate_split(cfg: EvalConfig, split: str, students: list[StudentMethod], l
             continue
         n, w = n + len(case.windows), case.windows
         strides.add(w.stride)
-        oracle = BASELINES[ORACLE]().forecast(src.teacher, w)  # every method's scale is compared with it
-        forecasts = {m.id: oracle if m.id == ORACLE else m.forecast(src.teacher, w) for m in methods}
         base = {"dataset": cfg.dataset, "split": split}
+        found = entries.find(case, methods, base)
+        hits = sum(r is not None for r in found.values())
+        pictured = cfg.pictures and case.gt["depth"] is not None and (
+            sample is None or (not case.static_camera and sample.static_camera))  # prefer a moving camera
+        todo = methods if pictured else [m for m in methods if found[m.id] is None]
+        if todo:
+            oracle = BASELINES[ORACLE]().forecast(src.teacher, w)  # every method's scale is compared with it
+            forecasts = {m.id: oracle if m.id == ORACLE else m.forecast(src.teacher, w) for m in todo}
         for m in methods:
-            records += window_records(m, forecasts[m.id], oracle, case, cfg, base)
-        if case.gt["depth"] is not None and (sample is None or (not case.static_camera and sample.static_camera)):
-            sample = PictureSample.of(case, methods, forecasts)  # prefer a moving camera
+            if found[m.id] is None:
+                found[m.id] = window_records(m, forecasts[m.id], oracle, case, cfg, base)
+                entries.keep(m, found[m.id])
+            records += found[m.id]
+        if pictured:
+            sample = PictureSample.of(case, methods, forecasts)
         log(f"evaluate {cfg.dataset}/{split}/{w.sequence}: {len(w)} windows at stride {w.stride}, "
-            f"{len(methods)} methods")
+            f"{len(methods)} methods ({hits} from the record cache)")
     return SplitResult(records, sample, n, sorted(strides), step_s, diverged(records, students, f"{cfg.dataset}/{split}"))
 
 

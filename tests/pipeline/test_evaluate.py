@@ -465,3 +465,78 @@ def test_the_shipped_fr3d_trains_on_its_own_rollouts():
     assert mixed.extra_strides == (3,) and mixed.frame_stride == 2 and ship_config("A6", 1, "all", (3,)).extra_strides == (3,)
     assert command_of("A6", 1, "all", (3,)).endswith("--rollout-loss all --extra-strides 3")
     assert "--extra-strides" not in command_of("A6", 1)
+
+
+def _counting_records(monkeypatch):
+    """Count, per method id, the sequences whose records the evaluation computes (not found in the cache)."""
+    import pipeline.evaluate as E
+
+    calls: dict[str, int] = {}
+    real = E.window_records
+
+    def counted(m, *a, **k):
+        calls[m.id] = calls.get(m.id, 0) + 1
+        return real(m, *a, **k)
+
+    monkeypatch.setattr(E, "window_records", counted)
+    return calls
+
+
+def test_a_rerun_takes_every_record_from_the_cache_and_writes_the_same_tables(trained, tmp_path, monkeypatch):
+    weights, student = trained
+    cfg = _cfg(weights, student, tmp_path, pictures=False, runtime=False)
+    calls = _counting_records(monkeypatch)
+    first = evaluate_rollouts(cfg, log=lambda *_: None)
+    assert set(calls) == {"oracle", "copy-last", "cut3r-prompt", "const-velocity", "ego-warp-gt", "ego-warp-cv", "A6"}
+    raw1 = pd.read_parquet(Path(first["out"]) / "windows.parquet")
+    calls.clear()
+    second = evaluate_rollouts(cfg, log=lambda *_: None)
+    assert calls == {}  # nothing recomputed
+    pd.testing.assert_frame_equal(pd.read_parquet(Path(second["out"]) / "windows.parquet"), raw1)
+    # the same records under another name and role: the run's names are attached, not the cached ones
+    third = evaluate_rollouts(_cfg(weights, student, tmp_path, name="mine", pictures=False, runtime=False,
+                                   fr3d="mine"), log=lambda *_: None)
+    assert calls == {}
+    raw3 = pd.read_parquet(Path(third["out"]) / "windows.parquet")
+    assert set(raw3[raw3["role"] == "fr3d"]["method"]) == {"mine"}
+    mine = raw3[raw3["method"] == "mine"].drop(columns=["method", "label"]).reset_index(drop=True)
+    a6 = raw1[raw1["method"] == "A6"].drop(columns=["method", "label"]).reset_index(drop=True)
+    pd.testing.assert_frame_equal(mine, a6)
+    # reuse off: everything is computed again
+    evaluate_rollouts(_cfg(weights, student, tmp_path, pictures=False, runtime=False, reuse=False), log=lambda *_: None)
+    assert set(calls) == set(raw1["method"])
+
+
+def test_a_changed_student_or_changed_gt_is_computed_again(trained, tmp_path, monkeypatch):
+    """Entries are keyed by what the records come from: other weights miss for that student only; a changed
+    GT depth frame misses for every method, and its new records differ from the old."""
+    import torch
+
+    from fr3d_core.student.checkpoint import load_student, save_student
+
+    weights, student = trained
+    calls = _counting_records(monkeypatch)
+    base = dict(pictures=False, runtime=False, baselines=("oracle", "copy-last"))
+    evaluate_rollouts(_cfg(weights, student, tmp_path, **base), log=lambda *_: None)
+    model, info = load_student(student)
+    with torch.no_grad():
+        next(iter(model.parameters())).add_(0.01)
+    other = tmp_path / "other.safetensors"
+    save_student(model, other, info)
+    calls.clear()
+    r = evaluate_rollouts(_cfg(weights, str(other), tmp_path, **base), log=lambda *_: None)
+    assert calls == {"A6": 1}
+    before = pd.read_parquet(Path(r["out"]) / "windows.parquet")
+
+    table = load_manifest("synthetic", "val")
+    root = dataset_root_of(table)
+    row = next(x for x in table.to_pylist() if x["frame_index"] == 8)  # a forecast frame of the first window
+    p = root / row["depth_path"]
+    images.write_depth(p, images.read_depth(p) * 1.5)
+    calls.clear()
+    r = evaluate_rollouts(_cfg(weights, str(other), tmp_path, **base), log=lambda *_: None)
+    assert calls == {"oracle": 1, "copy-last": 1, "A6": 1}
+    after = pd.read_parquet(Path(r["out"]) / "windows.parquet")
+    key = ["method", "start", "horizon", "region", "metric"]
+    a, b = before.set_index(key)["value"], after.set_index(key)["value"]
+    assert not np.allclose(a.values, b.reindex(a.index).values, equal_nan=True)
