@@ -4,6 +4,10 @@ render the default synthetic world -> ingest it -> extract teacher tokens of eve
 small teacher (every split on one local Dask cluster: its workers start once, not once per split) -> train
 the demo students (CUT3R-Foresight A2 and FR3D A6, side by side) -> evaluate rollouts on val (``make eval``) and on the
 zero-shot splits (``make eval-zeroshot``) -> one combined report.
+
+While the students train, everything the evaluations score besides them (the baselines, the shipped students of
+``weights/``) is computed in the background at the lowest priority (:mod:`pipeline.background_eval`), on the core
+that the first student to finish leaves idle; the evaluations then find those records in the cache.
 """
 
 from __future__ import annotations
@@ -14,6 +18,9 @@ from flows.data import ingest_frames_flow, render_world_flow
 from flows.evaluate import evaluate_rollouts_flow
 from flows.student import train_student_flow
 from flows.tokens import extract_tokens_flow, local_cluster
+from pipeline.background_eval import background_evaluations
+from pipeline.concurrent_training import threads_each
+from pipeline.evaluate import EvalConfig, shipped_for
 from pipeline.report import combine_reports
 
 DEMO_SPLITS = ("train", "val", "zs-wide", "zs-12hz")
@@ -33,8 +40,14 @@ def demo_flow(scale: float = 1.0, workers: int = 2, variants: list[str] | None =
         stores = [extract_tokens_flow(dataset="synthetic", split=s, workers=workers, scheduler=scheduler,
                                       overwrite=True) for s in DEMO_SPLITS]
     # side by side, one process and one share of the cores each: the tiny students barely use a second thread
-    # on a few cores, so the two take about the time of the longer one (docs/performance.md)
-    students = train_student_flow(variants=list(variants or DEMO_VARIANTS), schedule="demo", at_once=DEMO_AT_ONCE)
+    # on a few cores, so the two take about the time of the longer one (docs/performance.md). Their threads are
+    # named (placement only: the runs are the same), so the last one keeps its share instead of taking every core,
+    # and the first one's share goes to the background evaluations.
+    shipped = shipped_for(None)
+    background = [EvalConfig(splits=(s,), students=shipped, tag=f"background-{s}") for s in ("val", *ZERO_SHOT)]
+    with background_evaluations(background, log=logger.info):
+        students = train_student_flow(variants=list(variants or DEMO_VARIANTS), schedule="demo", at_once=DEMO_AT_ONCE,
+                                      threads=threads_each(DEMO_AT_ONCE))
     val = evaluate_rollouts_flow(splits=["val"], tag="val")
     zs = evaluate_rollouts_flow(splits=list(ZERO_SHOT), tag="zeroshot", runtime=False)
     summary = combine_reports([val["report"], zs["report"]])

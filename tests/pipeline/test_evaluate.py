@@ -540,3 +540,26 @@ def test_a_changed_student_or_changed_gt_is_computed_again(trained, tmp_path, mo
     key = ["method", "start", "horizon", "region", "metric"]
     a, b = before.set_index(key)["value"], after.set_index(key)["value"]
     assert not np.allclose(a.values, b.reindex(a.index).values, equal_nan=True)
+
+
+def test_background_evaluations_run_at_the_lowest_priority_and_fill_the_cache(trained, tmp_path, monkeypatch):
+    """What a background evaluation computed, the evaluation after it does not compute again; one that fails is
+    named in the log and does not stop the caller."""
+    import dataclasses
+    import os
+
+    from pipeline.background_eval import NICE, background_evaluations
+
+    weights, student = trained
+    bg = dataclasses.replace(_cfg(weights, student, tmp_path), out=str(tmp_path / "bg"))
+    bad = dataclasses.replace(bg, splits=("no-such-split",), out=str(tmp_path / "bad"))
+    lines = []
+    with background_evaluations([bg, bad], log=lines.append) as procs:
+        assert [os.getpriority(os.PRIO_PROCESS, p.pid) for p in procs] == [NICE, NICE]
+    assert [p.returncode for p in procs][0] == 0 and procs[1].returncode != 0
+    assert any("background evaluation of no-such-split ended with exit code" in x for x in lines)
+    assert (tmp_path / "bg" / "report.md").exists()
+    calls = _counting_records(monkeypatch)
+    evaluate_rollouts(_cfg(weights, student, tmp_path, runtime=False), log=lambda *_: None)
+    # only the pictured sequence's forecasts are made again (for the pictures); no record is computed
+    assert calls == {}

@@ -1,0 +1,80 @@
+"""Evaluations run in the background at the lowest CPU priority, to fill the record cache while other work runs.
+
+Why: on a few cores the demo's second student trains alone for minutes after the first has finished, and it
+gains little from a second core (docs/performance.md, "Training several students at once"). Everything its
+evaluation scores besides the students it trains (the baselines, the shipped students) does not depend on
+that training, so it can be computed on the idle core meanwhile. Each background evaluation is a process of
+its own (``python -m pipeline.background_eval CONFIG.json``) on one torch thread, niced to 19 so that it takes
+only what the training leaves; its records land in the record cache (:mod:`pipeline.record_cache`), where the
+evaluation that follows finds them. A background evaluation that fails costs nothing but time: it is named in
+the log and the evaluation after it computes what is missing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from dataclasses import asdict, replace
+from pathlib import Path
+
+_ROOT = Path(__file__).resolve().parents[1]
+NICE = 19
+
+
+def _lowest_priority() -> None:  # in the child before exec
+    os.nice(NICE)
+
+
+@contextlib.contextmanager
+def background_evaluations(cfgs: list, log=print):
+    """Start one background evaluation per EvalConfig (tables and report under each one's ``out``; pictures
+    and the runtime profile off: they are the foreground's); on leaving, wait for them. Interrupted: they are
+    stopped. Yields the processes."""
+    procs, files = [], []
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    try:
+        for cfg in cfgs:
+            cfg = replace(cfg, pictures=False, runtime=False, reuse=True)
+            with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+                json.dump(asdict(cfg), f)
+            files.append(f.name)
+            procs.append(subprocess.Popen([sys.executable, "-m", "pipeline.background_eval", f.name], cwd=_ROOT,
+                                          env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                          preexec_fn=_lowest_priority))
+            log(f"background evaluation of {', '.join(cfg.splits)} in process {procs[-1].pid} (nice {NICE})")
+        yield procs
+    except BaseException:
+        for p in procs:
+            p.terminate()
+        raise
+    finally:
+        for p, cfg in zip(procs, cfgs):
+            err = p.communicate()[1]
+            if p.returncode:
+                tail = " | ".join(err.strip().splitlines()[-3:])
+                log(f"background evaluation of {', '.join(cfg.splits)} ended with exit code {p.returncode}; the "
+                    f"evaluation after it computes what is missing ({tail})")
+        for name in files:
+            with contextlib.suppress(OSError):
+                os.unlink(name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pipeline.background_eval CONFIG.json``: one evaluation of the EvalConfig fields in the file."""
+    import torch
+
+    from pipeline.evaluate import EvalConfig, run_evaluation
+
+    torch.set_num_threads(1)
+    fields = json.loads(Path((argv or sys.argv[1:])[0]).read_text())
+    cfg = EvalConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+    run_evaluation(cfg, log=lambda *_: None)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
