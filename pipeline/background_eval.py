@@ -25,8 +25,15 @@ _ROOT = Path(__file__).resolve().parents[1]
 NICE = 19
 
 
-def _lowest_priority() -> None:  # in the child before exec
+def _lowest_priority() -> None:
+    """In the child, before exec, in a session of its own: nice 19 for the process and for its session's group.
+    With the kernel's autogroups (``/proc/sys/kernel/sched_autogroup_enabled``) the scheduler shares the CPU between
+    session groups first, so a niced process in an ordinary group still takes a group's full share from the
+    training children (each in a session of its own): measured in the demo, three niced evaluations in the demo's
+    group took a third of the CPU from the two students until the group itself was niced."""
     os.nice(NICE)
+    with contextlib.suppress(OSError):
+        Path("/proc/self/autogroup").write_text(str(NICE))
 
 
 @contextlib.contextmanager
@@ -44,7 +51,7 @@ def background_evaluations(cfgs: list, log=print):
             files.append(f.name)
             procs.append(subprocess.Popen([sys.executable, "-m", "pipeline.background_eval", f.name], cwd=_ROOT,
                                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                          preexec_fn=_lowest_priority))
+                                          start_new_session=True, preexec_fn=_lowest_priority))
             log(f"background evaluation of {', '.join(cfg.splits)} in process {procs[-1].pid} (nice {NICE})")
         yield procs
     except BaseException:

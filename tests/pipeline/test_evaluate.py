@@ -556,6 +556,9 @@ def test_background_evaluations_run_at_the_lowest_priority_and_fill_the_cache(tr
     lines = []
     with background_evaluations([bg, bad], log=lines.append) as procs:
         assert [os.getpriority(os.PRIO_PROCESS, p.pid) for p in procs] == [NICE, NICE]
+        groups = Path("/proc/sys/kernel/sched_autogroup_enabled")
+        if groups.exists() and groups.read_text().strip() == "1":  # the session's group is niced too
+            assert all(Path(f"/proc/{p.pid}/autogroup").read_text().split()[-1] == str(NICE) for p in procs)
     assert [p.returncode for p in procs][0] == 0 and procs[1].returncode != 0
     assert any("background evaluation of no-such-split ended with exit code" in x for x in lines)
     assert (tmp_path / "bg" / "report.md").exists()
