@@ -41,7 +41,7 @@ def background_evaluations(cfgs: list, log=print):
     """Start one background evaluation per EvalConfig (tables and report under each one's ``out``; pictures
     and the runtime profile off: they are the foreground's); on leaving, wait for them. Interrupted: they are
     stopped. Yields the processes."""
-    procs, files = [], []
+    procs, files, errs = [], [], []
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     try:
         for cfg in cfgs:
@@ -49,8 +49,10 @@ def background_evaluations(cfgs: list, log=print):
             with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
                 json.dump(asdict(cfg), f)
             files.append(f.name)
+            # stderr into a file, not a pipe: nobody reads a pipe until the end, and a full one would stall the child
+            errs.append(tempfile.TemporaryFile("w+"))
             procs.append(subprocess.Popen([sys.executable, "-m", "pipeline.background_eval", f.name], cwd=_ROOT,
-                                          env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                          env=env, stdout=subprocess.DEVNULL, stderr=errs[-1], text=True,
                                           start_new_session=True, preexec_fn=_lowest_priority))
             log(f"background evaluation of {', '.join(cfg.splits)} in process {procs[-1].pid} (nice {NICE})")
         yield procs
@@ -59,12 +61,15 @@ def background_evaluations(cfgs: list, log=print):
             p.terminate()
         raise
     finally:
-        for p, cfg in zip(procs, cfgs):
-            err = p.communicate()[1]
+        for p, cfg, err in zip(procs, cfgs, errs):
+            p.wait()
+            err.seek(0)
             if p.returncode:
-                tail = " | ".join(err.strip().splitlines()[-3:])
+                tail = " | ".join(err.read().strip().splitlines()[-3:])
                 log(f"background evaluation of {', '.join(cfg.splits)} ended with exit code {p.returncode}; the "
                     f"evaluation after it computes what is missing ({tail})")
+        for err in errs:
+            err.close()
         for name in files:
             with contextlib.suppress(OSError):
                 os.unlink(name)
