@@ -9,8 +9,8 @@ found by a run that would compute the same records: a retrained student, a re-ex
 frame or an edit of that code each make new keys, and the old entries are simply never read again (no stale
 entry is ever used; ``make clean-cache`` or deleting the folder frees them).
 
-Why: an evaluation spends most of its time in the methods' forecasts (a tiny student's 20-step rollouts cost
-more than all the baselines together), and most re-runs change one student. With the entries, adding a student
+Why: an evaluation spends most of its time in the methods' forecasts and scores (docs/performance.md, "Evaluation:
+the record cache"), and most re-runs change one student. With the entries, adding a student
 to an evaluation costs that student alone, and the demo fills in the baselines and the shipped students while
 its own students still train (``flows.demo``).
 
