@@ -7,11 +7,9 @@ config against its flow's signature: same names, same defaults.
 
 from __future__ import annotations
 
-import dataclasses
+from pipeline.cli.config_args import config_from_values
 
 
 def config_of(cls, params: dict, **given):
     """``cls(**fields)`` from a flow's ``locals()``: the keys that are fields, lists made tuples."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items() if k in names}
-    return cls(**{**values, **given})
+    return config_from_values(cls, params, **given)

@@ -79,11 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m pipeline.background_eval CONFIG.json``: one evaluation of the EvalConfig fields in the file."""
     import torch
 
+    from pipeline.cli.config_args import config_from_values
     from pipeline.evaluate import EvalConfig, run_evaluation
 
     torch.set_num_threads(1)
-    fields = json.loads(Path((argv or sys.argv[1:])[0]).read_text())
-    cfg = EvalConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+    cfg = config_from_values(EvalConfig, json.loads(Path((argv or sys.argv[1:])[0]).read_text()))
     run_evaluation(cfg, log=lambda *_: None)
     return 0
 

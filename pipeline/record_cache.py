@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fr3d_core.teacher.checkpoint import weights_sha256
 from pipeline import paths
 from pipeline.atomic import atomic_path
 
@@ -76,11 +77,6 @@ def code_digest() -> str:
     return digest([(str(f.relative_to(_ROOT)), _file_digest(f)) for f in files])
 
 
-def module_digest(model: torch.nn.Module) -> str:
-    """A model's weights (every tensor of its state dict, by name)."""
-    return digest(dict(model.state_dict()))
-
-
 def method_digest(method) -> str:
     """What a method computes with: a student's config and weights, or a baseline's class and its source file
     (a baseline registered outside ``fr3d_core`` changes its key when its own file changes)."""
@@ -88,7 +84,7 @@ def method_digest(method) -> str:
     if isinstance(model, torch.nn.Module):
         config = getattr(model, "config", None)
         return digest("student", json.dumps(config.to_dict() if hasattr(config, "to_dict") else repr(config),
-                                             sort_keys=True, default=str), module_digest(model))
+                                             sort_keys=True, default=str), weights_sha256(model))
     cls = type(method)
     source = inspect.getsourcefile(cls)
     return digest("baseline", cls.__module__, cls.__qualname__, method.id, _file_digest(source) if source else "")
@@ -159,7 +155,7 @@ class SplitEntries:
             return cls(None, "", {}, {})
         settings = {"shape_instances": cfg.shape_instances, "min_instance_pixels": cfg.min_instance_pixels,
                     "device": src.device.type}
-        return cls(RecordCache(), module_digest(src.teacher), settings, {m.id: method_digest(m) for m in methods})
+        return cls(RecordCache(), weights_sha256(src.teacher), settings, {m.id: method_digest(m) for m in methods})
 
     def find(self, case, methods, names: dict) -> dict[str, list[dict] | None]:
         """Method id -> its records on ``case`` from the cache (named for this run), or None to compute."""

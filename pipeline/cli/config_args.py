@@ -159,3 +159,11 @@ def fields_from_args(cls, args: argparse.Namespace, **given) -> dict:
             v = _pairs(v)
         values[f.name] = v
     return values
+
+
+def config_from_values(cls, values: dict, **given):
+    """``cls(**fields)`` from plain values (a flow's arguments, a JSON file): the keys that are fields, lists made
+    tuples (JSON and Prefect hand tuples over as lists; the configs hold tuples, as the flags build them)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in names}
+    return cls(**{**fields, **given})
