@@ -34,6 +34,7 @@ from fr3d_core.synthetic.config import (
     default_world,
     full_world,
     teacher_mixed_world,
+    teacher_motion_world,
     teacher_world,
     tiny_world,
 )
@@ -45,7 +46,7 @@ from pipeline.locks import hold_lock
 SPLIT_RECORD = "_split.json"
 META = "meta.json"
 WORLDS = {"default": default_world, "full": full_world, "teacher": teacher_world, "teacher-mixed": teacher_mixed_world,
-          "tiny": tiny_world}
+          "teacher-motion": teacher_motion_world, "tiny": tiny_world}
 
 
 @dataclass
@@ -55,7 +56,8 @@ class RenderConfig:
 
     # world preset: 'default' = train/val/zs-wide/zs-12hz, 'full' = the default plus 224 more training sequences
     # in new towns (extra-train: 8x the default's training data), 'teacher' = many short sequences for training the
-    # small teacher, 'teacher-mixed' = other cameras, palettes and 12 Hz for fine-tuning it, 'tiny' = a
+    # small teacher, 'teacher-mixed' = other cameras, palettes and 12 Hz for fine-tuning it, 'teacher-motion' =
+    # 496 long sequences for the teacher's motion curriculum, 'tiny' = a
     # seconds-long smoke world
     world: str = "default"
     scale: float = 1.0  # multiplies the number of sequences per split

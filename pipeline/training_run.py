@@ -349,6 +349,7 @@ class TrainingLoop:
         prefetch: batches made ahead on a background thread (0: made in the loop).
         ddp: the DistributedDataParallel wrapper of ``model`` when data-parallel (gradients all-reduced with
             the last micro-batch only); only ``rank`` 0 writes.
+        on_checkpoint: called with the step after each checkpoint is written (rank 0), e.g. to score it.
     """
 
     cfg: LoopConfig
@@ -364,6 +365,7 @@ class TrainingLoop:
     prefetch: int = 0
     ddp: torch.nn.Module | None = None
     rank: int = 0
+    on_checkpoint: Callable[[int], None] | None = None
 
     def __post_init__(self):
         self.schedule = LRSchedule.of(self.cfg)
@@ -477,6 +479,8 @@ class TrainingLoop:
                 save_checkpoint(self.run, p.done, self.write_model, state, self.cfg.keep_checkpoints,
                                 self.metrics.stage)
             p.saved = p.done
+        if self.on_checkpoint is not None and self.rank == 0:
+            self.on_checkpoint(p.done)
 
     def _stopped(self, p: _Progress) -> Interrupted:
         """Keep the last completed step (unless a checkpoint has it already) and say how to go on."""

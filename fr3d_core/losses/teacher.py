@@ -120,3 +120,18 @@ def teacher_loss(out: dict[str, Tensor], gt: dict[str, Tensor], w: TeacherLossWe
     parts = {"loss": total, "conf_self": l_self, "conf_world": l_world, "err_self": e_self, "err_world": e_world,
              "log_depth": l_logd, "pose_t": l_t, "pose_q": l_q, "rgb": l_rgb, "rel_t": l_rel_t, "rel_r": l_rel_r}
     return total, {k: float(v.detach()) for k, v in parts.items()}
+
+
+def pair_pose_loss(pose_enc: Tensor, rel_c2w: Tensor, rotation_weight: float = 1.0):
+    """Loss of decoded relative poses (B, 7) [t, q] against GT camera-to-reference poses (B, 4, 4): translation
+    L1 in metres (not divided by a scene scale: the pair task is the metric step itself) plus
+    ``rotation_weight`` x quaternion L1 (sign-aligned). Returns (total, float parts: loss, pose_t, pose_q,
+    step_err, the mean |decoded - true| step length in metres)."""
+    t_gt = rel_c2w[..., :3, 3]
+    l_t = (pose_enc[..., :3] - t_gt).abs().sum(-1).mean()
+    q_gt, q = matrix_to_quaternion(rel_c2w[..., :3, :3]), pose_enc[..., 3:]
+    l_q = torch.minimum((q - q_gt).abs().sum(-1), (q + q_gt).abs().sum(-1)).mean()
+    step_err = (pose_enc[..., :3].norm(dim=-1) - t_gt.norm(dim=-1)).abs().mean()
+    total = l_t + rotation_weight * l_q
+    parts = {"loss": total, "pose_t": l_t, "pose_q": l_q, "step_err": step_err}
+    return total, {k: float(v.detach()) for k, v in parts.items()}

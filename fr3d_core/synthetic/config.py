@@ -223,6 +223,27 @@ def teacher_mixed_world(scale: float = 1.0, seed: int = 2000) -> WorldConfig:
     )
 
 
+def teacher_motion_world(scale: float = 1.0, seed: int = 3000) -> WorldConfig:
+    """Pose supervision in volume for the teacher's motion curriculum (``pipeline.teacher_motion``): many towns
+    of 40-frame sequences, long enough for the recurrent stage's windows and for strides up to 4, mostly through
+    the default camera, a share through the wide one and at 12 Hz, so the frame index and one camera's optics
+    cannot stand in for the motion. Its towns are its own (splits seed their towns by name)."""
+
+    def n(k: int) -> int:
+        return max(1, round(k * scale))
+
+    wide = CameraSpec(width=320, height=96, hfov_deg=85.0, pitch_deg=0.5)
+    narrow = CameraSpec(width=224, height=144, hfov_deg=60.0)
+    return WorldConfig(
+        seed=seed,
+        splits=(
+            SplitSpec("motion-train", n(400), n_frames=40),
+            SplitSpec("motion-wide", n(48), n_frames=40, style="evening", camera=wide),
+            SplitSpec("motion-12hz", n(48), n_frames=48, fps=12.0, style="downtown", camera=narrow),
+        ),
+    )
+
+
 def tiny_world(scale: float = 1.0, seed: int = 7) -> WorldConfig:
     """A few short sequences of every split, for tests and smoke runs (seconds to render)."""
     n = max(1, round(2 * scale))

@@ -19,6 +19,15 @@ def _train(args) -> int:
     return 0
 
 
+def _pairs(args) -> int:
+    from pipeline.cli.config_args import config_from_args
+    from pipeline.teacher_motion import PairStageConfig, train_pair_stage
+
+    r = train_pair_stage(config_from_args(PairStageConfig, args), progress=not args.no_progress)
+    print(f"teacher weights: {r['weights']} (run folder {r['run']}); val: {r['val']}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.cli.config_args import add_config_arguments
     from pipeline.cli.teacher import register_eval_teacher
@@ -38,3 +47,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
     register_eval_teacher(sub)
+
+    from pipeline.teacher_motion import PairStageConfig
+
+    p = sub.add_parser(
+        "train-teacher-pairs",
+        help="motion curriculum, stage 1: the teacher's decoders and pose path on pairs of cached encoder tokens",
+        description="Pose supervision in volume: the encoder is frozen and its tokens cached once per frame; "
+        "pairs (t, t + k) of them are read DUSt3R-style (the reference frame in the state stream) and scored on "
+        "their metric relative pose. Run folder <out>/pair-<key>; rerunning the same command resumes. Every "
+        "checkpoint scores fresh val pairs at k = 1 and 3 (val.csv).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    add_config_arguments(p, PairStageConfig)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_pairs)

@@ -1,0 +1,145 @@
+"""The teacher's pair stage: the token bank is the encoder's and is computed once, pairs are what they claim
+(offsets, zero motion, direction, mirroring), only the pair path trains, and a stopped run resumes exactly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fr3d_core import rigid
+from fr3d_core.teacher.checkpoint import load_teacher
+from fr3d_core.teacher.pair import PAIR_PATH, pair_path_parameters, pair_pose_token
+from pipeline import teacher_motion as tm
+from pipeline.frames import load_sequences, prepare_for_teacher
+from pipeline.ingest import dataset_root_of, ingest_frames, load_manifest
+from pipeline.interrupts import Interrupted
+from pipeline.training_run import MetricsLog
+from tests.factories import micro_teacher_file
+
+quiet = {"progress": False, "log": lambda *_: None}
+
+
+@pytest.fixture
+def ingested(tiny_world_copy, roots, tmp_path):
+    ingest_frames("synthetic", splits=["train", "val", "zs-wide"], log=lambda *_: None)
+    return micro_teacher_file(tmp_path / "micro.safetensors")
+
+
+def _cfg(init, out, **kw):
+    base = {"init": str(init), "data": ("synthetic/train", "synthetic/zs-wide"), "steps": 4, "pairs_per_step": 6,
+            "warmup_steps": 1, "log_every": 1, "checkpoint_every": 2, "out": str(out), "lr": 3e-3}
+    return tm.PairStageConfig(**{**base, **kw})
+
+
+def _same_weights(a, b) -> bool:
+    a, b = load_teacher(a).state_dict(), load_teacher(b).state_dict()
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_the_bank_holds_the_encoders_tokens_of_every_frame_and_its_mirror_and_is_built_once(ingested):
+    model = load_teacher(ingested)
+    bank = tm.encoder_bank(model, ("synthetic/train", "synthetic/zs-wide"), log=lambda *_: None)
+    assert len(bank) == 2  # the default and the wide camera: two input sizes
+    table = load_manifest("synthetic", "train")
+    seqs = [prepare_for_teacher(s, model.config.long_side)
+            for s in load_sequences(table, dataset_root_of(table), depth=False)]
+    g = bank[(9, 14)]
+    assert list(g.lengths) == [len(s["rgb"]) for s in seqs]
+    s, t = seqs[-1], 3
+    x = torch.from_numpy(s["rgb"][t : t + 1]).float() / 127.5 - 1
+    f = int(g.starts[-2]) + t
+    with torch.no_grad():
+        for side, img in ((0, x), (1, x.flip(-1))):
+            ref = model.encode(img).tokens[0]
+            assert torch.allclose(torch.from_numpy(np.asarray(g.tokens[f, side], np.float32)), ref, atol=2e-3)
+    assert np.allclose(g.c2w[f], s["c2w"][t])
+    files = sorted(tm._bank_dir(model, ("synthetic/train", "synthetic/zs-wide")).iterdir())
+    mtimes = [p.stat().st_mtime_ns for p in files]
+    tm.encoder_bank(model, ("synthetic/train", "synthetic/zs-wide"), log=lambda *_: None)
+    assert [p.stat().st_mtime_ns for p in files] == mtimes
+    other = load_teacher(micro_teacher_file(ingested.parent / "other.safetensors", seed=1))
+    assert tm._bank_dir(other, ("synthetic/train",)) != tm._bank_dir(model, ("synthetic/train",))
+
+
+def _find(group, tokens):
+    """(frame, mirrored) of a pair member in the group; KeyError if it is not a cached frame."""
+    flat = np.asarray(group.tokens, np.float32)
+    for side in (0, 1):
+        hits = np.flatnonzero((flat[:, side] == tokens[None]).all(axis=(1, 2)))
+        if len(hits):
+            return int(hits[0]), bool(side)
+    raise KeyError("not a frame of the bank")
+
+
+def test_pairs_are_frames_of_one_sequence_with_their_true_relative_pose(ingested):
+    model = load_teacher(ingested)
+    cfg = _cfg(ingested, "unused", max_offset=3, still_share=0.2, backward_share=0.4)
+    bank = tm.encoder_bank(model, cfg.data, log=lambda *_: None)
+    seen = {"still": 0, "back": 0, "mirror": 0, "forward": 0}
+    for step in range(12):
+        b = tm.make_pairs(bank, cfg, step)
+        again = tm.make_pairs(bank, cfg, step)
+        assert all(torch.equal(b[k], again[k]) for k in b)  # deterministic in (seed, step)
+        group = next(g for g in bank.values() if g.grid == tuple(int(v) + 1 for v in b["pos"].max(0).values))
+        for i in range(cfg.pairs_per_step):
+            fa, ma = _find(group, b["ref"][i].numpy())
+            fb, mb = _find(group, b["view"][i].numpy())
+            assert ma == mb  # mirrored together
+            seq = np.searchsorted(group.starts, fa, side="right")
+            assert group.starts[seq - 1] <= fb < group.starts[seq]  # the same sequence
+            assert abs(fb - fa) <= cfg.max_offset
+            rel = rigid.invert(group.c2w[fa]) @ group.c2w[fb]
+            if ma:
+                rel = tm._FLIP @ rel @ tm._FLIP
+            assert np.allclose(b["rel_c2w"][i].numpy(), rel, atol=1e-5)
+            seen["still" if fa == fb else "back" if fb < fa else "forward"] += 1
+            seen["mirror"] += ma
+    assert all(seen.values())
+
+
+def test_the_pair_readout_reads_the_reference_and_trains_only_the_pair_path(ingested):
+    model = load_teacher(ingested, frozen=False)
+    model.requires_grad_(False)
+    for p in pair_path_parameters(model):
+        p.requires_grad_(True)
+    h, w, C = 2, 3, model.config.enc_dim
+    from fr3d_core.teacher.encoder import grid_positions
+
+    torch.manual_seed(0)
+    ref, view, pos = torch.randn(2, h * w, C), torch.randn(2, h * w, C), grid_positions(h, w)
+    z = pair_pose_token(model, ref, view, pos)
+    assert not torch.allclose(z, pair_pose_token(model, torch.randn(2, h * w, C), view, pos))
+    model.decode_pose(z)["pose_enc"].sum().backward()
+    got = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert got and all(n.startswith(PAIR_PATH) for n in got)
+    assert any(n.startswith("pose_retriever.read_blocks") for n in got)
+    assert any(n.startswith("dec_blocks_state") for n in got)  # the reference is read through the state stream
+
+
+def test_a_stopped_pair_stage_resumes_exactly_and_scores_each_checkpoint(ingested, tmp_path, monkeypatch):
+    full = tm.train_pair_stage(_cfg(ingested, tmp_path / "full"), **quiet)
+    real = tm.make_pairs
+
+    def stopped(bank, cfg, step):
+        if step == 3:
+            raise KeyboardInterrupt
+        return real(bank, cfg, step)
+
+    monkeypatch.setattr(tm, "make_pairs", stopped)
+    with pytest.raises(Interrupted, match="stopped after step 3 of 4"):
+        tm.train_pair_stage(_cfg(ingested, tmp_path / "resumed"), **quiet)
+    monkeypatch.setattr(tm, "make_pairs", real)
+    resumed = tm.train_pair_stage(_cfg(ingested, tmp_path / "resumed"), **quiet)
+    assert _same_weights(full["weights"], resumed["weights"])
+    rows = lambda r: [(x["step"], x["loss"]) for x in MetricsLog.read(Path(r) / "loss.csv")]  # noqa: E731
+    assert rows(full["run"]) == rows(resumed["run"])
+    val = MetricsLog.read(Path(full["run"]) / "val.csv")
+    assert [r["step"] for r in val] == ["0", "2", "4"] and all(r["corr_k1"] for r in val)
+    assert [r["step"] for r in MetricsLog.read(Path(resumed["run"]) / "val.csv")] == ["0", "2", "3", "4"]
+    # the encoder never moves: every token a store holds stays the init's
+    a, b = load_teacher(ingested).state_dict(), load_teacher(full["weights"]).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith(PAIR_PATH))
+    assert not all(torch.equal(a[k], b[k]) for k in a if k.startswith(PAIR_PATH))
