@@ -1,7 +1,9 @@
-"""``fr3d diagnose sensitivity|probe|curve``: where a student's token errors cost depth; what the tokens carry;
-how a run's held-out token loss and depth error moved over its checkpoints.
+"""``fr3d diagnose sensitivity|probe|curve|motion``: where a student's token errors cost depth; what the tokens
+carry; how a run's held-out token loss and depth error moved over its checkpoints; whether a teacher sees the
+camera move.
 
-The flags are :class:`pipeline.diagnose.DiagnoseConfig`'s fields."""
+The flags are :class:`pipeline.diagnose.DiagnoseConfig`'s fields (``motion``:
+:class:`pipeline.motion_diagnosis.MotionDiagnosisConfig`'s)."""
 
 from __future__ import annotations
 
@@ -44,20 +46,42 @@ def _run(args) -> int:
     return 0
 
 
+def _motion(args) -> int:
+    from pipeline import motion_diagnosis as MD
+    from pipeline.cli.config_args import config_from_args
+
+    cfg = config_from_args(MD.MotionDiagnosisConfig, args)
+    results = MD.diagnose_motion(cfg, log=print if args.verbose else (lambda *_: None))
+    print(MD.motion_markdown(results))
+    print(f"results: {cfg.out_path()}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline import diagnose
-    from pipeline.cli.config_args import add_config_arguments
+    from pipeline import motion_diagnosis as MD
+    from pipeline.cli.config_args import add_config_arguments, field_help
 
     p = sub.add_parser(
         "diagnose",
         help="diagnose a student: which token errors cost depth (sensitivity); what tokens carry (probe); "
-             "learning curves of a run (curve)",
+             "learning curves of a run (curve); whether a teacher sees the camera move (motion)",
         description=diagnose.__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("what", choices=["sensitivity", "probe", "curve"], help="which diagnosis")
-    add_config_arguments(p, diagnose.DiagnoseConfig)
-    p.add_argument("--out", default=None, help="CSV of the rows (default: $FR3D_CACHE/results/diagnose/; curve: "
-                   "curve-<split>.csv and .png in the run folder)")
-    p.add_argument("--verbose", action="store_true", help="a line per sequence")
-    p.set_defaults(func=_run)
+    which = p.add_subparsers(dest="what", required=True, metavar="{sensitivity,probe,curve,motion}")
+    for what in ("sensitivity", "probe", "curve"):
+        q = which.add_parser(what, help=f"the {what} diagnosis of a student (see above)",
+                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        add_config_arguments(q, diagnose.DiagnoseConfig)
+        q.add_argument("--out", default=None, help="CSV of the rows (default: $FR3D_CACHE/results/diagnose/; "
+                       "curve: curve-<split>.csv and .png in the run folder)")
+        q.add_argument("--verbose", action="store_true", help="a line per sequence")
+        q.set_defaults(func=_run)
+    q = which.add_parser("motion", help="whether a teacher sees the camera move: encoder probe, pair readout, "
+                         "fresh pairs through the recurrent path, whole sequences", description=MD.__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    q.add_argument("weights", metavar="WEIGHTS", help=field_help(MD.MotionDiagnosisConfig)["weights"])
+    add_config_arguments(q, MD.MotionDiagnosisConfig, skip=("weights",))
+    q.add_argument("--verbose", action="store_true", help="progress lines")
+    q.set_defaults(func=_motion)

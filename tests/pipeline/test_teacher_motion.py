@@ -143,3 +143,30 @@ def test_a_stopped_pair_stage_resumes_exactly_and_scores_each_checkpoint(ingeste
     a, b = load_teacher(ingested).state_dict(), load_teacher(full["weights"]).state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith(PAIR_PATH))
     assert not all(torch.equal(a[k], b[k]) for k in a if k.startswith(PAIR_PATH))
+
+
+def test_fresh_pairs_are_two_frame_windows_through_the_teachers_own_step(ingested):
+    from pipeline.motion_diagnosis import fresh_pair_steps
+
+    model = load_teacher(ingested)
+    (group,) = tm.encoder_bank(model, ("synthetic/val",), log=lambda *_: None).values()
+    pred, true = fresh_pair_steps(model, group, k=3)
+    table = load_manifest("synthetic", "val")
+    (s,) = [prepare_for_teacher(q, model.config.long_side) for q in load_sequences(table, dataset_root_of(table))]
+    assert len(pred) == len(s["rgb"]) - 3
+    for t in (0, len(pred) - 1):
+        x = torch.from_numpy(s["rgb"][[t, t + 3]]).float()[None] / 127.5 - 1
+        with torch.no_grad():
+            step = model(x)["camera_pose"][0, 1, :3, 3].norm()
+        assert float(step) == pytest.approx(pred[t], rel=2e-2, abs=1e-3)  # the bank's tokens are float16
+        assert true[t] == pytest.approx(np.linalg.norm(s["c2w"][t + 3][:3, 3] - s["c2w"][t][:3, 3]), rel=1e-5)
+
+
+def test_diagnose_motion_prints_the_figures_and_writes_them(ingested, capsys):
+    from pipeline.cli import main
+
+    assert main(["diagnose", "motion", str(ingested), "--probe-pairs", "256", "--no-sequences"]) == 0
+    out = capsys.readouterr().out
+    assert "fresh-pair corr k=1 / k=3" in out and "encoder probe R^2" in out
+    results = __import__("json").loads(Path(out.split("results: ")[1].strip()).read_text())
+    assert set(results["fresh"]) == {"k1", "k3"} and results["probe"]["pairs"] == 256
