@@ -41,7 +41,7 @@ from fr3d_core.losses.teacher import pair_pose_loss
 from fr3d_core.teacher.checkpoint import load_teacher, save_teacher, weights_sha256
 from fr3d_core.teacher.encoder import grid_positions
 from fr3d_core.teacher.model import Teacher
-from fr3d_core.teacher.pair import pair_path_parameters, pair_pose_token
+from fr3d_core.teacher.pair import PAIR_PATH, pair_path_parameters, pair_pose_token
 from pipeline import paths
 from pipeline.atomic import atomic_path, write_json
 from pipeline.devices import resolve_device
@@ -297,3 +297,220 @@ def train_pair_stage(cfg: PairStageConfig, progress: bool = True, log=print) -> 
         r = loop.train(state, run / "teacher.safetensors", progress, log)
         return {**r, "val": scores}
 
+
+
+# ----------------------------------------------------------------------------------- stage 2: recurrent
+
+
+@dataclass
+class RecurrentStageConfig:
+    """Settings of the recurrent stage: the pair-trained decoders learn to read the motion through the state.
+
+    The state decoder must now write the reference frame into the state, where the pair stage put it by hand. A
+    state of ``state_size`` tokens on a grid as wide as the image's (196 = 14 x 14: the first 126 tokens sit at
+    the 9 x 14 patch positions) gives it one token per patch at the positions the image decoder learnt to read,
+    as the official model's 768 state tokens outnumber its 672 patches."""
+
+    init: str  # pair-stage teacher weights
+    data: tuple[str, ...] = ("synthetic/motion-train", "synthetic/motion-wide", "synthetic/motion-12hz")
+    val: str = "synthetic/val"  # scored every checkpoint: fresh pairs and whole sequences, pose only
+    state_size: int | None = 196  # state tokens (None: the init's; a new size starts its register tokens afresh)
+    steps: int = 8000
+    frames_per_step: int = 160  # windows x window length
+    # the curriculum: from step window_steps[i] on, windows of window_lengths[i] frames, growing to the
+    # evaluation's sequence length so the pose memory never extrapolates past what it trained on
+    window_steps: tuple[int, ...] = (0, 1000, 2000, 3500, 5000)
+    window_lengths: tuple[int, ...] = (2, 4, 8, 16, 40)
+    chunk: int = 8  # frames between truncations of backpropagation (state and memory carried, gradient cut)
+    max_stride: int = 4  # frames between window frames drawn from 1..max_stride per window (speed varies 4x)
+    backward_share: float = 0.25  # windows played backwards
+    still_share: float = 0.2  # windows with a run of repeated frames (stop-and-go: zero motion)
+    flip: bool = True  # mirror half the windows
+    step_weight: float = 1.0  # frame-to-frame translation (m) and rotation-matrix L1
+    absolute_weight: float = 0.2  # pose relative to the window's first frame, as the pose head reports it
+    rotation_weight: float = 10.0  # quaternion L1 beside translation L1 in metres, in the absolute term
+    lr: float = 3e-4
+    min_lr_ratio: float = 0.05
+    warmup_steps: int = 200
+    weight_decay: float = 0.05
+    grad_clip: float = 1.0
+    seed: int = 0
+    log_every: int = 20
+    checkpoint_every: int = 250
+    keep_checkpoints: int = 2
+    threads: int | None = None
+    device: str = "cpu"
+    out: str | None = None
+
+    def __post_init__(self):
+        if len(self.window_steps) != len(self.window_lengths) or not self.window_steps or self.window_steps[0] != 0:
+            raise ValidationError("recurrent stage --window-steps/--window-lengths",
+                                  "need one length per first step, the first step 0")
+        if min(self.window_lengths) < 2:
+            raise ValidationError("recurrent stage --window-lengths", "windows need at least 2 frames")
+
+    def run_dir(self) -> Path:
+        root = Path(self.out) if self.out else paths.cache_root() / "teacher-motion"
+        return root / f"recurrent-{run_key(self)}"
+
+    def window_length(self, step: int) -> int:
+        return [n for first, n in zip(self.window_steps, self.window_lengths) if first <= step][-1]
+
+
+def make_windows(bank: dict[tuple[int, int], TokenGroup], cfg: RecurrentStageConfig, step: int) -> dict:
+    """The windows of ``step``, deterministic in (seed, step): one input size, ``frames_per_step // L`` windows of
+    the curriculum's length L, each with its own stride, direction, mirroring and maybe a stop."""
+    rng = np.random.default_rng([cfg.seed, step])
+    keys = sorted(bank)
+    frames = np.array([bank[k].starts[-1] for k in keys], dtype=np.float64)
+    g = bank[keys[rng.choice(len(keys), p=frames / frames.sum())]]
+    L = cfg.window_length(step)
+    B = max(1, cfg.frames_per_step // L)
+    lengths = g.lengths
+    seq = rng.choice(len(lengths), size=B, p=lengths / lengths.sum())
+    idx, mirror = [], (rng.random(B) < 0.5) if cfg.flip else np.zeros(B, bool)
+    for i in range(B):
+        n = int(lengths[seq[i]])
+        stride = int(min(rng.integers(1, cfg.max_stride + 1), max(1, (n - 1) // (L - 1))))
+        moves = np.ones(L - 1, dtype=np.int64)
+        if rng.random() < cfg.still_share:
+            j = int(rng.integers(0, L - 1))
+            moves[j : j + int(rng.integers(1, L - j))] = 0  # the car waits, then goes on from where it stood
+        offsets = stride * np.concatenate([[0], np.cumsum(moves)])
+        start = int(rng.integers(0, max(1, n - offsets[-1])))
+        f = g.starts[seq[i]] + np.minimum(start + offsets, n - 1)
+        if rng.random() < cfg.backward_share:
+            f = f[::-1]
+        idx.append(f)
+    idx = np.stack(idx)
+    rel = rigid.invert(g.c2w[idx[:, :1]]) @ g.c2w[idx]
+    rel = np.where(mirror[:, None, None, None], _FLIP @ rel @ _FLIP, rel)
+    side = np.broadcast_to(mirror.astype(np.int64)[:, None], idx.shape)
+    return {"tokens": torch.from_numpy(np.asarray(g.tokens[idx, side], dtype=np.float32)),
+            "rel_c2w": torch.from_numpy(rel).float(), "pos": grid_positions(*g.grid), "grid": g.grid}
+
+
+def recurrent_poses(model: Teacher, tokens: torch.Tensor, pos: torch.Tensor, grid: tuple[int, int],
+                    chunk: int | None = None) -> torch.Tensor:
+    """Pose tokens (B, L, D_dec) of windows of cached encoder tokens (B, L, N, C_enc) stepped through the teacher
+    from its initial state; the gradient is cut every ``chunk`` frames (None: never)."""
+    from fr3d_core.teacher.memory import PoseMemory
+    from fr3d_core.teacher.tokens import EncodedFrame
+
+    state, memory = model.init_state(tokens.shape[0])
+    poses = []
+    for t in range(tokens.shape[1]):
+        if chunk and t and t % chunk == 0:
+            state, memory = state.detach(), PoseMemory(memory.tokens.detach(), memory.primed)
+        out, state, memory = model.step(state, memory, EncodedFrame(tokens=tokens[:, t], pos=pos, grid=grid))
+        poses.append(out.pose)
+    return torch.stack(poses, dim=1)
+
+
+def window_loss(model: Teacher, batch: dict, cfg: RecurrentStageConfig, device: torch.device):
+    """Step (frame to frame) and absolute (to the window's first frame) pose losses of one batch of windows."""
+    from fr3d_core.losses.teacher import relative_motion_errors
+    from fr3d_core.teacher.heads import pose_to_matrix
+
+    z = recurrent_poses(model, batch["tokens"].to(device), batch["pos"].to(device), batch["grid"], cfg.chunk)
+    pose = model.decode_pose(z.flatten(0, 1))["pose_enc"]
+    gt = batch["rel_c2w"].to(device)
+    absolute, parts = pair_pose_loss(pose, gt.flatten(0, 1), cfg.rotation_weight)
+    rel_t, rel_r = relative_motion_errors(pose_to_matrix(pose).unflatten(0, z.shape[:2]), gt)
+    total = cfg.step_weight * (rel_t + rel_r) + cfg.absolute_weight * absolute
+    return total, {**parts, "loss": float(total.detach()), "abs": parts["loss"], "rel_t": float(rel_t.detach()),
+                   "rel_r": float(rel_r.detach())}
+
+
+@torch.no_grad()
+def score_sequences(model: Teacher, group: TokenGroup, device: torch.device, late_from: int = 16) -> dict:
+    """Whole sequences of cached tokens through the recurrent path: the correlation of decoded and true step
+    lengths over the split, and the median motion ratio of the steps before and from frame ``late_from``."""
+    from fr3d_core.metrics import length_ratio, step_lengths
+
+    was = model.training
+    model.eval()
+    pred, true, early, late = [], [], [], []
+    pos = grid_positions(*group.grid)
+    for s, e in zip(group.starts[:-1], group.starts[1:]):
+        tokens = torch.from_numpy(np.asarray(group.tokens[s:e, 0], dtype=np.float32))[None].to(device)
+        c2w = model.decode_pose(recurrent_poses(model, tokens, pos.to(device), group.grid)[0])["camera_pose"]
+        p, t = step_lengths(c2w.double().cpu().numpy()), step_lengths(group.c2w[s:e])
+        ratio = length_ratio(p, t)
+        pred.append(p), true.append(t), early.append(ratio[: late_from - 1]), late.append(ratio[late_from - 1 :])
+    model.train(was)
+    pred, true = np.concatenate(pred), np.concatenate(true)
+
+    def median(v):
+        v = np.concatenate(v)
+        return float(np.nanmedian(v)) if np.isfinite(v).any() else float("nan")
+
+    corr = float(np.corrcoef(pred, true)[0, 1]) if pred.std() > 0 and true.std() > 0 else float("nan")
+    return {"corr": corr, "ratio_early": median(early), "ratio_late": median(late)}
+
+
+RECURRENT_METRICS = MetricsSpec(desc="teacher-recurrent", title="teacher recurrent stage", digits=5,
+                                columns=("loss", "rel_t", "rel_r", "abs", "pose_t", "pose_q", "step_err", "grad_norm"),
+                                plot=("loss", "rel_t", "pose_t"), bar=(("loss", "loss"), ("rel_t", "rel_t")))
+RECURRENT_VAL = ("step", "fresh_k1", "fresh_k3", "seq_corr", "ratio_early", "ratio_late")
+
+
+def recurrent_teacher(cfg: RecurrentStageConfig) -> Teacher:
+    """The init's teacher, with a fresh state of ``cfg.state_size`` tokens where that differs from the init's."""
+    model = load_teacher(cfg.init, frozen=False)
+    if cfg.state_size is None or cfg.state_size == model.config.state_size:
+        return model
+    seed_rngs(cfg.seed)
+    fresh = Teacher(dataclasses.replace(model.config, state_size=cfg.state_size))
+    kept = {k: v for k, v in model.state_dict().items() if not k.startswith("register_tokens")}
+    fresh.load_state_dict(kept, strict=False)
+    return fresh
+
+
+def train_recurrent_stage(cfg: RecurrentStageConfig, progress: bool = True, log=print) -> dict:
+    """Train (or resume) the recurrent stage; returns the run folder, the weights and the last val scores."""
+    from pipeline.motion_diagnosis import fresh_pair_steps
+
+    device = resolve_device(cfg.device)
+    run = cfg.run_dir()
+    run.mkdir(parents=True, exist_ok=True)
+    configure_torch(cfg.threads)
+    with hold_lock(run, "teacher recurrent stage"):
+        write_json(run / "config.json", asdict(cfg))
+        seed_rngs(cfg.seed)
+        model = recurrent_teacher(cfg).to(device)
+        model.requires_grad_(False)
+        trainable = [p for n, p in model.named_parameters() if n.startswith((*PAIR_PATH_RECURRENT,))]
+        for p in trainable:
+            p.requires_grad_(True)
+        opt = torch.optim.AdamW(trainable, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
+        state = resume_checkpoint(run, lambda p: model.load_state_dict(load_teacher(p).state_dict()), opt, log)
+        bank = encoder_bank(model, cfg.data, log)
+        (val_group,) = encoder_bank(model, (cfg.val,), log).values()
+        val_log = MetricsLog(run / "val.csv", RECURRENT_VAL, int(state.get("step", 0)))
+        scores: dict = {}
+
+        def score(step: int) -> None:
+            was = model.training
+            model.eval()
+            fresh = {k: np.corrcoef(*fresh_pair_steps(model, val_group, k))[0, 1] for k in (1, 3)}
+            model.train(was)
+            seq = score_sequences(model, val_group, device)
+            scores.update(step=step, fresh_k1=float(fresh[1]), fresh_k3=float(fresh[3]), seq_corr=seq["corr"],
+                          ratio_early=seq["ratio_early"], ratio_late=seq["ratio_late"])
+            val_log.append({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in scores.items()})
+            log(f"val at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items() if k != "step"))
+
+        start = int(state.get("step", 0))
+        if not any(int(r["step"]) == start for r in MetricsLog.read(run / "val.csv")):
+            score(start)
+        loop = TrainingLoop(cfg, run, model, opt, make_batch=lambda step: [make_windows(bank, cfg, step)],
+                            micro_loss=lambda b: window_loss(model, b, cfg, device),
+                            write_model=lambda p: save_teacher(model, p), metrics=RECURRENT_METRICS, prefetch=1,
+                            on_checkpoint=score)
+        r = loop.train(state, run / "teacher.safetensors", progress, log)
+        return {**r, "val": scores}
+
+
+# The recurrent stage also trains the state's register tokens (the pair stage had no state of its own).
+PAIR_PATH_RECURRENT = (*PAIR_PATH, "register_tokens")

@@ -28,6 +28,15 @@ def _pairs(args) -> int:
     return 0
 
 
+def _recurrent(args) -> int:
+    from pipeline.cli.config_args import config_from_args
+    from pipeline.teacher_motion import RecurrentStageConfig, train_recurrent_stage
+
+    r = train_recurrent_stage(config_from_args(RecurrentStageConfig, args), progress=not args.no_progress)
+    print(f"teacher weights: {r['weights']} (run folder {r['run']}); val: {r['val']}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.cli.config_args import add_config_arguments
     from pipeline.cli.teacher import register_eval_teacher
@@ -48,7 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_train)
     register_eval_teacher(sub)
 
-    from pipeline.teacher_motion import PairStageConfig
+    from pipeline.teacher_motion import PairStageConfig, RecurrentStageConfig
 
     p = sub.add_parser(
         "train-teacher-pairs",
@@ -62,3 +71,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_arguments(p, PairStageConfig)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_pairs)
+
+    p = sub.add_parser(
+        "train-teacher-recurrent",
+        help="motion curriculum, stage 2: the pair-trained decoders read the motion through the state",
+        description="Windows of cached encoder tokens stepped through the teacher (state and pose memory "
+        "carried, backpropagation truncated every --chunk frames), growing from 2 frames to the evaluation's "
+        "length; random strides, backwards and stop-and-go windows; frame-to-frame and absolute pose losses. "
+        "Run folder <out>/recurrent-<key>; rerunning the same command resumes. Every checkpoint scores fresh "
+        "val pairs and whole val sequences (val.csv).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("init", metavar="PAIR_WEIGHTS", help="the pair stage's teacher weights")
+    add_config_arguments(p, RecurrentStageConfig, skip=("init",))
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_recurrent)

@@ -170,3 +170,75 @@ def test_diagnose_motion_prints_the_figures_and_writes_them(ingested, capsys):
     assert "fresh-pair corr k=1 / k=3" in out and "encoder probe R^2" in out
     results = __import__("json").loads(Path(out.split("results: ")[1].strip()).read_text())
     assert set(results["fresh"]) == {"k1", "k3"} and results["probe"]["pairs"] == 256
+
+
+def _rcfg(init, out, **kw):
+    base = {"init": str(init), "data": ("synthetic/train", "synthetic/zs-wide"), "steps": 4, "frames_per_step": 8,
+            "window_steps": (0, 2), "window_lengths": (2, 4), "state_size": 24, "chunk": 2, "warmup_steps": 1,
+            "log_every": 1, "checkpoint_every": 2, "out": str(out), "lr": 3e-3}
+    return tm.RecurrentStageConfig(**{**base, **kw})
+
+
+def test_windows_follow_the_curriculum_with_strides_stops_directions_and_mirrors(ingested):
+    model = load_teacher(ingested)
+    cfg = _rcfg(ingested, "unused", window_steps=(0, 10), window_lengths=(3, 6), still_share=0.5, max_stride=3)
+    bank = tm.encoder_bank(model, cfg.data, log=lambda *_: None)
+    seen = {"stride": set(), "still": 0, "back": 0, "mirror": 0}
+    for step in range(20):
+        b = tm.make_windows(bank, cfg, step)
+        B, L = b["tokens"].shape[:2]
+        assert L == (3 if step < 10 else 6) and B == cfg.frames_per_step // L
+        group = bank[b["grid"]]
+        for i in range(B):
+            found = [_find(group, b["tokens"][i, t].numpy()) for t in range(L)]
+            f, m = np.array([x[0] for x in found]), {x[1] for x in found}
+            assert len(m) == 1  # a window is mirrored whole or not at all
+            steps = np.diff(f)
+            direction = np.sign(steps[steps != 0])
+            assert len(set(direction)) <= 1  # one direction per window
+            seen["stride"].update(np.abs(steps[steps != 0]).tolist())
+            seen["still"] += bool((steps == 0).any())
+            seen["back"] += bool((direction < 0).any())
+            seen["mirror"] += m.pop()
+            rel = rigid.invert(group.c2w[f[0]]) @ group.c2w[f]
+            if found[0][1]:
+                rel = tm._FLIP @ rel @ tm._FLIP
+            assert np.allclose(b["rel_c2w"][i].numpy(), rel, atol=1e-5)
+    assert seen["stride"] >= {1, 2, 3} and seen["still"] and seen["back"] and seen["mirror"]
+
+
+def test_the_recurrent_path_on_cached_tokens_is_the_teachers_forward(ingested):
+    model = load_teacher(ingested)
+    table = load_manifest("synthetic", "train")
+    s = prepare_for_teacher(load_sequences(table, dataset_root_of(table))[0], model.config.long_side)
+    x = torch.from_numpy(s["rgb"][:5]).float()[None] / 127.5 - 1
+    with torch.no_grad():
+        want = model(x)["pose_enc"][0]
+        enc = model.encode(x[0])
+        for chunk in (None, 2):  # truncating the gradient changes no value
+            z = tm.recurrent_poses(model, enc.tokens[None], enc.pos, enc.grid, chunk)
+            assert torch.allclose(model.decode_pose(z[0])["pose_enc"], want, atol=1e-5)
+
+
+def test_the_recurrent_stage_grows_a_state_of_its_own_and_resumes_exactly(ingested, tmp_path, monkeypatch):
+    full = tm.train_recurrent_stage(_rcfg(ingested, tmp_path / "full"), **quiet)
+    trained = load_teacher(full["weights"])
+    assert trained.config.state_size == 24 and trained.register_tokens.weight.shape[0] == 24
+    real = tm.make_windows
+
+    def stopped(bank, cfg, step):
+        if step == 3:
+            raise KeyboardInterrupt
+        return real(bank, cfg, step)
+
+    monkeypatch.setattr(tm, "make_windows", stopped)
+    with pytest.raises(Interrupted, match="stopped after step 3 of 4"):
+        tm.train_recurrent_stage(_rcfg(ingested, tmp_path / "resumed"), **quiet)
+    monkeypatch.setattr(tm, "make_windows", real)
+    resumed = tm.train_recurrent_stage(_rcfg(ingested, tmp_path / "resumed"), **quiet)
+    assert _same_weights(full["weights"], resumed["weights"])
+    val = MetricsLog.read(Path(full["run"]) / "val.csv")
+    assert [r["step"] for r in val] == ["0", "2", "4"] and all(r["fresh_k1"] and r["seq_corr"] for r in val)
+    init = load_teacher(ingested).state_dict()
+    encoder = [k for k in init if k.startswith(("patch_embed.", "enc_blocks.", "enc_norm."))]
+    assert all(torch.equal(init[k], trained.state_dict()[k]) for k in encoder)
