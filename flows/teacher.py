@@ -40,6 +40,7 @@ def train_teacher_flow(
     prompt_views: int = _D.prompt_views,
     prompt_weight: float = _D.prompt_weight,
     ray_path_only: bool = _D.ray_path_only,
+    freeze_encoder: bool = _D.freeze_encoder,
     evaluate: bool = True,
 ) -> dict:
     cfg = config_of(TeacherTrainConfig, locals())

@@ -40,7 +40,7 @@ from fr3d_core import rigid
 from fr3d_core.losses.teacher import pair_pose_loss
 from fr3d_core.teacher.checkpoint import load_teacher, save_teacher, weights_sha256
 from fr3d_core.teacher.encoder import grid_positions
-from fr3d_core.teacher.model import Teacher
+from fr3d_core.teacher.model import IMAGE_ENCODER, Teacher
 from fr3d_core.teacher.pair import PAIR_PATH, pair_path_parameters, pair_pose_token
 from pipeline import paths
 from pipeline.atomic import atomic_path, write_json
@@ -53,7 +53,6 @@ from pipeline.training_run import MetricsLog, MetricsSpec, TrainingLoop, configu
 # Bumped when the bank's layout or the way its tokens are computed changes (it is part of the bank's key).
 BANK_VERSION = "1"
 _FLIP = np.diag([-1.0, 1.0, 1.0, 1.0])
-_ENCODER = ("patch_embed.", "enc_blocks.", "enc_norm.")
 
 
 @dataclass
@@ -132,7 +131,7 @@ class TokenGroup:
 
 def encoder_hash(model: Teacher) -> str:
     """Hash of the image encoder's weights alone: what the bank's tokens depend on."""
-    return weights_sha256({k: v for k, v in model.state_dict().items() if k.startswith(_ENCODER)})
+    return weights_sha256({k: v for k, v in model.state_dict().items() if k.startswith(IMAGE_ENCODER)})
 
 
 def _bank_dir(model: Teacher, specs: tuple[str, ...]) -> Path:
@@ -165,7 +164,10 @@ def encoder_bank(model: Teacher, specs: tuple[str, ...], log=print) -> dict[tupl
         for spec in specs:
             dataset, split = spec.split("/", 1)
             table = load_manifest(dataset, split)
-            for s in load_sequences(table, dataset_root_of(table), depth=False):
+            seqs = load_sequences(table, dataset_root_of(table), depth=False)
+            for i, s in enumerate(seqs):
+                if i % 50 == 0:
+                    log(f"encoding {spec}: sequence {i + 1} of {len(seqs)} ({time.perf_counter() - t0:.0f} s so far)")
                 p = prepare_for_teacher(s, model.config.long_side)
                 h, w = (d // model.config.patch_size for d in p["rgb"].shape[-2:])
                 g = groups.setdefault((h, w), {"tokens": [], "c2w": []})

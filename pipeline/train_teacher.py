@@ -88,6 +88,9 @@ class TeacherTrainConfig:
     # train the ray-map encoder alone, every other weight frozen (needs `init` and `prompt_views`): the image
     # path, so every token a store holds, stays bit for bit the init's; the image views are then not scored
     ray_path_only: bool = False
+    # keep the image encoder's weights (as CUT3R trains, freeze='encoder'): the motion curriculum's earlier stages
+    # trained on its cached tokens, and the stores' encoder channels stay the init's
+    freeze_encoder: bool = False
 
     def __post_init__(self):
         if self.ray_path_only and not (self.init and self.prompt_views > 0):
@@ -117,6 +120,8 @@ def run_key(cfg: TeacherTrainConfig) -> str:
     if not cfg.prompt_views:  # runs from before the ray-map path could be trained keep their keys
         for k in ("prompt_views", "prompt_weight", "ray_path_only"):
             d.pop(k)
+    if not cfg.freeze_encoder:  # nor do runs from before the encoder could be kept
+        d.pop("freeze_encoder")
     d["init"] = teacher_identity(cfg.init).sha256 if cfg.init else None
     d["data"] = [[spec, manifest_fingerprint(*spec.split("/", 1))] for spec in cfg.data]
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
@@ -277,6 +282,9 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
             model.requires_grad_(False)
             for p in model.ray_path_parameters():
                 p.requires_grad_(True)
+        if cfg.freeze_encoder:
+            for p in model.image_encoder_parameters():
+                p.requires_grad_(False)
         opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
         state = resume_checkpoint(run, lambda p: model.load_state_dict(load_teacher(p).state_dict()), opt, log)
         if state.get("step", 0) >= cfg.steps:

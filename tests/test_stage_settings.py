@@ -85,8 +85,17 @@ STAGES = [
     Stage("evaluate", "pipeline.evaluate:EvalConfig", "evaluate", "flows.evaluate:evaluate_rollouts_flow",
           cli_extra=DISPLAY),
     # No flow of its own: a diagnosis is read at a terminal. what: which diagnosis; out: where its rows go
-    Stage("diagnose", "pipeline.diagnose:DiagnoseConfig", "diagnose", None, argv=("probe",),
-          cli_extra=frozenset({"what", "out", "verbose"})),
+    Stage("diagnose", "pipeline.diagnose:DiagnoseConfig", "diagnose probe", None,
+          cli_extra=frozenset({"out", "verbose"})),
+    Stage("diagnose-motion", "pipeline.motion_diagnosis:MotionDiagnosisConfig", "diagnose motion", None,
+          argv=("teacher.safetensors",), argv_fields={"weights": "teacher.safetensors"},
+          cli_extra=frozenset({"verbose"})),
+    # No flows of their own yet: the curriculum's stages are hours-long runs started at a terminal (make
+    # teacher-pairs), each resumed by its own command.
+    Stage("train-teacher-pairs", "pipeline.teacher_motion:PairStageConfig", "train-teacher-pairs", None,
+          cli_extra=DISPLAY),
+    Stage("train-teacher-recurrent", "pipeline.teacher_motion:RecurrentStageConfig", "train-teacher-recurrent",
+          None, argv=("pairs.safetensors",), argv_fields={"init": "pairs.safetensors"}, cli_extra=DISPLAY),
     # No flow of its own: an export is one window's files for a viewer, made at a terminal or in a notebook.
     Stage("export", "pipeline.export:ExportConfig", "export", None),
     # No flow of its own: the train-teacher flow scores the teacher it has just trained.
