@@ -31,6 +31,8 @@ from fr3d_core.teacher.tokens import EncodedFrame, FrameTokens
 
 # parameter-name prefixes of the ray-map encoder (the readout of a query camera, CUT3R-Prompt's path)
 RAY_PATH = ("patch_embed_ray_map.", "enc_blocks_ray_map.", "enc_norm_ray_map.")
+# parameter-name prefixes of the image encoder (what CUT3R trains frozen, freeze='encoder')
+IMAGE_ENCODER = ("patch_embed.", "enc_blocks.", "enc_norm.")
 
 
 class Teacher(nn.Module):
@@ -284,6 +286,10 @@ class Teacher(nn.Module):
     def ray_path_parameters(self) -> list[nn.Parameter]:
         """The ray-map encoder's weights: all that CUT3R-Prompt's readout has that the image path has not."""
         return [p for n, p in self.named_parameters() if n.startswith(RAY_PATH)]
+
+    def image_encoder_parameters(self) -> list[nn.Parameter]:
+        """The image encoder's weights: all that a frame's tokens depend on before the state is read."""
+        return [p for n, p in self.named_parameters() if n.startswith(IMAGE_ENCODER)]
 
     def freeze(self) -> Teacher:
         """Frozen-teacher mode: eval() and no gradients. Returns self."""
