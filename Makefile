@@ -14,7 +14,7 @@ export PREFECT_SERVER_UI_ENABLED := false
 export PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW := ignore
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 90
 
-.PHONY: venv demo test lint bench lock render ingest train train-long teacher-pairs eval eval-zeroshot reproduce clean-cache serve serve-stop
+.PHONY: venv demo test lint bench lock render ingest train train-long teacher-data teacher-pairs teacher-curriculum eval eval-zeroshot reproduce clean-cache serve serve-stop
 
 # The torch that CI tests; pyproject.toml allows a range (a user's own CUDA build), the lock pins this one.
 TORCH     := 2.13.0
@@ -53,13 +53,20 @@ reproduce: $(STAMP)
 	$(FR3D) extract --splits train extra-train val zs-wide zs-12hz
 	$(FR3D) ship-students --seed 0
 
-# The teacher's motion curriculum, stage 1 (hours on 2 cores; resumable: rerun the same command). Keep its data and
-# runs outside the work tree, e.g. FR3D_DATA=$$HOME/fr3d-data FR3D_CACHE=$$HOME/fr3d-cache nohup make teacher-pairs &
-teacher-pairs: $(STAMP)
+# The teacher's motion curriculum (pipeline/teacher_curriculum.py: pairs, recurrent, joint; many hours on 2 cores;
+# resumable: rerun the same command). Keep its data and runs outside the work tree, e.g.
+#   FR3D_DATA=$$HOME/fr3d-data FR3D_CACHE=$$HOME/fr3d-cache nohup make teacher-curriculum > curriculum.log 2>&1 &
+# teacher-pairs: stage 1 alone (the same run as the curriculum's stage 1).
+teacher-data: $(STAMP)
 	$(FR3D) render --world teacher-motion --no-progress
 	$(FR3D) render --world default --no-progress
 	$(FR3D) ingest --dataset synthetic
+
+teacher-pairs: teacher-data
 	$(FR3D) train-teacher-pairs --steps 8000 --no-progress
+
+teacher-curriculum: teacher-data
+	$(FR3D) train-teacher-curriculum --no-progress
 
 eval: $(STAMP)
 	$(FR3D) evaluate --splits val --tag val

@@ -52,6 +52,8 @@ from pipeline.training_run import MetricsLog, MetricsSpec, TrainingLoop, configu
 
 # Bumped when the bank's layout or the way its tokens are computed changes (it is part of the bank's key).
 BANK_VERSION = "1"
+# The teacher-motion world's splits (fr3d render --world teacher-motion): what the curriculum trains on.
+MOTION_DATA = ("synthetic/motion-train", "synthetic/motion-wide", "synthetic/motion-12hz")
 _FLIP = np.diag([-1.0, 1.0, 1.0, 1.0])
 
 
@@ -60,7 +62,7 @@ class PairStageConfig:
     """Settings of the pair stage."""
 
     init: str = "weights/cut3r-tiny-synthetic.safetensors"  # teacher whose encoder is frozen and whose decoders start
-    data: tuple[str, ...] = ("synthetic/motion-train", "synthetic/motion-wide", "synthetic/motion-12hz")
+    data: tuple[str, ...] = MOTION_DATA  # ingested dataset/split manifests
     val: str = "synthetic/val"  # dataset/split scored every checkpoint on fresh pairs at k = 1 and 3
     steps: int = 8000  # optimisation steps
     pairs_per_step: int = 64  # pairs per step, all of one input size
@@ -258,6 +260,16 @@ METRICS = MetricsSpec(desc="teacher-pairs", title="teacher pair stage", digits=5
 VAL_FIELDS = ("step", "corr_k1", "corr_k3", "step_err_k1", "step_err_k3")
 
 
+def _finished(run: Path, steps: int, state: dict, log) -> dict | None:
+    """The result of a run that has trained all its steps and written its weights (None: not finished)."""
+    final = run / "teacher.safetensors"
+    if int(state.get("step", 0)) < steps or not final.is_file():
+        return None
+    log(f"already trained ({run})")
+    rows = MetricsLog.read(run / "val.csv")
+    return {"run": str(run), "weights": str(final), "steps": steps, "val": rows[-1] if rows else {}}
+
+
 def train_pair_stage(cfg: PairStageConfig, progress: bool = True, log=print) -> dict:
     """Train (or resume) the pair stage; returns the run folder, the weights and the last val scores."""
     device = resolve_device(cfg.device)
@@ -274,6 +286,8 @@ def train_pair_stage(cfg: PairStageConfig, progress: bool = True, log=print) -> 
             p.requires_grad_(True)
         opt = torch.optim.AdamW(trainable, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
         state = resume_checkpoint(run, lambda p: model.load_state_dict(load_teacher(p).state_dict()), opt, log)
+        if (done := _finished(run, cfg.steps, state, log)) is not None:
+            return done
         bank = encoder_bank(model, cfg.data, log)
         val_group = next(iter(encoder_bank(model, (cfg.val,), log).values()))
         val = {k: val_pairs(val_group, k) for k in (1, 3)}
@@ -314,7 +328,7 @@ class RecurrentStageConfig:
     as the official model's 768 state tokens outnumber its 672 patches."""
 
     init: str  # pair-stage teacher weights
-    data: tuple[str, ...] = ("synthetic/motion-train", "synthetic/motion-wide", "synthetic/motion-12hz")
+    data: tuple[str, ...] = MOTION_DATA  # ingested dataset/split manifests
     val: str = "synthetic/val"  # scored every checkpoint: fresh pairs and whole sequences, pose only
     state_size: int | None = 196  # state tokens (None: the init's; a new size starts its register tokens afresh)
     steps: int = 8000
@@ -487,6 +501,8 @@ def train_recurrent_stage(cfg: RecurrentStageConfig, progress: bool = True, log=
             p.requires_grad_(True)
         opt = torch.optim.AdamW(trainable, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
         state = resume_checkpoint(run, lambda p: model.load_state_dict(load_teacher(p).state_dict()), opt, log)
+        if (done := _finished(run, cfg.steps, state, log)) is not None:
+            return done
         bank = encoder_bank(model, cfg.data, log)
         (val_group,) = encoder_bank(model, (cfg.val,), log).values()
         val_log = MetricsLog(run / "val.csv", RECURRENT_VAL, int(state.get("step", 0)))

@@ -96,8 +96,13 @@ STAGES = [
           cli_extra=DISPLAY),
     Stage("train-teacher-recurrent", "pipeline.teacher_motion:RecurrentStageConfig", "train-teacher-recurrent",
           None, argv=("pairs.safetensors",), argv_fields={"init": "pairs.safetensors"}, cli_extra=DISPLAY),
+    Stage("train-teacher-curriculum", "pipeline.teacher_curriculum:CurriculumConfig", "train-teacher-curriculum",
+          None, cli_extra=DISPLAY),
     # No flow of its own: an export is one window's files for a viewer, made at a terminal or in a notebook.
     Stage("export", "pipeline.export:ExportConfig", "export", None),
+    # No flow of its own: a forecast of one clip is made at a terminal. input: the positional INPUT
+    Stage("forecast", "pipeline.forecast:ForecastConfig", "forecast", None, argv=("clip",),
+          argv_fields={"input": "clip"}, cli_extra=frozenset({"no_progress"})),
     # No flow of its own: the train-teacher flow scores the teacher it has just trained.
     Stage("eval-teacher", "pipeline.eval_teacher:EvalTeacherConfig", "eval-teacher", None,
           argv=("teacher.safetensors",), argv_fields={"weights": "teacher.safetensors"}),

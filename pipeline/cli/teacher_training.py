@@ -37,6 +37,15 @@ def _recurrent(args) -> int:
     return 0
 
 
+def _curriculum(args) -> int:
+    from pipeline.cli.config_args import config_from_args
+    from pipeline.teacher_curriculum import CurriculumConfig, run_curriculum
+
+    r = run_curriculum(config_from_args(CurriculumConfig, args), progress=not args.no_progress)
+    print(f"teacher weights: {r['weights']}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.cli.config_args import add_config_arguments
     from pipeline.cli.teacher import register_eval_teacher
@@ -86,3 +95,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_arguments(p, RecurrentStageConfig, skip=("init",))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_recurrent)
+
+    from pipeline import teacher_curriculum
+    from pipeline.teacher_curriculum import CurriculumConfig
+
+    p = sub.add_parser(
+        "train-teacher-curriculum",
+        help="the teacher's motion curriculum: pairs, recurrent, joint, each resumed where it stopped",
+        description=teacher_curriculum.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_config_arguments(p, CurriculumConfig)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_curriculum)

@@ -242,3 +242,25 @@ def test_the_recurrent_stage_grows_a_state_of_its_own_and_resumes_exactly(ingest
     init = load_teacher(ingested).state_dict()
     encoder = [k for k in init if k.startswith(("patch_embed.", "enc_blocks.", "enc_norm."))]
     assert all(torch.equal(init[k], trained.state_dict()[k]) for k in encoder)
+
+
+def test_the_curriculum_runs_its_stages_in_order_and_a_rerun_resumes_nothing(ingested, tmp_path):
+    from pipeline.teacher_curriculum import CurriculumConfig, run_curriculum
+
+    cfg = CurriculumConfig(init=str(ingested), data=("synthetic/train",), pair_steps=2, recurrent_steps=2,
+                           joint_steps=2, joint_data=("synthetic/train",), out=str(tmp_path / "runs"))
+    lines = []
+    r = run_curriculum(cfg, progress=False, log=lines.append)
+    assert [line.split(" done")[0] for line in lines if " done: " in line] == [
+        "stage 1 (pairs)", "stage 2 (recurrent)", "stage 3 (joint)"]
+    assert r["recurrent"]["run"].startswith(str(tmp_path / "runs" / "recurrent-"))
+    init, final = load_teacher(ingested).state_dict(), load_teacher(r["weights"]).state_dict()
+    assert final["register_tokens.weight"].shape[0] == 196  # the recurrent stage's state
+    assert all(torch.equal(init[k], final[k]) for k in init if k.startswith(("patch_embed.", "enc_blocks.", "enc_norm.")))
+    lines.clear()
+    stages = [p for p in (tmp_path / "runs").rglob("*.safetensors") if "joint" not in p.parts]
+    stamps = [p.stat().st_mtime_ns for p in stages]
+    again = run_curriculum(cfg, progress=False, log=lines.append)
+    assert again["weights"] == r["weights"] and sum(line.startswith("already trained") for line in lines) == 3
+    assert [p.stat().st_mtime_ns for p in stages] == stamps  # stages 1 and 2 wrote nothing
+    assert _same_weights(again["weights"], r["weights"])

@@ -1,0 +1,69 @@
+"""The teacher's motion curriculum, every stage in order, each resumed where it stopped (CroCo -> DUSt3R -> CUT3R).
+
+1. pairs (:func:`pipeline.teacher_motion.train_pair_stage`): the decoders learn to match two views, DUSt3R-style,
+   on cached encoder tokens, pose only;
+2. recurrent (:func:`pipeline.teacher_motion.train_recurrent_stage`): the same decoders read the motion through
+   the state, on windows growing to the evaluation's length, pose only;
+3. joint (:func:`pipeline.train_teacher.train_teacher`): every head on images (pointmaps, depth, pose, RGB and
+   the ray-map readout), the encoder still frozen, windows up to 40 frames.
+
+Each stage's run folder is keyed by its config and its init's weights, so rerunning the same command after a
+kill skips the finished stages and resumes the running one. ``fr3d train-teacher-curriculum`` runs it;
+``make teacher-curriculum`` renders and ingests its data first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from fr3d_core.losses.teacher import TeacherLossWeights
+from pipeline import paths
+from pipeline.teacher_motion import MOTION_DATA, PairStageConfig, RecurrentStageConfig, train_pair_stage, train_recurrent_stage
+from pipeline.train_teacher import TeacherTrainConfig, train_teacher
+
+
+@dataclass
+class CurriculumConfig:
+    """What differs between curricula; everything else is each stage's default."""
+
+    init: str = PairStageConfig.init  # teacher whose encoder is kept and whose decoders start stage 1
+    data: tuple[str, ...] = MOTION_DATA  # stages 1 and 2's ingested dataset/split manifests
+    val: str = PairStageConfig.val  # stages 1 and 2's val split
+    pair_steps: int = PairStageConfig.steps  # stage 1 steps (64 pairs each)
+    recurrent_steps: int = 8000  # stage 2 steps (160 frames each)
+    joint_steps: int = 1500  # stage 3 steps (40 frames each)
+    joint_data: tuple[str, ...] = (*MOTION_DATA, "synthetic/train")  # stage 3's ingested dataset/split manifests
+    seed: int = 0
+    threads: int | None = None
+    device: str = "cpu"
+    out: str | None = None  # where the stages' run folders go (None: $FR3D_CACHE/teacher-motion)
+
+    def pair(self) -> PairStageConfig:
+        return PairStageConfig(init=self.init, data=self.data, val=self.val, steps=self.pair_steps, seed=self.seed,
+                               threads=self.threads, device=self.device, out=self.out)
+
+    def recurrent(self, init: str) -> RecurrentStageConfig:
+        return RecurrentStageConfig(init=init, data=self.data, val=self.val, steps=self.recurrent_steps,
+                                    seed=self.seed, threads=self.threads, device=self.device, out=self.out)
+
+    def joint(self, init: str) -> TeacherTrainConfig:
+        return TeacherTrainConfig(
+            init=init, data=self.joint_data, steps=self.joint_steps, frames_per_step=40, window_lengths=(8, 16, 40),
+            lr=2e-4, warmup_steps=50, freeze_encoder=True, prompt_views=2, seed=self.seed, checkpoint_every=50,
+            threads=self.threads, device=self.device,
+            out=str((Path(self.out) if self.out else paths.cache_root() / "teacher-motion") / "joint"),
+            # the frame-to-frame terms keep what stages 1-2 taught while the pointmap heads adapt to the decoders
+            loss=TeacherLossWeights(pose_rel_t=2.0, pose_rel_r=1.0),
+        )
+
+
+def run_curriculum(cfg: CurriculumConfig, progress: bool = True, log=print) -> dict:
+    """Run (or resume) the three stages in order; returns each stage's result and the final weights."""
+    pair = train_pair_stage(cfg.pair(), progress, log)
+    log(f"stage 1 (pairs) done: {pair['weights']}")
+    recurrent = train_recurrent_stage(cfg.recurrent(pair["weights"]), progress, log)
+    log(f"stage 2 (recurrent) done: {recurrent['weights']}")
+    joint = train_teacher(cfg.joint(recurrent["weights"]), progress, log)
+    log(f"stage 3 (joint) done: {joint['weights']}")
+    return {"pairs": pair, "recurrent": recurrent, "joint": joint, "weights": joint["weights"]}
