@@ -2,7 +2,8 @@
 
 Principal point fixed at (W // 2, H // 2), fx = fy = f. Minimises sum_i |p_i - f a_i| over pixels, with
 p_i the centred integer pixel coordinates and a_i = (X/Z, Y/Z), by Weiszfeld-style iteratively
-reweighted least squares.
+reweighted least squares. A negative solution (rays pointing away from their pixels) is clipped to 0, as the
+official post-processing does (``min_focal`` 0).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ def estimate_focal(pts3d: Tensor, iters: int = 10) -> Tensor:
         iters: reweighting iterations after the least-squares start.
 
     Returns:
-        (B,) float32 focal lengths.
+        (B,) float32 focal lengths, >= 0.
     """
     B, H, W, _ = pts3d.shape
     pts3d = pts3d.float().reshape(B, H * W, 3)
@@ -39,7 +40,7 @@ def estimate_focal(pts3d: Tensor, iters: int = 10) -> Tensor:
         f = focal[:, None]
         weight = torch.hypot(px - f * ax, py - f * ay).clamp(min=1e-8).reciprocal()
         focal = (weight * a_p).mean(1) / (weight * a_a).mean(1)
-    return focal
+    return focal.clamp(min=0)
 
 
 def intrinsics_from_focal(focal: Tensor, height: int, width: int) -> Tensor:

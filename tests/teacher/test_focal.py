@@ -40,3 +40,11 @@ def test_robust_to_outliers_and_zero_depth():
 def test_intrinsics_layout():
     K = intrinsics_from_focal(torch.tensor([250.0]), 144, 225)
     torch.testing.assert_close(K[0], torch.tensor([[250.0, 0, 112], [0, 250.0, 72], [0, 0, 1]]))
+
+
+def test_rays_pointing_away_from_their_pixels_give_zero_not_a_negative_focal():
+    """Upstream clips at 0 (``min_focal`` 0): a mirrored pointmap would otherwise give f = -300."""
+    torch.manual_seed(2)
+    pts = _unproject(torch.rand(1, 48, 64) * 8 + 2, 300.0)
+    pts[..., :2] *= -1
+    assert float(estimate_focal(pts)) == 0.0
