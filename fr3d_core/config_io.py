@@ -18,6 +18,10 @@ def config_to_dict(cfg) -> dict[str, Any]:
 
 def _check_type(cls: type, name: str, annotation: str, value: Any) -> None:
     """A value of the wrong JSON type ("6" for an int) would build a model that fails far from the file."""
+    if annotation.endswith(" | None"):
+        if value is None:
+            return
+        annotation = annotation[: -len(" | None")]
     if annotation.startswith("tuple"):
         ok = isinstance(value, (list, tuple))
     elif annotation in _JSON_TYPES:

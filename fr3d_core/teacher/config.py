@@ -1,8 +1,9 @@
 """Typed configuration of the CUT3R-style teacher, and the named presets.
 
-``cut3r-512-dpt`` reproduces the official ``cut3r_512_dpt_4_64.pth`` dimensions (its state dict maps onto
-this model strictly); ``cut3r-tiny`` keeps the same structure and hook pattern at widths that train on a
-2-core CPU.
+``cut3r-512-dpt`` and ``cut3r-224-linear`` reproduce the two official releases, ``cut3r_512_dpt_4_64.pth``
+and ``cut3r_224_linear_4.pth`` (their state dicts map onto this model strictly; an official checkpoint's own
+sizes are read from it by :mod:`fr3d_core.teacher.official`); ``cut3r-tiny`` keeps the 512 release's
+structure and hook pattern at widths that train on a 2-core CPU.
 """
 
 from __future__ import annotations
@@ -13,6 +14,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from fr3d_core.config_io import config_from_dict, config_to_dict
+
+
+HEAD_TYPES = ("dpt", "linear")
+
+# Fields added after teachers were saved without them -> the default that reproduces those teachers.
+SAME_AS_ABSENT: dict[str, Any] = {"ray_enc_heads": None, "head_type": "dpt"}
 
 
 @dataclass(frozen=True)
@@ -28,7 +35,11 @@ class TeacherConfig:
     # The official encoder rounds q and k to float16 around RoPE even in fp32 inference (~5e-4 relative);
     # reproduce it only for parity with the official checkpoint.
     enc_rope_fp16: bool = False
-    ray_enc_depth: int = 2  # blocks of the ray-map encoder (same width and heads as the image encoder)
+    ray_enc_depth: int = 2  # blocks of the ray-map encoder (same width as the image encoder)
+    # Heads of the ray-map encoder. Upstream builds it with 16 whatever the image encoder has (the official
+    # presets say so); None means as many as the image encoder, which is how this project's own teachers
+    # were trained (their files carry no such field).
+    ray_enc_heads: int | None = None
     dec_dim: int = 768  # width of both decoders (D_dec); also the pose-token width
     dec_depth: int = 12  # blocks in each of the two interleaved decoders
     dec_heads: int = 12  # heads of the image decoder and of the pose-modulated final_transform
@@ -39,16 +50,24 @@ class TeacherConfig:
     mem_read_depth: int = 2  # pose-memory read blocks
     mem_write_depth: int = 2  # pose-memory write blocks
     mlp_ratio: float = 4.0  # MLP hidden width / block width, everywhere (also the pose head)
-    final_transform_depth: int = 2  # pose-modulated blocks in front of the world-pointmap DPT
-    dpt_dims: tuple[int, int, int, int] = (96, 192, 384, 768)  # DPT per-hook projection widths
-    dpt_features: int = 256  # DPT fusion width
-    dpt_head_dim: int = 128  # DPT output-head hidden width
+    final_transform_depth: int = 2  # pose-modulated blocks in front of the world-pointmap head
+    # "dpt": self / world / rgb DPTs on the four hooks; "linear": per-token MLPs on the last block only, each
+    # token giving patch x patch pixels (the 224 release)
+    head_type: str = "dpt"
+    dpt_dims: tuple[int, int, int, int] = (96, 192, 384, 768)  # DPT per-hook projection widths (dpt head)
+    dpt_features: int = 256  # DPT fusion width (dpt head)
+    dpt_head_dim: int = 128  # DPT output-head hidden width (dpt head)
     rope_base: float = 100.0  # RoPE-2D frequency base
     norm_eps: float = 1e-6  # LayerNorm epsilon, everywhere
 
     def __post_init__(self) -> None:
+        if self.head_type not in HEAD_TYPES:
+            raise ValueError(f"{self.name}: head_type {self.head_type!r} is not one of {', '.join(HEAD_TYPES)}")
+        if self.ray_enc_heads is not None and (isinstance(self.ray_enc_heads, bool) or self.ray_enc_heads <= 0):
+            raise ValueError(f"{self.name}: ray_enc_heads must be a positive int or None, got {self.ray_enc_heads!r}")
         for heads, dim, what in (
             (self.enc_heads, self.enc_dim, "encoder"),
+            (self.ray_heads, self.enc_dim, "ray-map encoder"),
             (self.dec_heads, self.dec_dim, "image decoder"),
             (self.state_dec_heads, self.dec_dim, "state decoder"),
         ):
@@ -77,6 +96,11 @@ class TeacherConfig:
             raise ValueError(f"{self.name}: sizes must be positive, got {bad}")
 
     @property
+    def ray_heads(self) -> int:
+        """Attention heads of the ray-map encoder (``ray_enc_heads``, else the image encoder's)."""
+        return self.enc_heads if self.ray_enc_heads is None else self.ray_enc_heads
+
+    @property
     def mem_dim(self) -> int:
         """Pose-memory token width: [projected frame summary | pose token]."""
         return 2 * self.dec_dim
@@ -99,8 +123,17 @@ class TeacherConfig:
         return w + 1 if w % 2 else w
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (tuples become lists)."""
-        return config_to_dict(self)
+        """JSON-ready dict (tuples become lists).
+
+        A field of :data:`SAME_AS_ABSENT` at its default is left out: the default is what a config written
+        without the field means, and leaving it out keeps the dict of such a config as it was where it is a
+        key (token stores are keyed by it, and a store whose key differs is refused).
+        """
+        d = config_to_dict(self)
+        for name, default in SAME_AS_ABSENT.items():
+            if d[name] == default:
+                del d[name]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TeacherConfig:
@@ -108,7 +141,10 @@ class TeacherConfig:
         return config_from_dict(cls, d)
 
 
-CUT3R_512_DPT = TeacherConfig(name="cut3r-512-dpt", enc_rope_fp16=True)
+CUT3R_512_DPT = TeacherConfig(name="cut3r-512-dpt", enc_rope_fp16=True, ray_enc_heads=16)
+
+# The 224 release (upstream ``config/linear_224_fixed_16.yaml``): the 512 release's trunk with linear heads.
+CUT3R_224_LINEAR = dataclasses.replace(CUT3R_512_DPT, name="cut3r-224-linear", long_side=224, head_type="linear")
 
 # Same structure and hook pattern (hooks 0, 3, 4, 6), sized to train on 2 CPU cores at 224x144 (9x14
 # patches): ~5.9 M parameters, ~0.70 GFLOP for encode + step and ~0.97 GFLOP for the three DPT heads per
@@ -135,7 +171,7 @@ CUT3R_TINY = TeacherConfig(
     dpt_head_dim=12,
 )
 
-PRESETS: dict[str, TeacherConfig] = {c.name: c for c in (CUT3R_512_DPT, CUT3R_TINY)}
+PRESETS: dict[str, TeacherConfig] = {c.name: c for c in (CUT3R_512_DPT, CUT3R_224_LINEAR, CUT3R_TINY)}
 
 
 def get_preset(name: str) -> TeacherConfig:

@@ -23,7 +23,7 @@ from fr3d_core.teacher.config import TeacherConfig
 from fr3d_core.teacher.decoder import run_decoders, state_positions
 from fr3d_core.teacher.encoder import PatchEmbed, build_encoder_blocks, run_encoder
 from fr3d_core.teacher.focal import estimate_focal, intrinsics_from_focal
-from fr3d_core.teacher.heads import DownstreamHead, pose_to_matrix
+from fr3d_core.teacher.heads import build_downstream_head, pose_to_matrix
 from fr3d_core.teacher.memory import PoseMemory, PoseRetriever
 from fr3d_core.teacher.rope import RoPE2D
 from fr3d_core.teacher.tokens import EncodedFrame, FrameTokens
@@ -36,7 +36,7 @@ IMAGE_ENCODER = ("patch_embed.", "enc_blocks.", "enc_norm.")
 
 
 class Teacher(nn.Module):
-    """CUT3R: image encoder, recurrent state + pose memory, interleaved decoders, DPT heads.
+    """CUT3R: image encoder, recurrent state + pose memory, interleaved decoders, DPT or linear heads.
 
     Args:
         config: dimensions; see :mod:`fr3d_core.teacher.config` for the presets.
@@ -58,7 +58,7 @@ class Teacher(nn.Module):
         # Ray-map encoder for state readout; the official one runs RoPE in float32.
         self.patch_embed_ray_map = PatchEmbed(6, c.enc_dim, c.patch_size)
         self.enc_blocks_ray_map = build_encoder_blocks(
-            c.ray_enc_depth, c.enc_dim, c.enc_heads, c.mlp_ratio, rope, eps
+            c.ray_enc_depth, c.enc_dim, c.ray_heads, c.mlp_ratio, rope, eps
         )
         self.enc_norm_ray_map = nn.LayerNorm(c.enc_dim, eps=eps)
         self.masked_img_token = nn.Parameter(torch.zeros(1, c.enc_dim))
@@ -88,7 +88,7 @@ class Teacher(nn.Module):
             c.mlp_ratio,
             eps,
         )
-        self.downstream_head = DownstreamHead(c, rope)
+        self.downstream_head = build_downstream_head(c, rope)
         self._init_weights()
 
     def _init_weights(self) -> None:

@@ -7,7 +7,14 @@ import dataclasses
 import pytest
 import torch
 
-from fr3d_core.teacher.config import CUT3R_512_DPT, CUT3R_TINY, PRESETS, TeacherConfig, get_preset
+from fr3d_core.teacher.config import (
+    CUT3R_224_LINEAR,
+    CUT3R_512_DPT,
+    CUT3R_TINY,
+    PRESETS,
+    TeacherConfig,
+    get_preset,
+)
 from fr3d_core.teacher.model import Teacher
 
 from .helpers import is_alias, official_key_shapes
@@ -61,3 +68,17 @@ def test_config_round_trip_and_validation():
         dataclasses.replace(CUT3R_TINY, dec_heads=16)  # head dim 6
     with pytest.raises(ValueError, match="positive"):
         dataclasses.replace(CUT3R_TINY, state_size=0)
+
+
+def test_config_dicts_without_the_new_fields_keep_their_behaviour():
+    """The project's own teachers were saved before ``ray_enc_heads`` and ``head_type`` existed: their dicts
+    (in safetensors files and as token-store keys) read back as they ran, and write back unchanged."""
+    old = CUT3R_TINY.to_dict()
+    assert "ray_enc_heads" not in old and "head_type" not in old
+    back = TeacherConfig.from_dict(old)
+    assert back == CUT3R_TINY and back.ray_heads == back.enc_heads and back.head_type == "dpt"
+    assert CUT3R_512_DPT.to_dict()["ray_enc_heads"] == 16 and CUT3R_224_LINEAR.to_dict()["head_type"] == "linear"
+    with pytest.raises(ValueError, match="field ray_enc_heads must be int, got str"):
+        TeacherConfig.from_dict({**old, "ray_enc_heads": "16"})
+    with pytest.raises(ValueError, match="head_type 'mlp' is not one of dpt, linear"):
+        TeacherConfig.from_dict({**old, "head_type": "mlp"})
