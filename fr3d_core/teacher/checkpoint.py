@@ -7,6 +7,10 @@ static disassembly, nothing executed) is bound to an inert :class:`OpaqueObject`
 ``args`` comes back as a placeholder and no class of the file's choosing ever runs. Globals from
 ``os``/``sys`` are refused outright by torch.
 
+The sizes come from the file: ``args.model``, the constructor string upstream would ``eval``, is dug out of the
+placeholder's recorded state and parsed without running it (:mod:`fr3d_core.teacher.official`). A file
+without one is taken as the 512 release (preset ``cut3r-512-dpt``); a config passed in overrides both.
+
 Mapping is strict: a ``module.`` prefix (on every key) is stripped and the DPT ``scratch.layer_rn.{0..3}``
 aliases are folded onto ``scratch.layer{1..4}_rn``; any missing, unexpected or mis-shaped key is a
 :class:`CheckpointError` that names the file and lists the keys.
@@ -26,6 +30,7 @@ import pickle
 import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from safetensors import SafetensorError
@@ -34,6 +39,7 @@ from torch import Tensor, nn
 
 from fr3d_core.teacher.config import CUT3R_512_DPT, TeacherConfig
 from fr3d_core.teacher.model import Teacher
+from fr3d_core.teacher.official import ModelStringError, config_from_model_string
 from fr3d_core.weights import CheckpointError, read_safetensors_header, write_safetensors
 
 FORMAT_NAME = "fr3d-teacher"
@@ -123,9 +129,12 @@ def _listing(keys: Iterable[str]) -> str:
 
 
 def check_shapes(
-    found: Mapping[str, tuple[int, ...]], expected: Mapping[str, tuple[int, ...]], where: str, preset: str
+    found: Mapping[str, tuple[int, ...]], expected: Mapping[str, tuple[int, ...]], where: str, preset: str,
+    source: str = "",
 ) -> None:
-    """Raise a CheckpointError listing missing, unexpected and mis-shaped keys, if there are any."""
+    """Raise a CheckpointError listing missing, unexpected and mis-shaped keys, if there are any.
+
+    ``source`` says where the expected sizes came from, e.g. " (sizes from its args.model)"."""
     missing = expected.keys() - found.keys()
     unexpected = found.keys() - expected.keys()
     misshaped = sorted(k for k in found.keys() & expected.keys() if tuple(found[k]) != tuple(expected[k]))
@@ -139,7 +148,7 @@ def check_shapes(
         more = f", ... and {len(misshaped) - _LIST_LIMIT} more" if len(misshaped) > _LIST_LIMIT else ""
         problems.append(f"{len(misshaped)} mis-shaped tensor(s): {', '.join(shown)}{more}")
     if problems:
-        raise CheckpointError(where, f"does not match preset {preset!r}: " + "; ".join(problems))
+        raise CheckpointError(where, f"does not match preset {preset!r}{source}: " + "; ".join(problems))
 
 
 def _same_values(a: Tensor, b: Tensor) -> bool:
@@ -151,7 +160,8 @@ def _same_values(a: Tensor, b: Tensor) -> bool:
 
 
 def map_official_state_dict(
-    raw: Mapping[str, object], config: TeacherConfig = CUT3R_512_DPT, where: str = "<state dict>"
+    raw: Mapping[str, object], config: TeacherConfig = CUT3R_512_DPT, where: str = "<state dict>",
+    source: str = "",
 ) -> dict[str, Tensor]:
     """Official (upstream-named) state dict -> this package's names, checked strictly against ``config``.
 
@@ -160,6 +170,7 @@ def map_official_state_dict(
             ``layer_rn.N`` aliases, the canonical ``layerN+1_rn`` keys, or both.
         config: the preset to map onto.
         where: file name for error messages.
+        source: where ``config`` came from, for error messages (see :func:`check_shapes`).
 
     Returns:
         key -> tensor, exactly the keys of ``Teacher(config).state_dict()``.
@@ -178,15 +189,74 @@ def map_official_state_dict(
             sd[canonical] = alias
         elif not _same_values(sd[canonical], alias):
             raise CheckpointError(where, f"{key} and its alias {canonical} hold different tensors")
-    check_shapes({k: tuple(v.shape) for k, v in sd.items()}, expected_shapes(config), where, config.name)
+    check_shapes({k: tuple(v.shape) for k, v in sd.items()}, expected_shapes(config), where, config.name, source)
     return sd
 
 
-def read_official_state_dict(
-    path: str | os.PathLike, config: TeacherConfig = CUT3R_512_DPT
-) -> dict[str, Tensor]:
-    """Safely read an official-format ``.pth`` and map it strictly onto ``config`` (tensors memory-mapped)."""
+def model_string(args: object, where: str | os.PathLike = "<args>") -> str | None:
+    """``args.model`` of an official checkpoint, or None if it has none.
+
+    ``args`` is a plain mapping, or an object the safe loader left as an :class:`OpaqueObject` holding the
+    state it was pickled with: an argparse namespace's attributes, or an OmegaConf DictConfig's, which keep
+    the entries under ``_content``, each wrapped in a node that keeps its value under ``_val``.
+    """
+    state = args.state if isinstance(args, OpaqueObject) else args
+    if isinstance(state, Mapping) and isinstance(state.get("_content"), Mapping):
+        state = state["_content"]
+    value = state.get("model") if isinstance(state, Mapping) else None
+    if isinstance(value, OpaqueObject):
+        value = value.state.get("_val") if isinstance(value.state, Mapping) else value
+    if value is not None and not isinstance(value, str):
+        raise CheckpointError(where, f"args.model is a {type(value).__name__}, not a model string")
+    return value
+
+
+SIZES_FROM_STRING = "its args.model"
+SIZES_FROM_DEFAULT = "no model string in the file: the 512 release's"
+SIZES_GIVEN = "the config given"
+
+
+class OfficialCheckpoint(NamedTuple):
+    """An official-format checkpoint read and mapped strictly onto its config."""
+
+    config: TeacherConfig
+    state_dict: dict[str, Tensor]
+    sizes_from: str  # SIZES_FROM_STRING, SIZES_FROM_DEFAULT or SIZES_GIVEN
+
+
+def official_config(obj: object, where: str | os.PathLike) -> tuple[TeacherConfig, str]:
+    """The config a loaded official checkpoint describes and where it came from: its ``args.model``
+    (SIZES_FROM_STRING), else the 512 release's preset (SIZES_FROM_DEFAULT)."""
+    text = model_string(obj.get("args"), where) if isinstance(obj, Mapping) else None
+    if text is None:
+        return CUT3R_512_DPT, SIZES_FROM_DEFAULT
+    try:
+        return config_from_model_string(text), SIZES_FROM_STRING
+    except ModelStringError as e:
+        raise CheckpointError(where, f"args.model: {e}") from None
+
+
+def read_official(path: str | os.PathLike, config: TeacherConfig | None = None) -> OfficialCheckpoint:
+    """Safely read an official-format ``.pth`` and map its state dict strictly onto ``config`` or, where that
+    is None, onto the file's own config (:func:`official_config`). Tensors are memory-mapped."""
     obj = safe_torch_load(path)
+    raw = _raw_state_dict(obj, path)
+    sizes_from = SIZES_GIVEN
+    if config is None:
+        config, sizes_from = official_config(obj, path)
+    source = "" if sizes_from == SIZES_GIVEN else f" (sizes from {sizes_from})"
+    return OfficialCheckpoint(config, map_official_state_dict(raw, config, str(path), source), sizes_from)
+
+
+def read_official_state_dict(
+    path: str | os.PathLike, config: TeacherConfig | None = None
+) -> dict[str, Tensor]:
+    """:func:`read_official`'s state dict."""
+    return read_official(path, config).state_dict
+
+
+def _raw_state_dict(obj: object, path: str | os.PathLike) -> Mapping[str, object]:
+    """The state dict of a loaded official checkpoint (its ``model``, or the whole file if bare)."""
     if isinstance(obj, Mapping) and "model" in obj:
         raw = obj["model"]
     elif isinstance(obj, Mapping) and obj and all(isinstance(v, Tensor) for v in obj.values()):
@@ -196,7 +266,7 @@ def read_official_state_dict(
         raise CheckpointError(path, f"expected a dict with a 'model' state dict, found {top}")
     if not isinstance(raw, Mapping):
         raise CheckpointError(path, f"'model' is a {type(raw).__name__}, not a state dict")
-    return map_official_state_dict(raw, config, str(path))
+    return raw
 
 
 def check_finite(sd: Mapping[str, Tensor], where: str) -> None:
@@ -217,10 +287,12 @@ def _build(config: TeacherConfig, sd: Mapping[str, Tensor], frozen: bool, where:
 
 
 def load_official(
-    path: str | os.PathLike, config: TeacherConfig = CUT3R_512_DPT, frozen: bool = True
+    path: str | os.PathLike, config: TeacherConfig | None = None, frozen: bool = True
 ) -> Teacher:
-    """The official checkpoint as a Teacher (frozen: eval mode, no gradients, unless ``frozen=False``)."""
-    return _build(config, read_official_state_dict(path, config), frozen, str(path))
+    """The official checkpoint as a Teacher (frozen: eval mode, no gradients, unless ``frozen=False``), sized
+    by ``config`` or, where that is None, by the file itself (:func:`official_config`)."""
+    config, sd, _ = read_official(path, config)
+    return _build(config, sd, frozen, str(path))
 
 
 def save_teacher(model: Teacher, path: str | os.PathLike) -> str:
@@ -253,10 +325,10 @@ def load_checkpoint(
     path: str | os.PathLike, config: TeacherConfig | None = None, frozen: bool = True
 ) -> Teacher:
     """``.safetensors`` -> :func:`load_teacher` (its own config); anything else -> :func:`load_official`
-    onto ``config`` (default ``cut3r-512-dpt``)."""
+    onto ``config`` (default: the sizes the file states)."""
     if Path(path).suffix == ".safetensors":
         return load_teacher(path, frozen)
-    return load_official(path, config or CUT3R_512_DPT, frozen)
+    return load_official(path, config, frozen)
 
 
 def weights_sha256(weights: nn.Module | Mapping[str, Tensor]) -> str:

@@ -1,7 +1,8 @@
-"""``fr3d teacher inspect``: what a teacher checkpoint holds and the token shapes it produces; and
-``fr3d eval-teacher``: a teacher's depth and poses scored against ground truth.
+"""``fr3d teacher inspect``: what a teacher checkpoint holds (the sizes it states) and the token shapes it
+produces; and ``fr3d eval-teacher``: a teacher's depth and poses scored against ground truth.
 
     fr3d teacher inspect cut3r_512_dpt_4_64.pth --size 336x512
+    fr3d teacher inspect cut3r_224_linear_4.pth --size 224x224
     fr3d teacher inspect teacher.safetensors
     fr3d eval-teacher teacher.safetensors --splits val --device cuda
 
@@ -20,7 +21,7 @@ from pathlib import Path
 from cache_schema.errors import ValidationError
 from fr3d_core.teacher.config import PRESETS
 
-OFFICIAL_PRESET = "cut3r-512-dpt"
+OFFICIAL_PRESET = "cut3r-512-dpt"  # what a .pth without a model string is taken for
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -28,6 +29,10 @@ def _size(text: str) -> tuple[int, int]:
     if not m:
         raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH in pixels, e.g. 336x512, got {text!r}")
     return int(m.group(1)), int(m.group(2))
+
+
+def _n(count: int, word: str) -> str:
+    return f"{count} {word}{'' if count == 1 else 's'}"
 
 
 def _inspect(args) -> int:
@@ -42,11 +47,11 @@ def _inspect(args) -> int:
             if args.preset and args.preset != config.name:
                 raise ValidationError(path, f"holds preset {config.name!r}, not --preset {args.preset!r}")
             ck.check_shapes(shapes, ck.expected_shapes(config), str(path), config.name)
-            kind = "fr3d safetensors"
+            kind, sizes_from = "fr3d safetensors", "the file's metadata"
             weights = ck.load_teacher(path) if args.sha256 else None
         else:
-            config = PRESETS[args.preset or OFFICIAL_PRESET]
-            weights = ck.read_official_state_dict(path, config)
+            config, weights, sizes_from = ck.read_official(path, PRESETS[args.preset] if args.preset else None)
+            sizes_from = "--preset" if args.preset else sizes_from
             shapes = {k: tuple(v.shape) for k, v in weights.items()}
             kind = "official torch checkpoint"
         digest = ck.weights_sha256(weights) if args.sha256 else None
@@ -62,15 +67,24 @@ def _inspect(args) -> int:
     _, h1, h2, h3 = config.hooks
     d = config.dec_dim
     parts = f"encoder {config.enc_dim} | dec[{h1}] {d} | dec[{h2}] {d} | dec[{h3}] {d}"
+    c = config
     lines = [
         ("checkpoint", f"{path} ({kind})"),
         ("preset", config.name),
+        ("sizes from", sizes_from),
+        ("head", f"{c.head_type}; input long side {c.long_side} px"),
+        ("encoder", f"{c.enc_dim} wide, {_n(c.enc_depth, 'block')}, {_n(c.enc_heads, 'head')}; "
+                    f"ray-map encoder {_n(c.ray_enc_depth, 'block')}, {_n(c.ray_heads, 'head')}"),
+        ("decoders", f"{c.dec_dim} wide, {_n(c.dec_depth, 'block')}, {_n(c.dec_heads, 'head')} "
+                     f"(state decoder {c.state_dec_heads}); heads read dec[{', '.join(map(str, c.hooks))}]"),
+        ("state", f"{_n(c.state_size, 'token')}; pose memory {_n(c.mem_size, 'token')} x {c.mem_dim}, "
+                  f"{_n(c.mem_heads, 'head')}, {c.mem_read_depth} read / {c.mem_write_depth} write"),
         ("tensors", f"{len(shapes):,}"),
         ("parameters", f"{sum(math.prod(s) for s in shapes.values()):,}"),
         ("input", f"{H}x{W} (HxW) -> {H // p}x{W // p} patches"),
         ("pose token", f"{tok['pose']}"),
         ("spatial tokens", f"{tok['spatial']}  [{parts}]"),
-        ("state", f"{tok['state']}, pose memory {tok['memory']}"),
+        ("state shapes", f"{tok['state']}, pose memory {tok['memory']}"),
     ]
     if digest:
         lines.append(("weights sha256", digest))
@@ -115,11 +129,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     tsub = p.add_subparsers(dest="teacher_command", required=True, metavar="TEACHER_COMMAND")
     q = tsub.add_parser(
         "inspect",
-        help="load a checkpoint strictly and print its preset, parameter count and token shapes",
+        help="load a checkpoint strictly and print its sizes, parameter count and token shapes",
         description=(
-            "Load an official CUT3R .pth (read safely: tensors only, no code from the file runs) or an "
-            "fr3d teacher .safetensors, map it strictly onto its preset, and print the preset, the "
-            "number of tensors and parameters loaded, and the pose / spatial token shapes for one input size."
+            "Load an official CUT3R .pth (read safely: tensors only, no code from the file runs; its sizes are "
+            "read from the model string it carries) or an fr3d teacher .safetensors, map it strictly onto those "
+            "sizes, and print them, the number of tensors and parameters loaded, and the pose / spatial token "
+            "shapes for one input size."
         ),
         formatter_class=argparse.HelpFormatter,  # the defaults depend on the file, so the help text says them
     )
@@ -140,8 +155,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--preset",
         choices=sorted(PRESETS),
         default=None,
-        help=f"preset a .pth is mapped onto (default {OFFICIAL_PRESET}); a .safetensors file names its own "
-        "preset, and a different --preset is an error",
+        help="preset a .pth is mapped onto instead of the sizes its model string states (a .pth without one "
+        f"is taken as {OFFICIAL_PRESET}); a .safetensors file names its own preset, and a different --preset "
+        "is an error",
     )
     q.add_argument(
         "--sha256",

@@ -568,3 +568,39 @@ def test_saving_weights_on_a_full_disk_keeps_the_old_file(tmp_path, monkeypatch)
     assert e.value.errno == errno.ENOSPC and e.value.filename == str(path)
     _one_line(e, f"cannot write {path}: No space left on device")
     assert _digest(tmp_path) == before  # the old weights, and no temporary beside them
+
+
+def _official_with(path: Path, model: str | None, cut: bool = False) -> Path:
+    """The micro teacher's weights saved as the official trainer saves a checkpoint, with ``model`` as its
+    args.model; ``cut``: only the first half of the file."""
+    from tests.teacher.helpers import save_official_checkpoint, with_official_wrapping
+
+    sd = load_teacher(micro_teacher_file(path.with_suffix(".safetensors"))).state_dict()
+    save_official_checkpoint(path, with_official_wrapping(dict(sd)), model)
+    if cut:
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    return path
+
+
+@pytest.mark.parametrize("name, model, cut, rule", [
+    pytest.param("malformed.pth", "ARCroco3DStereo(ARCroco3DStereoConfig(enc_depth=6 +))", False,
+                 "args.model: not a Python expression", marks=pytest.mark.bad_input("official model string malformed")),
+    pytest.param("mismatch.pth", "CUT3R_512", False, "does not match preset 'cut3r-512-dpt' (sizes from its args.model)",
+                 marks=pytest.mark.bad_input("official weights unlike their model string")),
+    pytest.param("cut.pth", "CUT3R_512", True, "not a readable torch checkpoint (truncated or corrupt?)",
+                 marks=pytest.mark.bad_input("official checkpoint truncated")),
+])
+def test_bad_official_checkpoint_given_to_extract(roots, capsys, name, model, cut, rule):
+    """The official file's sizes come from its model string: one that cannot be read, weights that do not
+    match it, or a cut file stop ``fr3d extract`` with one line naming the file, before any store exists."""
+    from tests.teacher.helpers import CUT3R_512_STRING
+
+    root, cache = write_dre10k(roots[0]), roots[1]
+    assert cli.main(["ingest", "--dataset", "dre10k", "--root", str(root), "--splits", "test"]) == 0
+    weights = _official_with(roots[0] / name, CUT3R_512_STRING if model == "CUT3R_512" else model, cut)
+    before = _digest(cache)
+    capsys.readouterr()
+    assert cli.main(["extract", "--dataset", "dre10k", "--splits", "test", "--weights", str(weights),
+                     "--no-progress"]) == 2
+    _one_line(capsys.readouterr().err, f"fr3d extract: error: {weights}: {rule}")
+    assert _digest(cache) == before and not (cache / C.TOKENS_DIR).exists()  # no store, no identity memo

@@ -1,10 +1,16 @@
-"""Shared test helpers: the official key table transcribed from the spec (§9), and small builders."""
+"""Shared test helpers: the official key table transcribed from the spec (§9), the released model strings,
+official-format checkpoints, and small builders."""
 
 from __future__ import annotations
 
+import contextlib
+import sys
+import types
+
 import torch
 
-from fr3d_core.teacher.config import CUT3R_TINY
+from fr3d_core.teacher.checkpoint import expected_shapes
+from fr3d_core.teacher.config import CUT3R_TINY, TeacherConfig
 from fr3d_core.teacher.model import Teacher
 
 E, D, M = 1024, 768, 1536  # encoder, decoder, pose-memory widths of cut3r_512_dpt_4_64.pth
@@ -124,4 +130,87 @@ def with_official_wrapping(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tenso
         for j in range(4):
             if k.endswith(f".scratch.layer{j + 1}_rn.weight"):
                 out[f"module.{k.replace(f'layer{j + 1}_rn', f'layer_rn.{j}')}"] = v
+    return out
+
+
+# The released model strings, verbatim (upstream config/dpt_512_vary_4_64.yaml as recorded in the reference
+# spec, and config/linear_224_fixed_16.yaml with its double space).
+CUT3R_512_STRING = (
+    "ARCroco3DStereo(ARCroco3DStereoConfig(state_size=768, state_pe='2d', pos_embed='RoPE100', rgb_head=True, "
+    "pose_head=True, patch_embed_cls='ManyAR_PatchEmbed', img_size=(512,512), head_type='dpt', "
+    "output_mode='pts3d+pose', depth_mode=('exp',-inf,inf), conf_mode=('exp',1,inf), pose_mode=('exp',-inf,inf), "
+    "enc_embed_dim=1024, enc_depth=24, enc_num_heads=16, dec_embed_dim=768, dec_depth=12, dec_num_heads=12, "
+    "landscape_only=False, freeze='encoder'))"
+)
+CUT3R_224_STRING = (
+    "ARCroco3DStereo(ARCroco3DStereoConfig(freeze='encoder', state_size=768, state_pe='2d', pos_embed='RoPE100', "
+    "rgb_head=True, pose_head=True,  img_size=(224, 224), head_type='linear', output_mode='pts3d+pose', "
+    "depth_mode=('exp', -inf, inf), conf_mode=('exp', 1, inf), pose_mode=('exp', -inf, inf), enc_embed_dim=1024, "
+    "enc_depth=24, enc_num_heads=16, dec_embed_dim=768, dec_depth=12, dec_num_heads=12))"
+)
+
+
+def _omegaconf_like(entries: dict) -> object:
+    """An object that pickles as the official ``args`` does: an ``omegaconf.dictconfig.DictConfig`` whose state
+    holds ``_metadata``, ``_parent`` and ``_content``, each entry an ``omegaconf.nodes.AnyNode`` whose state keeps
+    the value under ``_val`` (and its parent). Build it inside :func:`_fake_omegaconf_modules`."""
+    mods = sys.modules
+    dict_config = mods["omegaconf.dictconfig"].DictConfig()
+    content = {}
+    for key, value in entries.items():
+        node = mods["omegaconf.nodes"].AnyNode()
+        node.state = {"_metadata": mods["omegaconf.base"].Metadata(), "_parent": dict_config, "_val": value}
+        content[key] = node
+    meta = mods["omegaconf.base"].ContainerMetadata()
+    dict_config.state = {"_metadata": meta, "_parent": None, "_content": content}
+    return dict_config
+
+
+@contextlib.contextmanager
+def _fake_omegaconf_modules():
+    """omegaconf's class names, importable only while pickling (the loader must never need omegaconf)."""
+    names = {"omegaconf.dictconfig": ["DictConfig"], "omegaconf.nodes": ["AnyNode"],
+             "omegaconf.base": ["Metadata", "ContainerMetadata"]}
+    fake = {"omegaconf": types.ModuleType("omegaconf")}
+    for module, classes in names.items():
+        fake[module] = types.ModuleType(module)
+        for cls_name in classes:
+            cls = type(cls_name, (), {"state": {}, "__getstate__": lambda self: self.state})
+            cls.__module__, cls.__qualname__ = module, cls_name
+            setattr(fake[module], cls_name, cls)
+    sys.modules.update(fake)
+    try:
+        yield
+    finally:
+        for name in fake:
+            del sys.modules[name]
+
+
+def save_official_checkpoint(path, sd: dict[str, torch.Tensor], model: str | None, args: str = "omegaconf"):
+    """``torch.save`` as the official trainer does: {'model': state dict, 'args': ..., 'epoch': 0}, with
+    ``args`` holding the model string as OmegaConf pickles it (``args="omegaconf"``) or as a plain dict
+    (``"dict"``); ``model=None`` leaves the string out."""
+    entries = {"model": model, "lr": 1e-6} if model is not None else {"lr": 1e-6}
+    with _fake_omegaconf_modules():
+        top = {"model": sd, "args": _omegaconf_like(entries) if args == "omegaconf" else entries, "epoch": 0}
+        torch.save(top, path)
+    return path
+
+
+def pooled_random_state_dict(config: TeacherConfig, seed: int = 0, pool: int = 1 << 20,
+                             std: float = 0.02) -> dict[str, torch.Tensor]:
+    """Random weights for every key of ``Teacher(config)`` held in one shared pool of ``pool`` floats, so a
+    full-size checkpoint costs a few MB: each tensor reads a window of the pool at a random offset, its last
+    axis contiguous and every other axis stepping 7x the next (rows overlap shifted, so no two are equal).
+    LayerNorm scales are 1 + noise, as trained ones are near 1."""
+    g = torch.Generator().manual_seed(seed)
+    values = torch.randn(pool, generator=g) * std
+    ones = values + 1.0
+    out = {}
+    for key, shape in expected_shapes(config).items():
+        strides = [7 ** (len(shape) - 1 - i) for i in range(len(shape))]
+        span = 1 + sum((n - 1) * s for n, s in zip(shape, strides))
+        offset = int(torch.randint(0, pool - span, (1,), generator=g))
+        base = ones if ".norm" in key and key.endswith(".weight") else values
+        out[key] = base.as_strided(shape, strides, offset)
     return out

@@ -28,7 +28,7 @@ from fr3d_core.teacher.checkpoint import (
 from fr3d_core.teacher.config import CUT3R_512_DPT, CUT3R_TINY
 from fr3d_core.teacher.model import Teacher
 
-from .helpers import is_alias, official_key_shapes, tiny_teacher, with_official_wrapping
+from .helpers import CUT3R_512_STRING, is_alias, official_key_shapes, tiny_teacher, with_official_wrapping
 
 EXECUTED: list[object] = []  # anything a trap below ran; a safe loader leaves it empty
 
@@ -83,7 +83,7 @@ def _fake_omegaconf_args():
     class DictConfig:
         def __getstate__(self):
             return {
-                "_content": {"model": "ARCroco3DStereo(...)", "lr": 1e-4},
+                "_content": {"model": CUT3R_512_STRING, "lr": 1e-4},
                 "_metadata": {"ref_type": object},
             }
 

@@ -1,4 +1,5 @@
-"""``fr3d teacher inspect`` on both presets, through the real command line entry point."""
+"""``fr3d teacher inspect`` on the presets and on official checkpoints of other sizes, through the real command
+line entry point."""
 
 from __future__ import annotations
 
@@ -11,7 +12,13 @@ from fr3d_core.teacher.checkpoint import save_teacher
 from fr3d_core.teacher.config import CUT3R_TINY
 from pipeline.cli import build_parser, main
 
-from .helpers import official_key_shapes, tiny_teacher, with_official_wrapping
+from .helpers import (
+    CUT3R_512_STRING,
+    official_key_shapes,
+    save_official_checkpoint,
+    tiny_teacher,
+    with_official_wrapping,
+)
 
 
 @pytest.fixture(scope="module")
@@ -81,3 +88,23 @@ def test_every_teacher_option_has_help():
     for action in inspect._actions:
         assert action.help, f"fr3d teacher inspect {action.option_strings or action.dest} has no help"
     assert {"--size", "--preset", "--sha256"} <= {o for a in inspect._actions for o in a.option_strings}
+
+
+def _official_tiny(path, model_string):
+    """The tiny teacher's weights in the official layout, with ``model_string`` as its args.model."""
+    return save_official_checkpoint(path, with_official_wrapping(tiny_teacher().state_dict()), model_string)
+
+
+def test_inspect_refuses_bad_official_files_in_one_line(tmp_path, capsys):
+    bad = _official_tiny(tmp_path / "malformed.pth", CUT3R_512_STRING.replace("enc_depth=24", "enc_depth='24'"))
+    mismatch = _official_tiny(tmp_path / "mismatch.pth", CUT3R_512_STRING)  # tiny keys, 512 string
+    cut = tmp_path / "cut.pth"
+    cut.write_bytes(mismatch.read_bytes()[: mismatch.stat().st_size // 2])
+    for path, rule in (
+        (bad, "args.model: enc_depth: expected a positive int, got '24'"),
+        (mismatch, "does not match preset 'cut3r-512-dpt' (sizes from its args.model): "),
+        (cut, "not a readable torch checkpoint (truncated or corrupt?)"),
+    ):
+        assert main(["teacher", "inspect", str(path)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"fr3d teacher: error: {path}: {rule}") and "\n" not in err, err
