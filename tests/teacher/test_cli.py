@@ -90,6 +90,25 @@ def test_every_teacher_option_has_help():
     assert {"--size", "--preset", "--sha256"} <= {o for a in inspect._actions for o in a.option_strings}
 
 
+@pytest.mark.parametrize("name, head, tensors, params, spatial", [
+    ("dpt-small", "dpt", "600", "58,210,418", "(1, 3, 4, 160)"),
+    ("linear-small", "linear", "420", "1,225,511", "(1, 3, 4, 160)"),
+])
+def test_inspect_prints_the_sizes_an_official_checkpoint_states(parity_checkpoints, capsys, name, head, tensors,
+                                                               params, spatial):
+    assert main(["teacher", "inspect", str(parity_checkpoints[name]), "--size", "48x64"]) == 0
+    out = capsys.readouterr().out
+    lines = dict(line.split(None, 1) if "  " not in line else [s.strip() for s in line.split("  ", 1)]
+                 for line in out.strip().splitlines())
+    assert lines["preset"] == f"cut3r-64-{head}-custom" and lines["sizes from"] == "its args.model"
+    assert lines["head"] == f"{head}; input long side 64 px"
+    assert lines["encoder"] == "64 wide, 3 blocks, 2 heads; ray-map encoder 2 blocks, 16 heads"
+    assert lines["decoders"] == "32 wide, 4 blocks, 2 heads (state decoder 4); heads read dec[0, 2, 3, 4]"
+    assert lines["state"] == "28 tokens; pose memory 8 tokens x 64, 2 heads, 2 read / 2 write"
+    assert lines["tensors"] == tensors and lines["parameters"] == params
+    assert lines["spatial tokens"].startswith(spatial) and lines["pose token"] == "(1, 32)"
+
+
 def _official_tiny(path, model_string):
     """The tiny teacher's weights in the official layout, with ``model_string`` as its args.model."""
     return save_official_checkpoint(path, with_official_wrapping(tiny_teacher().state_dict()), model_string)

@@ -1,5 +1,5 @@
 """The linear head (``head_type`` 'linear', the 224 release) wherever the teacher is used: decode and
-decode_geometry, extraction, and every rollout method."""
+decode_geometry, extraction into a token store from an official checkpoint, and every rollout method."""
 
 from __future__ import annotations
 
@@ -8,14 +8,19 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+import zarr
+from fixtures.re10k import DRE_FRAMES, write_dre10k
 
+from cache_schema import token_store as TS
 from fr3d_core import rigid
 from fr3d_core.rollout.methods import BASELINES, StudentMethod, Windows
 from fr3d_core.student.config import for_tokens
 from fr3d_core.student.model import Forecaster
+from fr3d_core.teacher.checkpoint import load_official
 from fr3d_core.teacher.heads import LinearHead
 from fr3d_core.teacher.model import Teacher
 from fr3d_core.teacher.tokens import FrameTokens
+from pipeline import cli, stores
 from pipeline.extract import sequence_tokens
 from tests.factories import TINY_STUDENT, micro_config
 
@@ -95,3 +100,23 @@ def test_every_rollout_method_runs_on_a_linear_teacher(linear):
         if method.id == "oracle":  # the teacher's heads on the real future tokens
             for k in (1, 2, 3):  # one frame at a time there, three here: the same up to kernel rounding
                 np.testing.assert_allclose(f.depth[k], oracle[k - 1], rtol=1e-5, atol=1e-6)
+
+
+def test_fr3d_extract_stores_the_tokens_of_an_official_linear_checkpoint(roots, parity_checkpoints):
+    root = write_dre10k(roots[0])  # 4 frames of 64 x 48
+    assert cli.main(["ingest", "--dataset", "dre10k", "--root", str(root), "--splits", "test"]) == 0
+    weights = parity_checkpoints["linear-small"]
+    assert cli.main(["extract", "--dataset", "dre10k", "--splits", "test", "--weights", str(weights),
+                     "--codec", "zstd1", "--no-progress"]) == 0
+    store = stores.store_path("dre10k", "test", str(weights), codec="zstd1")
+    attrs = TS.validate_token_store(store)
+    assert attrs["teacher_preset"] == "cut3r-64-linear-custom" and attrs["teacher_config"]["head_type"] == "linear"
+    assert attrs["input_size"] == [48, 64] and store.name == "48x64-zstd1.zarr"
+    group = zarr.open_group(str(store), mode="r")
+    assert group["spatial"].shape == (DRE_FRAMES, 3, 4, 160) and group["pose"].shape == (DRE_FRAMES, 32)
+    # the stored tokens (float16 with this codec) decode with the checkpoint's linear head
+    teacher = load_official(weights)
+    tokens = FrameTokens(*(torch.from_numpy(np.asarray(group[k][:1])).float() for k in ("pose", "spatial")))
+    with torch.no_grad():
+        out = teacher.decode_geometry(tokens)
+    assert out["depth"].shape == (1, 48, 64) and (out["depth"] >= 0).all() and torch.isfinite(out["depth"]).all()
