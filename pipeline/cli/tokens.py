@@ -36,9 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", default=D.dataset, help="dataset of the ingested manifest")
     p.add_argument("--splits", nargs="+", default=["train", "val", "zs-wide", "zs-12hz"],
                    help="splits to extract")
-    p.add_argument("--weights", default=D.weights,
-                   help="teacher checkpoint: ours (.safetensors) or the official CUT3R .pth "
-                   "(default: the shipped small teacher)")
+    p.add_argument("--weights", "--teacher", dest="weights", default=D.weights,
+                   help="teacher checkpoint: ours (.safetensors) or an official CUT3R .pth of any size, read "
+                   "from its own model string (default: the shipped small teacher)")
     p.add_argument("--long-side", type=int, default=D.long_side,
                    help="input long side (default: the teacher's own)")
     p.add_argument("--codec", default=D.codec, choices=sorted(CODECS), help="compression of the arrays")

@@ -106,7 +106,7 @@ def test_fr3d_extract_stores_the_tokens_of_an_official_linear_checkpoint(roots, 
     root = write_dre10k(roots[0])  # 4 frames of 64 x 48
     assert cli.main(["ingest", "--dataset", "dre10k", "--root", str(root), "--splits", "test"]) == 0
     weights = parity_checkpoints["linear-small"]
-    assert cli.main(["extract", "--dataset", "dre10k", "--splits", "test", "--weights", str(weights),
+    assert cli.main(["extract", "--dataset", "dre10k", "--splits", "test", "--teacher", str(weights),
                      "--codec", "zstd1", "--no-progress"]) == 0
     store = stores.store_path("dre10k", "test", str(weights), codec="zstd1")
     attrs = TS.validate_token_store(store)
