@@ -610,7 +610,7 @@ def _manifest(dataset: str, split: str):
 
 
 @torch.no_grad()
-def _token_blocks(teacher, batches, block: int = ENCODE_BATCH) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+def token_blocks(teacher, batches, block: int = ENCODE_BATCH) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
     """Teacher tokens of one sequence as the step loop makes them: (first frame, pose (n, D), spatial
     (n, h, w, C)) float32 numpy on the CPU, every ``block`` frames and at the end of each batch.
 
@@ -647,7 +647,7 @@ def sequence_tokens(teacher, images: torch.Tensor) -> tuple[np.ndarray, np.ndarr
         images: (T, 3, H, W) in [-1, 1], on any device (moved to the teacher's).
     """
     images = images.to(next(teacher.parameters()).device)
-    blocks = list(_token_blocks(teacher, (images[i : i + ENCODE_BATCH] for i in range(0, len(images), ENCODE_BATCH))))
+    blocks = list(token_blocks(teacher, (images[i : i + ENCODE_BATCH] for i in range(0, len(images), ENCODE_BATCH))))
     return np.concatenate([b[1] for b in blocks]), np.concatenate([b[2] for b in blocks])
 
 
@@ -676,7 +676,7 @@ def extract_sequence(store: str, seq_index: int, threads: int | None = None, dev
         images = (teacher_images(rgb, crop) for rgb in frames)
         writer, poses = _WriteBehind(threaded=threaded), []
         try:
-            for start, pose, spatial in _token_blocks(teacher, images, WRITE_BLOCK):
+            for start, pose, spatial in token_blocks(teacher, images, WRITE_BLOCK):
                 poses.append(pose)
                 writer.submit(_write_spatial, seq["spatial"], offset + start, spatial)
         except BaseException:

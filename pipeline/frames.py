@@ -158,6 +158,15 @@ def teacher_images(rgb: np.ndarray, crop: CropRecord) -> torch.Tensor:
     return x / 127.5 - 1.0
 
 
+def crop_rgb(rgb: np.ndarray, crop: CropRecord) -> np.ndarray:
+    """(T, H, W, 3) uint8 frames -> (T, 3, H', W') uint8, resized and cropped as ``crop`` says and rounded: the
+    pictures of what the teacher saw (its input itself stays float: :func:`teacher_images`)."""
+    x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2)
+    if crop.out_size != crop.in_size or crop.resized != crop.in_size:
+        x = apply_crop(x.float(), crop).round().clamp(0, 255).to(torch.uint8)
+    return x.numpy()
+
+
 def prepare_for_teacher(s: SequenceFrames, long_side: int, crop: CropRecord | None = None) -> dict:
     """A sequence resized and cropped as the teacher expects, with depth, masks and intrinsics to match.
 
@@ -169,7 +178,6 @@ def prepare_for_teacher(s: SequenceFrames, long_side: int, crop: CropRecord | No
     """
     H, W = s.rgb.shape[1:3]
     rec = crop or plan_crop((H, W), long_side)
-    rgb = torch.from_numpy(s.rgb).permute(0, 3, 1, 2)
     same = rec.out_size == (H, W) and rec.resized == (H, W)
 
     def nearest(m):
@@ -178,10 +186,9 @@ def prepare_for_teacher(s: SequenceFrames, long_side: int, crop: CropRecord | No
         t = torch.from_numpy(np.ascontiguousarray(m).astype(np.float32))[:, None]
         return apply_crop(t, rec, mode="nearest-exact")[:, 0].numpy().astype(m.dtype)
 
-    if not same:
-        rgb = apply_crop(rgb.float(), rec).round().clamp(0, 255).to(torch.uint8)
     K = transform_intrinsics(torch.from_numpy(s.K), rec).numpy()
-    out = {"id": f"{s.split}/{s.sequence_id}", "rgb": rgb.numpy(), "depth": nearest(s.depth), "K": K, "c2w": s.c2w}
+    out = {"id": f"{s.split}/{s.sequence_id}", "rgb": crop_rgb(s.rgb, rec), "depth": nearest(s.depth), "K": K,
+           "c2w": s.c2w}
     if s.motion is not None:
         out["motion"] = nearest(s.motion)
     if s.instance is not None:

@@ -84,11 +84,18 @@ def cloud(sample, method: str, step: int, max_depth: float = NEAR_M,
     f = sample.forecasts[method]
     if f.c2w is None or step not in f.points:
         return None
-    pts = f.points[step].reshape(-1, 3)
+    xyz, keep = camera_cloud(f.points[step], to_last_context(sample) @ f.c2w[step - 1], max_depth)
+    moving = np.zeros(len(keep), bool) if motion is None else np.asarray(motion, bool).reshape(-1)
+    return xyz, sample.rgb_last.reshape(-1, 3)[keep], moving[keep]
+
+
+def camera_cloud(points: np.ndarray, to_frame: np.ndarray, max_depth: float = NEAR_M) -> tuple[np.ndarray, np.ndarray]:
+    """A camera's pointmap (H, W, 3), in its own frame, as points (n, 3) of another frame (``to_frame``: (4, 4),
+    this camera's to that one): the finite ones in front of it up to ``max_depth``, and which pixels they are
+    ((H * W,) bool)."""
+    pts = np.asarray(points).reshape(-1, 3)
     keep = np.isfinite(pts).all(1) & (pts[:, 2] > 0) & (pts[:, 2] < max_depth)
-    world = to_last_context(sample) @ f.c2w[step - 1]
-    moving = np.zeros(len(pts), bool) if motion is None else np.asarray(motion, bool).reshape(-1)
-    return rigid.apply(world, pts[keep]), sample.rgb_last.reshape(-1, 3)[keep], moving[keep]
+    return rigid.apply(to_frame, pts[keep]), keep
 
 
 # ---------------------------------------------------------------------------------------- depth rows

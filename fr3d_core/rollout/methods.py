@@ -228,9 +228,19 @@ class StudentMethod:
     role: str | None = None
 
     def forecast(self, teacher, w: Windows) -> list[Forecast]:
-        pose, spatial = self.model.forecast(w.ctx_pose, w.ctx_spatial, steps=w.max_steps)
+        return self.rollout(teacher, w.ctx_pose, w.ctx_spatial, w.steps)
+
+    def rollout(self, teacher, ctx_pose: torch.Tensor, ctx_spatial: torch.Tensor, steps: list[int]) -> list[Forecast]:
+        """Roll out ``max(steps)`` steps from B context windows and decode the horizon ``steps``: what
+        :meth:`forecast` does for an evaluation's windows, for any context tokens (``fr3d forecast``'s clips).
+
+        Args:
+            ctx_pose: (B, N, C_z) teacher pose tokens of the context frames.
+            ctx_spatial: (B, N, h, w, C_s).
+        """
+        pose, spatial = self.model.forecast(ctx_pose, ctx_spatial, steps=max(steps))
         pose = pose if self.model.config.pose_stream else None
-        return token_forecasts(teacher, pose, spatial, w.steps, w.ctx_pose[:, -1])
+        return token_forecasts(teacher, pose, spatial, steps, ctx_pose[:, -1])
 
 
 BASELINES: dict[str, Callable[[], Method]] = {
