@@ -49,7 +49,8 @@ def demo_flow(scale: float = 1.0, workers: int = 2, variants: list[str] | None =
         students = train_student_flow(variants=list(variants or DEMO_VARIANTS), schedule="demo", at_once=DEMO_AT_ONCE,
                                       threads=threads_each(DEMO_AT_ONCE))
     val = evaluate_rollouts_flow(splits=["val"], tag="val")
-    zs = evaluate_rollouts_flow(splits=list(ZERO_SHOT), tag="zeroshot", runtime=False)
+    # one 3D viewer in the report, of val's pictured window: the zero-shot pictures come without theirs
+    zs = evaluate_rollouts_flow(splits=list(ZERO_SHOT), tag="zeroshot", runtime=False, viewer=False)
     summary = combine_reports([val["report"], zs["report"]])
     logger.info("demo done: %d splits ingested, %d token stores, %d students; report %s", len(ingest["splits"]),
                 len(stores), len(students), summary)

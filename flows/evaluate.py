@@ -32,6 +32,7 @@ def evaluate_rollouts_flow(
     shape_instances: bool = True,
     min_instance_pixels: int = 30,
     pictures: bool = True,
+    viewer: bool = True,
     runtime: bool = True,
     device: str = "cpu",
     reuse: bool = True,

@@ -95,6 +95,8 @@ class EvalConfig:
     shape_instances: bool = True  # shape stability of dynamic instances (Oracle and students with poses)
     min_instance_pixels: int = 30  # smallest moving instance (pixels) whose shape stability is scored
     pictures: bool = True  # PNG pictures next to the tables
+    # with the pictures, <split>_forecast.html: the pictured window's self-contained 3D viewer (pipeline.viewer)
+    viewer: bool = True
     runtime: bool = True  # time a rollout of the FR3D under test (context, forecast, decode, memory)
     device: str = "cpu"  # where the teacher and the students run: cpu, cuda or cuda:N
     # reuse the records a run with the same inputs left (pipeline.record_cache: keyed by the tokens, GT, teacher,
@@ -502,16 +504,34 @@ def evaluate_rollouts(cfg: EvalConfig, log=print, command: str | None = None, pr
     fault_point("evaluate:tables-written")
     samples = {split: res.sample for split, res in results.items() if res.sample is not None}
     figures = write_figures(table, samples, out, windows=raw) if cfg.pictures else []
+    viewers = write_viewers(samples, out, cfg.dataset) if cfg.pictures and cfg.viewer else []
     report = render_report(table, cfg, figures=[f.relative_to(out) for f in figures], runtime=profile, command=command,
-                           meta={k: v.meta for k, v in results.items()}, paired=paired, claims=claims)
+                           meta={k: v.meta for k, v in results.items()}, paired=paired, claims=claims,
+                           viewers=[v.relative_to(out) for v in viewers])
     fault_point("evaluate:figures-written")
     with atomic_path(out / "report.md", fault="evaluate:report") as tmp:  # written last: the run is whole
         tmp.write_text(report)
     log(f"evaluate-rollouts: {len(raw)} window values, {len(table)} table rows in {time.perf_counter() - t0:.1f} s -> {out}")
     return {"out": str(out), "report": str(out / "report.md"), "results": str(out / "results.parquet"),
             "paired": str(out / "paired.csv"), "claims": str(out / "claims.csv"),
-            "figures": [str(f) for f in figures], "table": table, "runtime": profile, "seconds": time.perf_counter() - t0,
+            "figures": [str(f) for f in figures], "viewers": [str(v) for v in viewers], "table": table, "runtime": profile, "seconds": time.perf_counter() - t0,
             "warnings": [w for res in results.values() for w in res.warnings]}
+
+
+def write_viewers(samples: dict[str, PictureSample], out: Path, dataset: str) -> list[Path]:
+    """``<split>_forecast.html`` per pictured window: the 3D viewer of the FR3D under test's forecast (else the
+    first student's), as ``fr3d export --html`` writes it."""
+    from pipeline.export import write_sample_viewer
+    from pipeline.rollout_figures import NEAR_M
+
+    pages = []
+    for split, s in samples.items():
+        method = s.roles.get(FR3D) or next((m for m in s.forecasts if m not in BASELINES), None)
+        page = None if method is None else write_sample_viewer(out / f"{split}_forecast.html", s, method,
+                                                               s.motion_last, NEAR_M, f"{dataset}/{split}/{s.sequence}")
+        if page is not None:
+            pages.append(page)
+    return pages
 
 
 def run_evaluation(cfg: EvalConfig, log=print, command: str | None = None, progress: bool = False) -> dict:

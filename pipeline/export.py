@@ -9,6 +9,7 @@ One evaluation window (a sequence's context frames) is forecast by a student and
     trajectory_oracle.ply, trajectory_forecast.ply the same paths as PLY line sets (vertex + edge elements)
     pointcloud.png, depth_rows.png                 the paper-style pictures (:mod:`pipeline.rollout_figures`)
     rollout.rrd                                    for the rerun viewer, when rerun-sdk is installed
+    forecast.html                                  with ``html``: the self-contained 3D viewer (pipeline.viewer)
     rollout.json                                   what was exported: window, method, horizons, files, frame
 
 Coordinates: the last context frame's camera, OpenCV axes (x right, y down, z forward), teacher metres.
@@ -46,6 +47,7 @@ class ExportConfig:
     frame_stride: int | None = None  # frames per forecast step (None: matched to the student's trained step)
     max_depth: float = F.NEAR_M  # farthest point exported and drawn, metres from its camera
     rrd: bool = True  # also write rollout.rrd for the rerun viewer when rerun-sdk is installed
+    html: bool = False  # also write forecast.html, the window's self-contained 3D viewer (as fr3d forecast's)
     device: str = "cpu"  # where the teacher and the student run: cpu, cuda or cuda:N
     out: str | None = None  # folder (None: $FR3D_CACHE/results/export/<dataset>-<split>-<sequence>-<start>)
 
@@ -146,20 +148,42 @@ def write_ply_path(path: Path, xyz: np.ndarray, rgb: tuple[int, int, int]) -> Pa
     return path
 
 
-def write_glb_paths(path: Path, paths_: dict[str, tuple[np.ndarray, tuple[float, float, float]]]) -> Path:
-    """glTF 2.0 binary with one line-strip mesh per named path (positions and a base colour)."""
-    blob, views, accessors, meshes, materials = b"", [], [], [], []
-    for i, (name, (xyz, colour)) in enumerate(paths_.items()):
-        data = np.asarray(xyz, dtype="<f4").tobytes()
+@dataclass
+class GlbMesh:
+    """One primitive of a :func:`write_glb` scene: points, a line strip or line segments."""
+
+    name: str
+    xyz: np.ndarray  # (n, 3) positions
+    mode: int = 3  # glTF primitive mode: 0 points, 1 line segments (consecutive pairs), 3 line strip
+    colour: tuple[float, float, float] = (1.0, 1.0, 1.0)  # base colour, linear RGB in [0, 1]
+    rgb: np.ndarray | None = None  # (n, 3) uint8 per-vertex colours (COLOR_0), or None
+
+
+def write_glb(path: Path, meshes: list[GlbMesh], generator: str = "fr3d export") -> Path:
+    """glTF 2.0 binary with one mesh of one primitive per :class:`GlbMesh` (positions, optional vertex colours,
+    a base colour); any glTF viewer opens it."""
+    blob, views, accessors, out, materials = b"", [], [], [], []
+
+    def add(data: bytes, accessor: dict) -> int:
+        nonlocal blob
         views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data), "target": 34962})
         blob += data + b"\0" * (-len(data) % 4)
-        accessors.append({"bufferView": i, "componentType": 5126, "count": len(xyz), "type": "VEC3",
-                          "min": np.min(xyz, 0).tolist(), "max": np.max(xyz, 0).tolist()})
-        materials.append({"name": name, "pbrMetallicRoughness": {"baseColorFactor": [*colour, 1.0]}})
-        meshes.append({"name": name, "primitives": [{"attributes": {"POSITION": i}, "mode": 3, "material": i}]})
-    doc = {"asset": {"version": "2.0", "generator": "fr3d export"}, "scene": 0,
-           "scenes": [{"nodes": list(range(len(meshes)))}],
-           "nodes": [{"mesh": i, "name": m["name"]} for i, m in enumerate(meshes)], "meshes": meshes,
+        accessors.append({"bufferView": len(views) - 1, **accessor})
+        return len(accessors) - 1
+
+    for i, m in enumerate(meshes):
+        xyz = np.asarray(m.xyz, dtype="<f4").reshape(-1, 3)
+        attrs = {"POSITION": add(xyz.tobytes(), {"componentType": 5126, "count": len(xyz), "type": "VEC3",
+                                                 "min": xyz.min(0).tolist(), "max": xyz.max(0).tolist()})}
+        if m.rgb is not None:  # normalised unsigned bytes, padded to 4 per vertex (glTF's alignment of VEC3 u8)
+            rgba = np.concatenate([np.asarray(m.rgb, np.uint8), np.full((len(xyz), 1), 255, np.uint8)], 1)
+            attrs["COLOR_0"] = add(rgba.tobytes(), {"componentType": 5121, "normalized": True, "count": len(xyz),
+                                                    "type": "VEC4"})
+        materials.append({"name": m.name, "pbrMetallicRoughness": {"baseColorFactor": [*m.colour, 1.0]}})
+        out.append({"name": m.name, "primitives": [{"attributes": attrs, "mode": m.mode, "material": i}]})
+    doc = {"asset": {"version": "2.0", "generator": generator}, "scene": 0,
+           "scenes": [{"nodes": list(range(len(out)))}],
+           "nodes": [{"mesh": i, "name": m["name"]} for i, m in enumerate(out)], "meshes": out,
            "materials": materials, "accessors": accessors, "bufferViews": views,
            "buffers": [{"byteLength": len(blob)}]}
     js = json.dumps(doc).encode()
@@ -168,6 +192,11 @@ def write_glb_paths(path: Path, paths_: dict[str, tuple[np.ndarray, tuple[float,
     with atomic_path(path) as tmp:
         tmp.write_bytes(struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body)
     return path
+
+
+def write_glb_paths(path: Path, paths_: dict[str, tuple[np.ndarray, tuple[float, float, float]]]) -> Path:
+    """glTF 2.0 binary with one line-strip mesh per named path (positions and a base colour)."""
+    return write_glb(path, [GlbMesh(name, xyz, 3, colour) for name, (xyz, colour) in paths_.items()])
 
 
 def write_rrd(path: Path, clouds: dict[str, tuple[np.ndarray, np.ndarray]], trajectories: dict[str, np.ndarray]) -> Path | None:
@@ -188,8 +217,20 @@ def write_rrd(path: Path, clouds: dict[str, tuple[np.ndarray, np.ndarray]], traj
     return path
 
 
-def _horizon_name(label: str) -> str:
+def horizon_file_name(label: str) -> str:
     return label.replace(".", "p")  # 0.2s -> 0p2s: one dot in a file name, before the suffix
+
+
+def write_sample_viewer(path: Path, sample, method: str, motion, max_depth: float, where: str) -> Path | None:
+    """The self-contained 3D viewer (:mod:`pipeline.viewer`) of an evaluation window; None when ``method``
+    forecasts no pose or points."""
+    from pipeline.viewer import scene_of_sample, write_viewer
+
+    scene = scene_of_sample(sample, method, motion, max_depth,
+                            title=f"{where}: {sample.labels[method]} forecast after frame {sample.end}",
+                            lines=[f"context frames {sample.start}..{sample.end}, {sample.stride} frame(s) apart; "
+                                   f"the Oracle (green) is the teacher on the real future frames"])
+    return None if scene is None else write_viewer(path, scene)
 
 
 def export_rollout(cfg: ExportConfig, log=print) -> dict:
@@ -203,7 +244,7 @@ def export_rollout(cfg: ExportConfig, log=print) -> dict:
         for h in s.horizons:
             xyz, rgb, moving = F.cloud(s, who, h.steps, cfg.max_depth, r.motion_last)
             rgb = np.where(moving[:, None], np.array(F.MOVING_RGB, np.uint8), rgb)
-            key = f"{name}_{_horizon_name(h.label)}"
+            key = f"{name}_{horizon_file_name(h.label)}"
             files[key] = str(write_ply_points(out / f"{key}.ply", xyz, rgb))
             clouds[key] = (xyz, rgb)
     trajs = {"oracle": F.trajectory(s, ORACLE), "forecast": F.trajectory(s, m)}
@@ -216,6 +257,10 @@ def export_rollout(cfg: ExportConfig, log=print) -> dict:
     rrd = write_rrd(out / "rollout.rrd", clouds, trajs) if cfg.rrd else None
     if rrd is not None:
         files["rrd"] = str(rrd)
+    page = write_sample_viewer(out / "forecast.html", s, m, r.motion_last, cfg.max_depth,
+                               f"{cfg.dataset}/{cfg.split}/{s.sequence}") if cfg.html else None
+    if page is not None:
+        files["html"] = str(page)
     record = {"dataset": cfg.dataset, "split": cfg.split, "sequence": s.sequence, "start": s.start,
               "last_context_frame": s.end, "frame_stride": s.stride, "method": m, "label": s.labels[m],
               "horizons": {h.label: h.steps for h in s.horizons}, "max_depth_m": cfg.max_depth,

@@ -230,9 +230,9 @@ def paired_table(paired, horizons, labels: dict[str, str]) -> str:
 
 
 def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str | None = None,
-                  meta: dict | None = None, paired=None, claims=None) -> str:
+                  meta: dict | None = None, paired=None, claims=None, viewers=()) -> str:
     """The whole Markdown report: per split, the paper's tables (``paired``: :func:`paired_differences`,
-    ``claims``: :func:`claim_checks`)."""
+    ``claims``: :func:`claim_checks`), the pictures and links to the 3D viewers (``viewers``: relative paths)."""
     lines = [f"# Rollout evaluation: {cfg.dataset} ({', '.join(cfg.splits)})", ""]
     if command:
         lines += [f"Regenerate with `{command}`.", ""]
@@ -253,6 +253,9 @@ def render_report(df, cfg, figures=(), runtime: dict | None = None, command: str
     lines += _runtime_table(runtime or {})
     if figures:
         lines += ["## Pictures", ""] + [f"![{f.stem}]({f.as_posix()})" for f in figures] + [""]
+    if viewers:
+        lines += ["3D viewer of the pictured window (one self-contained HTML file; it opens offline): "
+                  + ", ".join(f"[{v.name}]({v.as_posix()})" for v in viewers), ""]
     return "\n".join(lines)
 
 

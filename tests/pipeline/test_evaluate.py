@@ -21,6 +21,7 @@ from pipeline.extract import ExtractConfig, extract_tokens
 from pipeline.ingest import dataset_root_of, ingest_frames, load_manifest
 from pipeline.train_student import StudentTrainConfig, train_student
 from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
+from tests.pipeline.test_export import viewer_figure
 
 quiet = dict(progress=False, log=lambda *_: None)
 COLUMNS = ["dataset", "split", "method", "label", "role", "horizon", "seconds", "steps", "region", "metric", "value", "n"]
@@ -78,6 +79,11 @@ def test_report_tables_and_pictures_on_a_tiny_run(trained, tmp_path):
     for f in r["figures"]:
         assert f.endswith(".png") and open(f, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     assert {p.split("/")[-1] for p in r["figures"]} == {"val_depth_rows.png", "val_pointcloud.png", "val_errors.png"}
+    # the pictured window's 3D viewer, linked from the report
+    assert [p.split("/")[-1] for p in r["viewers"]] == ["val_forecast.html"]
+    assert "[val_forecast.html](val_forecast.html)" in text
+    fig = viewer_figure(Path(r["viewers"][0]))
+    assert {"FR3D (A6) t+0.6s", "Oracle t+0.6s", "Oracle path"} <= {t["name"] for t in fig["data"]}
 
 
 def test_paired_differences_pair_windows_by_sequence_and_start():

@@ -59,6 +59,14 @@ def read_glb(path):
     return doc, raw[28 + n_json : 28 + n_json + n_bin]
 
 
+def viewer_figure(path):
+    """The plotly figure a viewer page (pipeline/viewer.py) holds."""
+    import re
+
+    page = path.read_text()
+    return json.loads(re.search(r'id="fr3d-figure">(.*?)</script>', page, re.S)[1].replace("<\\/", "</"))
+
+
 @pytest.fixture
 def trained(tiny_world_copy, roots, tmp_path):
     return tiny_token_cache(tmp_path)
@@ -68,7 +76,7 @@ def test_export_writes_clouds_paths_and_pictures_that_read_back(trained, tmp_pat
     weights, student = trained
     out = tmp_path / "export"
     argv = ["export", "--student", str(student), "--teacher-weights", str(weights), "--horizons",
-            *map(str, HORIZONS), "--start", "1", "--max-depth", "30", "--out", str(out)]
+            *map(str, HORIZONS), "--start", "1", "--max-depth", "30", "--html", "--out", str(out)]
     assert main(argv) == 0
     assert "trajectories.glb" in capsys.readouterr().out
     record = json.loads((out / "rollout.json").read_text())
@@ -108,6 +116,14 @@ def test_export_writes_clouds_paths_and_pictures_that_read_back(trained, tmp_pat
         assert len(line["vertex"]) == S + 1 and len(line["edge"]) == S
         np.testing.assert_allclose(np.stack([line["vertex"][c] for c in "xyz"], 1), want, atol=1e-5)
         assert [tuple(e) for e in line["edge"]] == [(j, j + 1) for j in range(S)]
+    # --html: the window's 3D viewer (pipeline/viewer.py), the Oracle beside the forecast
+    fig = viewer_figure(out / "forecast.html")
+    names = [t["name"] for t in fig["data"]]
+    assert record["files"]["html"] == str(out / "forecast.html")
+    assert {"forecast path", "Oracle path", "context (last frame)"} <= set(names)
+    oracle = next(t for t in fig["data"] if t["name"] == "Oracle path")
+    opencv = np.stack([oracle["x"], [-z for z in oracle["z"]], oracle["y"]], 1)  # the page's (x, forward, up)
+    np.testing.assert_allclose(opencv, record["trajectories"]["oracle"], atol=1e-9)
     for png in ("pointcloud.png", "depth_rows.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     if importlib.util.find_spec("rerun") is not None:  # optional: a rerun recording only where rerun-sdk is
