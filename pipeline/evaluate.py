@@ -241,8 +241,7 @@ def sequence_case(src: SplitSource, cfg: EvalConfig, seq: tuple[str, int, int], 
     rows = src.group[TS.MANIFEST_ROW][o : o + L]
     frames = load_sequences(src.table.take(rows), dataset_root_of(src.table), sequences=[sid], depth=True,
                             motion=True, instance=True)[0]
-    stride = cfg.frame_stride or choose_stride(step_s, frames.timestamps_ns, cfg.horizons)
-    horizons = horizon_steps(cfg.horizons or default_horizons(frames.timestamps_ns), frames.timestamps_ns, stride)
+    stride, horizons = rollout_clock(step_s, frames.timestamps_ns, cfg.horizons, cfg.frame_stride)
     steps = sorted({h.steps for h in horizons})
     starts = window_starts(cfg, frames.extras, context, max(steps), stride, f"{src.dataset}/{src.split}/{sid}",
                            log)[:budget]
@@ -258,6 +257,16 @@ def sequence_case(src: SplitSource, cfg: EvalConfig, seq: tuple[str, int, int], 
                             images=lambda n: teacher_images(frames.rgb[:n], crop).to(src.device))
     static = bool(frames.extras and frames.extras[0].get("static_camera"))
     return SequenceCase(windows, gt, horizons, static)
+
+
+def rollout_clock(step_s: float | None, timestamps_ns: np.ndarray, horizons=None,
+                  frame_stride: int | None = None) -> tuple[int, list[Horizon]]:
+    """Frames per forecast step and the horizons in steps, for a sequence's timestamps: ``frame_stride``, else
+    the stride matched to the student's trained step ``step_s`` (:func:`fr3d_core.horizons.choose_stride`);
+    ``horizons`` in seconds or ``"frames:..."`` (None: the paper's for the frame rate). The evaluation, ``fr3d
+    export`` and ``fr3d forecast`` all count their steps here."""
+    stride = frame_stride or choose_stride(step_s, timestamps_ns, horizons)
+    return stride, horizon_steps(horizons or default_horizons(timestamps_ns), timestamps_ns, stride)
 
 
 def window_starts(cfg: EvalConfig, extras: list[dict], context: int, max_steps: int, stride: int, where: str,

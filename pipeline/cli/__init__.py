@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "pipeline.cli.evaluate",
     "pipeline.cli.diagnose",
     "pipeline.cli.export",
+    "pipeline.cli.forecast",
     "pipeline.cli.ship",
 ]
 
