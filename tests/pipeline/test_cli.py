@@ -68,7 +68,7 @@ def test_help_is_the_comment_beside_the_field(capsys):
     with pytest.raises(SystemExit):
         main(["render", "--help"])
     out = " ".join(capsys.readouterr().out.split())
-    assert "parallel render processes (default: 2)" in out and "{default,full,teacher,teacher-mixed,tiny}" in out
+    assert "parallel render processes (default: 2)" in out and "{default,full,teacher,teacher-mixed,teacher-motion,tiny}" in out
 
 
 @pytest.mark.parametrize(("argv", "message"), [
