@@ -2,7 +2,7 @@
 
 setuptools maps a package to another folder only through ``package_dir`` beside an explicit package list, so
 the shipped teacher becomes package data of the import package ``fr3d_weights`` (folder ``weights/``); a plain
-``pip install .`` then carries it and ``pipeline.paths.default_teacher_weights`` finds it there. Everything
+``pip install .`` then carries it and ``pipeline.infra.paths.default_teacher_weights`` finds it there. Everything
 else (metadata, dependencies, package data patterns) is in pyproject.toml.
 """
 

@@ -26,9 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cache_schema.token_store as TS  # noqa: E402
 from cache_schema import constants as C  # noqa: E402
-from pipeline import paths  # noqa: E402
-from pipeline.devices import resolve_device  # noqa: E402
-from pipeline.extract import (  # noqa: E402
+from pipeline.infra import paths  # noqa: E402
+from pipeline.infra.devices import resolve_device  # noqa: E402
+from pipeline.stages.extract import (  # noqa: E402
     CODECS,
     DEFAULT_CODEC,
     ExtractConfig,
@@ -37,9 +37,9 @@ from pipeline.extract import (  # noqa: E402
     extract_tokens,
     sequence_tokens,
 )
-from pipeline.frames import load_sequences, sequence_ids  # noqa: E402
-from pipeline.ingest import dataset_root_of, load_manifest  # noqa: E402
-from pipeline.stores import frozen_teacher  # noqa: E402
+from pipeline.data.frames import load_sequences, sequence_ids  # noqa: E402
+from pipeline.data.manifests import dataset_root_of, load_manifest  # noqa: E402
+from pipeline.data.stores import frozen_teacher  # noqa: E402
 from bench.report import Report  # noqa: E402
 
 

@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.report import Report  # noqa: E402
 from fr3d_core.synthetic import default_world, make_scenario, render_frame  # noqa: E402
-from pipeline.render import RenderConfig, render_world  # noqa: E402
+from pipeline.stages.render import RenderConfig, render_world  # noqa: E402
 
 
 def main() -> None:

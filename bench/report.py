@@ -33,7 +33,7 @@ _OPS = {">=": operator.ge, "<=": operator.le, ">": operator.gt, "<": operator.lt
 
 
 def csv_path() -> Path:
-    from pipeline import paths
+    from pipeline.infra import paths
 
     return paths.cache_root() / "bench" / "bench.csv"
 
@@ -55,7 +55,7 @@ def matmul_gflops_of_run() -> float:
     """The run's dense fp32 matmul GFLOP/s: the runner's (environment), else measured now, once per process."""
     if os.environ.get(MATMUL_ENV):
         return float(os.environ[MATMUL_ENV])
-    from pipeline.machine import matmul_gflops
+    from pipeline.infra.machine import matmul_gflops
 
     os.environ[MATMUL_ENV] = f"{matmul_gflops():.2f}"
     return float(os.environ[MATMUL_ENV])
@@ -130,7 +130,7 @@ class Report:
 
     def finish(self, path: Path | None = None, print_table: bool = True) -> Path:
         """Print the table and append the rows to the history CSV (``path``; default :func:`csv_path`)."""
-        from pipeline.machine import machine_description
+        from pipeline.infra.machine import machine_description
 
         if print_table:
             print(self.table(), flush=True)

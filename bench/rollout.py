@@ -29,8 +29,8 @@ def _profile(preset: str, device: str, steps: int, repeats: int) -> dict:
     from fr3d_core.teacher.checkpoint import load_teacher
     from fr3d_core.teacher.config import CUT3R_512_DPT
     from fr3d_core.teacher.model import Teacher
-    from pipeline import paths
-    from pipeline.runtime import runtime_profile, step_flops
+    from pipeline.infra import paths
+    from pipeline.reporting.runtime import runtime_profile, step_flops
 
     torch.set_flush_denormal(True)
     if preset == "tiny":

@@ -22,7 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.report import MATMUL_ENV, RUN_ENV, Report, csv_path  # noqa: E402
-from pipeline.machine import machine_description, matmul_gflops  # noqa: E402
+from pipeline.infra.machine import machine_description, matmul_gflops  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 QUICK = {

@@ -32,10 +32,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.report import Report, matmul_gflops_of_run  # noqa: E402
 from fr3d_core.losses.distill import DistillLossWeights  # noqa: E402
-from pipeline.runtime import flop_counter  # noqa: E402
-from pipeline.stores import resolve_stores  # noqa: E402
-from pipeline.token_windows import TokenWindows, batch_indices  # noqa: E402
-from pipeline.train_student import StudentTrainConfig, build_model, window_loss  # noqa: E402
+from pipeline.reporting.runtime import flop_counter  # noqa: E402
+from pipeline.data.stores import resolve_stores  # noqa: E402
+from pipeline.data.token_windows import TokenWindows, batch_indices  # noqa: E402
+from pipeline.stages.train_student import StudentTrainConfig, build_model, window_loss  # noqa: E402
 
 LENGTH = 9
 

@@ -11,8 +11,8 @@ from pipeline import cli as stage_cli
 def _demo(args) -> int:
     from flows.demo import demo_flow
     from flows.shutdown import stop_temporary_server
-    from pipeline.ingest import IngestSummary, SplitIngest
-    from pipeline.machine import machine_description, matmul_gflops
+    from pipeline.stages.ingest import IngestSummary, SplitIngest
+    from pipeline.infra.machine import machine_description, matmul_gflops
 
     # These machines vary ~1.7x from day to day: the yardstick first, so every wall time below can be read
     # against it (docs/performance.md).

@@ -1,7 +1,7 @@
-"""Flows ``render-world`` and ``ingest-frames``: thin wrappers over ``pipeline.render`` / ``pipeline.ingest``.
+"""Flows ``render-world`` and ``ingest-frames``: thin wrappers over ``pipeline.stages.render`` / ``pipeline.stages.ingest``.
 
-Their parameters are the fields of :class:`pipeline.render.RenderConfig` and
-:class:`pipeline.ingest.IngestConfig` with the same defaults (tests/test_stage_settings.py walks them);
+Their parameters are the fields of :class:`pipeline.stages.render.RenderConfig` and
+:class:`pipeline.stages.ingest.IngestConfig` with the same defaults (tests/test_stage_settings.py walks them);
 tuples arrive as JSON lists."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from typing import Any
 from prefect import flow, get_run_logger
 
 from flows.params import config_of
-from pipeline.ingest import IngestConfig, ingest_frames
-from pipeline.render import RenderConfig, render_world
+from pipeline.stages.ingest import IngestConfig, ingest_frames
+from pipeline.stages.render import RenderConfig, render_world
 
 
 @flow(name="render-world")

@@ -6,7 +6,7 @@ the demo students (CUT3R-Foresight A2 and FR3D A6, side by side) -> evaluate rol
 zero-shot splits (``make eval-zeroshot``) -> one combined report.
 
 While the students train, everything the evaluations score besides them (the baselines, the shipped students of
-``weights/``) is computed in the background at the lowest priority (:mod:`pipeline.background_eval`), on the core
+``weights/``) is computed in the background at the lowest priority (:mod:`pipeline.training.background_eval`), on the core
 that the first student to finish leaves idle; the evaluations then find those records in the cache.
 """
 
@@ -18,10 +18,10 @@ from flows.data import ingest_frames_flow, render_world_flow
 from flows.evaluate import evaluate_rollouts_flow
 from flows.student import train_student_flow
 from flows.tokens import extract_tokens_flow, local_cluster
-from pipeline.background_eval import background_evaluations
-from pipeline.concurrent_training import threads_each
-from pipeline.evaluate import EvalConfig, shipped_for
-from pipeline.report import combine_reports
+from pipeline.training.background_eval import background_evaluations
+from pipeline.training.concurrent_training import threads_each
+from pipeline.stages.evaluate import EvalConfig, shipped_for
+from pipeline.reporting.report import combine_reports
 
 DEMO_SPLITS = ("train", "val", "zs-wide", "zs-12hz")
 DEMO_VARIANTS = ("A2", "A6")  # `make train` adds A3-A5; the evaluation picks up whatever is trained

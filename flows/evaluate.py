@@ -1,6 +1,6 @@
 """Flow ``evaluate-rollouts``: forecast, decode and score every method on some splits; write the report.
 
-Its parameters are :class:`pipeline.evaluate.EvalConfig`'s fields with the same defaults (a test walks them)."""
+Its parameters are :class:`pipeline.stages.evaluate.EvalConfig`'s fields with the same defaults (a test walks them)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from prefect import flow, get_run_logger
 
 from flows.params import config_of
 from fr3d_core.rollout.methods import BASELINE_IDS
-from pipeline.evaluate import EvalConfig, run_evaluation
-from pipeline.report import headline
+from pipeline.stages.evaluate import EvalConfig, run_evaluation
+from pipeline.reporting.report import headline
 
 
 @flow(name="evaluate-rollouts")

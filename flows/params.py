@@ -7,7 +7,7 @@ config against its flow's signature: same names, same defaults.
 
 from __future__ import annotations
 
-from pipeline.cli.config_args import config_from_values
+from pipeline.infra.config_args import config_from_values
 
 
 def config_of(cls, params: dict, **given):

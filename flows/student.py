@@ -1,7 +1,7 @@
 """Flow ``train-student``: train FR3D forecasters (one task per ablation variant, or one task for all of them
 when they train side by side) on teacher token stores.
 
-Its parameters are :class:`pipeline.train_student.StudentTrainConfig`'s fields (a test walks them) plus the
+Its parameters are :class:`pipeline.stages.train_student.StudentTrainConfig`'s fields (a test walks them) plus the
 variants to loop over, the named schedule, the torchrun process count and how many variants train at once.
 The fields the schedule sets (steps, batch, lr, warmup, final lr ratio) default to None: the schedule's value."""
 
@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from prefect import flow, get_run_logger, task
 
-from pipeline.schedules import SCHEDULED_FIELDS
-from pipeline.train_student import StudentTrainConfig, expand_variants, train_variants
+from pipeline.training.schedules import SCHEDULED_FIELDS
+from pipeline.stages.train_student import StudentTrainConfig, expand_variants, train_variants
 
 
 @task(name="train-variants")
@@ -67,6 +67,6 @@ def train_student_flow(
     fields = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()
               if k not in ("variants", "schedule", "nproc", "at_once") and not (k in SCHEDULED_FIELDS and v is None)}
     names = expand_variants(list(variants))
-    if at_once > 1:  # one task: its variants train side by side (pipeline.concurrent_training)
+    if at_once > 1:  # one task: its variants train side by side (pipeline.training.concurrent_training)
         return train_variants_task(names, schedule, fields, nproc, at_once)
     return [r for v in names for r in train_variants_task([v], schedule, fields, nproc)]

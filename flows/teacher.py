@@ -1,6 +1,6 @@
 """Flow ``train-teacher``: train (or resume) the small teacher, then score it on val and the zero-shot splits.
 
-Its parameters are :class:`pipeline.train_teacher.TeacherTrainConfig`'s fields (a test walks them) plus
+Its parameters are :class:`pipeline.stages.train_teacher.TeacherTrainConfig`'s fields (a test walks them) plus
 ``evaluate`` (score the result with ``eval-teacher`` on the same device)."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ from __future__ import annotations
 from prefect import flow, get_run_logger
 
 from flows.params import config_of
-from pipeline.eval_teacher import evaluate_teacher, results_markdown
-from pipeline.train_teacher import TeacherTrainConfig, train_teacher
+from pipeline.stages.eval_teacher import evaluate_teacher, results_markdown
+from pipeline.stages.train_teacher import TeacherTrainConfig, train_teacher
 
 _D = TeacherTrainConfig()
 

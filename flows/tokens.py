@@ -1,6 +1,6 @@
 """Flow ``extract-tokens``: teacher tokens into a Zarr store, sequences in parallel on Dask.
 
-The flow runs the stage's own three steps (``pipeline.extract``: plan, one task per sequence, finalise), so
+The flow runs the stage's own three steps (``pipeline.stages.extract``: plan, one task per sequence, finalise), so
 it makes the same store and returns the same summary as ``fr3d extract``. Its parameters are the fields of
 ``ExtractConfig`` with the same defaults. The task runner is a ``DaskTaskRunner`` over a LocalCluster
 (``workers`` processes, one thread each) or, when ``scheduler`` is given, an existing Dask scheduler, which
@@ -11,7 +11,7 @@ decodes its frames ahead of the teacher and writes its tokens behind it in threa
 runs can share one cluster: ``local_cluster`` gives the address for their ``scheduler`` (the demo extracts
 its four splits on one, instead of starting workers four times).
 
-One run at a time per store: the flow holds the store's lock (``pipeline.locks``) from planning to the end
+One run at a time per store: the flow holds the store's lock (``pipeline.infra.locks``) from planning to the end
 of finalising, like ``fr3d extract`` does, so a deployment run next to a CLI run (or a second deployment
 run) on the same split fails at once with one line naming the holder, or queues behind it for up to
 ``lock_wait`` seconds (``--param lock_wait=3600``). A worker killed mid-sequence loses nothing: Dask
@@ -28,7 +28,7 @@ from dataclasses import asdict
 from prefect import flow, get_run_logger, task, unmapped
 from prefect_dask import DaskTaskRunner
 
-from pipeline.extract import (
+from pipeline.stages.extract import (
     ExtractConfig,
     extract_sequence,
     finalize_extraction,

@@ -1,10 +1,10 @@
 """The teacher's motion curriculum, every stage in order, each resumed where it stopped (CroCo -> DUSt3R -> CUT3R).
 
-1. pairs (:func:`pipeline.teacher_motion.train_pair_stage`): the decoders learn to match two views, DUSt3R-style,
+1. pairs (:func:`pipeline.stages.teacher_motion.train_pair_stage`): the decoders learn to match two views, DUSt3R-style,
    on cached encoder tokens, pose only;
-2. recurrent (:func:`pipeline.teacher_motion.train_recurrent_stage`): the same decoders read the motion through
+2. recurrent (:func:`pipeline.stages.teacher_motion.train_recurrent_stage`): the same decoders read the motion through
    the state, on windows growing to the evaluation's length, pose only;
-3. joint (:func:`pipeline.train_teacher.train_teacher`): every head on images (pointmaps, depth, pose, RGB and
+3. joint (:func:`pipeline.stages.train_teacher.train_teacher`): every head on images (pointmaps, depth, pose, RGB and
    the ray-map readout), the encoder still frozen, windows up to 40 frames.
 
 Each stage's run folder is keyed by its config and its init's weights, so rerunning the same command after a
@@ -18,9 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fr3d_core.losses.teacher import TeacherLossWeights
-from pipeline import paths
-from pipeline.teacher_motion import MOTION_DATA, PairStageConfig, RecurrentStageConfig, train_pair_stage, train_recurrent_stage
-from pipeline.train_teacher import TeacherTrainConfig, train_teacher
+from pipeline.infra import paths
+from pipeline.stages.teacher_motion import MOTION_DATA, PairStageConfig, RecurrentStageConfig, train_pair_stage, train_recurrent_stage
+from pipeline.stages.train_teacher import TeacherTrainConfig, train_teacher
 
 
 @dataclass

@@ -34,7 +34,7 @@ def roots(tmp_path, monkeypatch):
 @pytest.fixture(scope="session")
 def tiny_world_dir(tmp_path_factory) -> Path:
     """The 'tiny' synthetic world rendered once per test run (read-only for tests: copy before changing)."""
-    from pipeline.render import RenderConfig, render_world
+    from pipeline.stages.render import RenderConfig, render_world
 
     out = tmp_path_factory.mktemp("tiny_world") / "synthetic"
     render_world(RenderConfig(world="tiny", workers=2, out=out), progress=False, log=lambda *_: None)

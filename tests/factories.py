@@ -38,10 +38,10 @@ def fake_token_store(path: Path, seq_lengths: list[int], pose_dim: int = 16, gri
     """A complete token store in the real layout (written by the extract stage's own functions) holding
     known tokens: frame f of the store has pose[f] = f + 0.25 * arange(pose_dim) / pose_dim (exact in
     float16 for the small f used in tests) and random spatial tokens; ``codec`` is a name in
-    ``pipeline.extract.CODECS``; ``channel_groups`` the attribute of that name (default: the encoder's)."""
+    ``pipeline.stages.extract.CODECS``; ``channel_groups`` the attribute of that name (default: the encoder's)."""
     import numpy as np
 
-    from pipeline.extract import POSE_STAGING, finalize_store, open_or_create_store
+    from pipeline.stages.extract import POSE_STAGING, finalize_store, open_or_create_store
 
     cfg = dataclasses.replace(micro_config(), enc_dim=enc_dim, dec_dim=dec_dim, dec_heads=2, enc_heads=2)
     H, W = grid[0] * cfg.patch_size, grid[1] * cfg.patch_size

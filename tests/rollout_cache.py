@@ -1,5 +1,5 @@
 """A tiny world's manifests, micro-teacher token stores and a 3-step student: what the Jupyter API, the
-notebook and ``fr3d export`` read (tests of pipeline/api.py, pipeline/export.py and notebooks/)."""
+notebook and ``fr3d export`` read (tests of pipeline/data/api.py, pipeline/tools/export.py and notebooks/)."""
 
 from __future__ import annotations
 
@@ -16,9 +16,9 @@ HORIZONS = (0.2, 0.4, 0.6)  # steps 2, 4, 6 at 10 Hz: the tiny val sequence (12 
 def tiny_token_cache(tmp_path: Path, student: bool = True) -> tuple[Path, Path | None]:
     """Ingest the tiny world (already under $FR3D_DATA/synthetic), extract the micro teacher's tokens of
     val (and train), and train a student on train. Returns (teacher weights, student weights or None)."""
-    from pipeline.extract import ExtractConfig, extract_tokens
-    from pipeline.ingest import ingest_frames
-    from pipeline.train_student import StudentTrainConfig, train_student
+    from pipeline.stages.extract import ExtractConfig, extract_tokens
+    from pipeline.stages.ingest import ingest_frames
+    from pipeline.stages.train_student import StudentTrainConfig, train_student
 
     splits = ["train", "val"] if student else ["val"]
     ingest_frames("synthetic", splits=splits, log=lambda *_: None)

@@ -16,7 +16,7 @@ import psutil
 import pytest
 
 import cache_schema.token_store as TS
-from pipeline.ingest import ingest_frames
+from pipeline.stages.ingest import ingest_frames
 from tests.factories import micro_teacher_file
 
 REPO = Path(__file__).resolve().parents[1]

@@ -17,7 +17,7 @@ from cache_schema.manifest import (
     validate_manifest,
     validate_records,
 )
-from pipeline import images
+from pipeline.data import images
 
 
 def _record(i=0, seq="seq_0000", **kw):

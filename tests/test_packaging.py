@@ -76,7 +76,7 @@ CHECK = """
 import json, sys
 import pipeline
 from fr3d_core.teacher.checkpoint import load_teacher
-from pipeline.paths import default_teacher_weights
+from pipeline.infra.paths import default_teacher_weights
 
 path = default_teacher_weights()
 teacher = load_teacher(path)

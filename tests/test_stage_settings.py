@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from pipeline.cli.config_args import config_from_args
+from pipeline.infra.config_args import config_from_args
 
 # Destinations every command may have that are no stage setting: argparse's own and the dispatch target.
 ARGPARSE_DESTS = frozenset({"help", "func"})
@@ -52,16 +52,16 @@ PROGRAMMATIC = frozenset({"model_overrides", "loss"})
 DISPLAY = frozenset({"no_progress", "verbose"})
 
 STAGES = [
-    Stage("render", "pipeline.render:RenderConfig", "render", "flows.data:render_world_flow", cli_extra=DISPLAY),
-    Stage("ingest", "pipeline.ingest:IngestConfig", "ingest", "flows.data:ingest_frames_flow"),
+    Stage("render", "pipeline.stages.render:RenderConfig", "render", "flows.data:render_world_flow", cli_extra=DISPLAY),
+    Stage("ingest", "pipeline.stages.ingest:IngestConfig", "ingest", "flows.data:ingest_frames_flow"),
     Stage(
-        "extract", "pipeline.extract:ExtractConfig", "extract", "flows.tokens:extract_tokens_flow",
+        "extract", "pipeline.stages.extract:ExtractConfig", "extract", "flows.tokens:extract_tokens_flow",
         # the command extracts several splits, one config per split, from its --splits list
         cli_sets=frozenset({"split"}),
         cli_extra=DISPLAY | {"splits"},
     ),
     Stage(
-        "train-student", "pipeline.train_student:StudentTrainConfig", "train-student",
+        "train-student", "pipeline.stages.train_student:StudentTrainConfig", "train-student",
         "flows.student:train_student_flow",
         # one config per variant, from the --variants list; the loss weights are --loss-* flags
         cli_sets=frozenset({"model_overrides", "variant"}),
@@ -74,7 +74,7 @@ STAGES = [
         from_schedule=frozenset({"steps", "batch", "lr", "warmup_steps", "min_lr_ratio"}),
     ),
     Stage(
-        "train-teacher", "pipeline.train_teacher:TeacherTrainConfig", "train-teacher",
+        "train-teacher", "pipeline.stages.train_teacher:TeacherTrainConfig", "train-teacher",
         "flows.teacher:train_teacher_flow",
         cli_sets=frozenset({"model_overrides"}),  # the loss weights are --loss-* flags
         flow_sets=PROGRAMMATIC,
@@ -82,34 +82,34 @@ STAGES = [
         # evaluate: whether the flow scores the trained teacher afterwards (eval-teacher's own stage)
         flow_extra=frozenset({"evaluate"}),
     ),
-    Stage("evaluate", "pipeline.evaluate:EvalConfig", "evaluate", "flows.evaluate:evaluate_rollouts_flow",
+    Stage("evaluate", "pipeline.stages.evaluate:EvalConfig", "evaluate", "flows.evaluate:evaluate_rollouts_flow",
           cli_extra=DISPLAY),
     # No flow of its own: a diagnosis is read at a terminal. what: which diagnosis; out: where its rows go
-    Stage("diagnose", "pipeline.diagnose:DiagnoseConfig", "diagnose probe", None,
+    Stage("diagnose", "pipeline.studies.diagnose:DiagnoseConfig", "diagnose probe", None,
           cli_extra=frozenset({"out", "verbose"})),
-    Stage("diagnose-motion", "pipeline.motion_diagnosis:MotionDiagnosisConfig", "diagnose motion", None,
+    Stage("diagnose-motion", "pipeline.studies.motion_diagnosis:MotionDiagnosisConfig", "diagnose motion", None,
           argv=("teacher.safetensors",), argv_fields={"weights": "teacher.safetensors"},
           cli_extra=frozenset({"verbose"})),
     # No flows of their own yet: the curriculum's stages are hours-long runs started at a terminal (make
     # teacher-pairs), each resumed by its own command.
-    Stage("train-teacher-pairs", "pipeline.teacher_motion:PairStageConfig", "train-teacher-pairs", None,
+    Stage("train-teacher-pairs", "pipeline.stages.teacher_motion:PairStageConfig", "train-teacher-pairs", None,
           cli_extra=DISPLAY),
-    Stage("train-teacher-recurrent", "pipeline.teacher_motion:RecurrentStageConfig", "train-teacher-recurrent",
+    Stage("train-teacher-recurrent", "pipeline.stages.teacher_motion:RecurrentStageConfig", "train-teacher-recurrent",
           None, argv=("pairs.safetensors",), argv_fields={"init": "pairs.safetensors"}, cli_extra=DISPLAY),
     Stage("train-teacher-curriculum", "pipeline.teacher_curriculum:CurriculumConfig", "train-teacher-curriculum",
           None, cli_extra=DISPLAY),
     # No flow of its own: an export is one window's files for a viewer, made at a terminal or in a notebook.
-    Stage("export", "pipeline.export:ExportConfig", "export", None),
+    Stage("export", "pipeline.tools.export:ExportConfig", "export", None),
     # No flow of its own: a forecast of one clip is made at a terminal. input: the positional INPUT
-    Stage("forecast", "pipeline.forecast:ForecastConfig", "forecast", None, argv=("clip",),
+    Stage("forecast", "pipeline.tools.forecast:ForecastConfig", "forecast", None, argv=("clip",),
           argv_fields={"input": "clip"}, cli_extra=frozenset({"no_progress"})),
     # No flow of its own: the train-teacher flow scores the teacher it has just trained.
-    Stage("eval-teacher", "pipeline.eval_teacher:EvalTeacherConfig", "eval-teacher", None,
+    Stage("eval-teacher", "pipeline.stages.eval_teacher:EvalTeacherConfig", "eval-teacher", None,
           argv=("teacher.safetensors",), argv_fields={"weights": "teacher.safetensors"}),
     # No flow of its own: shipping writes into the checkout's weights/ (make reproduce), not a pipeline stage.
-    Stage("ship-students", "pipeline.ship:ShipConfig", "ship-students", None),
+    Stage("ship-students", "pipeline.studies.ship:ShipConfig", "ship-students", None),
     # No flow of its own: a study is read at a terminal. student_fields: the tests' model sizes, no flag.
-    Stage("cache-study", "pipeline.cache_study:CacheStudyConfig", "cache study", None, argv=("val.zarr",),
+    Stage("cache-study", "pipeline.studies.cache_study:CacheStudyConfig", "cache study", None, argv=("val.zarr",),
           argv_fields={"store": "val.zarr"}, cli_sets=frozenset({"student_fields"}),
           cli_extra=frozenset({"quiet", "no_progress"})),
 ]
@@ -240,7 +240,7 @@ def test_every_stage_command_and_flow_is_walked(fr3d_parser):
 
 def test_the_checks_catch_a_drifted_command_and_flow():
     """The walkers above report a missing flag, a different default and a stray setting."""
-    from pipeline.cli.config_args import add_config_arguments
+    from pipeline.infra.config_args import add_config_arguments
 
     @dataclass
     class Demo:

@@ -224,7 +224,7 @@ def teacher_mixed_world(scale: float = 1.0, seed: int = 2000) -> WorldConfig:
 
 
 def teacher_motion_world(scale: float = 1.0, seed: int = 3000) -> WorldConfig:
-    """Pose supervision in volume for the teacher's motion curriculum (``pipeline.teacher_motion``): many towns
+    """Pose supervision in volume for the teacher's motion curriculum (``pipeline.stages.teacher_motion``): many towns
     of 40-frame sequences, long enough for the recurrent stage's windows and for strides up to 4, mostly through
     the default camera, a share through the wide one and at 12 Hz, so the frame index and one camera's optics
     cannot stand in for the motion. Its towns are its own (splits seed their towns by name)."""

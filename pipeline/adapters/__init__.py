@@ -1,5 +1,2 @@
-"""Dataset adapters: turn a dataset on disk into manifest records. One module per dataset."""
-
-from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, get_adapter, register_adapter
-
-__all__ = ["AdapterResult", "DatasetAdapter", "SkipRecord", "get_adapter", "register_adapter"]
+"""Dataset adapters: turn a dataset on disk into manifest records. One module per dataset; the list of them
+all is ``registry.ADAPTERS``."""

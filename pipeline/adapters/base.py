@@ -11,7 +11,6 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from cache_schema.manifest import FrameRecord
 
@@ -62,27 +61,3 @@ class DatasetAdapter(ABC):
     @abstractmethod
     def scan(self, split: str) -> AdapterResult:
         """Read the split's metadata into manifest records (paths relative to ``root``)."""
-
-
-_REGISTRY: dict[str, Callable[..., DatasetAdapter]] = {}
-
-
-def register_adapter(cls):
-    """Class decorator: make an adapter available by its ``name``."""
-    _REGISTRY[cls.name] = cls
-    return cls
-
-
-def get_adapter(name: str, root: Path, derived_root: Path | None = None, **options) -> DatasetAdapter:
-    """Instantiate the adapter registered as ``name``."""
-    import pipeline.adapters.registry  # noqa: F401  (imports every adapter module once)
-
-    if name not in _REGISTRY:
-        raise KeyError(f"unknown dataset {name!r}; known: {sorted(_REGISTRY)}")
-    return _REGISTRY[name](root, derived_root=derived_root, **options)
-
-
-def known_datasets() -> list[str]:
-    import pipeline.adapters.registry  # noqa: F401
-
-    return sorted(_REGISTRY)

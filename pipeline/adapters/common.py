@@ -20,7 +20,7 @@ from cache_schema.errors import ValidationError
 from cache_schema.files import join_under
 from cache_schema.manifest import FrameRecord
 from pipeline.adapters.base import SkipRecord
-from pipeline.atomic import atomic_path
+from pipeline.infra.atomic import atomic_path
 
 # Default speed above which an annotated object counts as moving (m/s), recorded in extras. Below
 # ~0.5 m/s the annotation jitter of parked cars (nuScenes, KITTI tracklets) starts to read as motion.

@@ -30,7 +30,7 @@ import numpy as np
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import FrameRecord
 from fr3d_core import rigid
-from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, register_adapter
+from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord
 from pipeline.adapters.common import (
     as_matrix,
     check_rigid,
@@ -63,7 +63,6 @@ class _Clip:
     views: dict[str, dict[int, str]]
 
 
-@register_adapter
 class DynamicRE10KAdapter(DatasetAdapter):
     name = "dre10k"
     version = "1"

@@ -39,7 +39,7 @@ from cache_schema.manifest import FrameRecord
 from fr3d_core import rigid
 from fr3d_core.sensors import lidar, oriented_box, oxts
 from pipeline.adapters import kitti_files as kf
-from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, register_adapter
+from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord
 from pipeline.adapters.common import (
     DEFAULT_SPEED_THRESHOLD_MPS,
     clock_gaps,
@@ -67,7 +67,6 @@ class _Frame:
     T_map_imu: np.ndarray
 
 
-@register_adapter
 class KittiAdapter(DatasetAdapter):
     name = "kitti"
     version = "1"

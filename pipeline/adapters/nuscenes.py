@@ -41,7 +41,7 @@ from cache_schema.errors import ValidationError
 from cache_schema.manifest import FrameRecord
 from fr3d_core import rigid
 from fr3d_core.sensors import lidar, oriented_box, quaternion
-from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, register_adapter
+from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord
 from pipeline.adapters.common import (
     DEFAULT_SPEED_THRESHOLD_MPS,
     as_matrix,
@@ -91,7 +91,6 @@ class _Scene:
     T_global_world: np.ndarray  # ego pose of the scene's first camera frame
 
 
-@register_adapter
 class NuScenesAdapter(DatasetAdapter):
     name = "nuscenes"
     version = "1"

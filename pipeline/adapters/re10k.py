@@ -28,7 +28,7 @@ import numpy as np
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import FrameRecord
 from fr3d_core import rigid
-from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, register_adapter
+from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord
 from pipeline.adapters.common import check_rigid, frame_record, image_size, relpath, split_folders
 
 FRAMES_DIR = "frames"
@@ -79,7 +79,6 @@ def read_camera_file(path: Path) -> tuple[str, list[CameraLine]]:
     return url, out
 
 
-@register_adapter
 class RealEstate10KAdapter(DatasetAdapter):
     name = "re10k"
     version = "1"

@@ -1,4 +1,4 @@
-"""Adapter for the embedded synthetic world written by the ``render-world`` stage (``pipeline.render``)."""
+"""Adapter for the embedded synthetic world written by the ``render-world`` stage (``pipeline.stages.render``; the layout: ``cache_schema.synthetic``)."""
 
 from __future__ import annotations
 
@@ -7,11 +7,10 @@ from pathlib import Path
 
 from cache_schema.errors import ValidationError
 from cache_schema.manifest import FrameRecord
-from pipeline.adapters.base import AdapterResult, DatasetAdapter, register_adapter
-from pipeline.render import META, SPLIT_RECORD, frame_name
+from cache_schema.synthetic import META, SPLIT_RECORD, frame_name
+from pipeline.adapters.base import AdapterResult, DatasetAdapter
 
 
-@register_adapter
 class SyntheticAdapter(DatasetAdapter):
     """Reads ``<root>/<split>/_split.json`` and each sequence's ``meta.json``; images stay where they are."""
 

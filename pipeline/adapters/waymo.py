@@ -47,7 +47,7 @@ from fr3d_core import rigid
 from fr3d_core.sensors import lidar, oriented_box, range_image
 from fr3d_core.sensors.distortion import RadialTangential, undistort
 from pipeline.adapters import waymo_parquet as wp
-from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord, register_adapter
+from pipeline.adapters.base import AdapterResult, DatasetAdapter, SkipRecord
 from pipeline.adapters.common import (
     DEFAULT_SPEED_THRESHOLD_MPS,
     check_jpeg_bytes,
@@ -131,7 +131,6 @@ class _LidarSource:
     pixel_poses: wp.RowLookup
 
 
-@register_adapter
 class WaymoAdapter(DatasetAdapter):
     name = "waymo"
     version = "1"

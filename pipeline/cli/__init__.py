@@ -11,7 +11,7 @@ import importlib
 import sys
 
 from cache_schema.errors import ValidationError
-from pipeline.interrupts import Interrupted, sigterm_as_interrupt
+from pipeline.infra.interrupts import Interrupted, sigterm_as_interrupt
 
 COMMAND_MODULES = [
     "pipeline.cli.data",

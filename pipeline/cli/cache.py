@@ -1,6 +1,6 @@
 """``fr3d cache study STORE``: size, speed, token error, decoded depth and FR3D forecast AbsRel per codec.
 
-The flags are :class:`pipeline.cache_study.CacheStudyConfig`'s fields (``store`` is the positional STORE)."""
+The flags are :class:`pipeline.studies.cache_study.CacheStudyConfig`'s fields (``store`` is the positional STORE)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import argparse
 
 
 def _study(args) -> int:
-    from pipeline.cache_study import CacheStudyConfig, run_study
-    from pipeline.cli.config_args import config_from_args
+    from pipeline.studies.cache_study import CacheStudyConfig, run_study
+    from pipeline.infra.config_args import config_from_args
 
     cfg = config_from_args(CacheStudyConfig, args, store=args.store)
     r = run_study(cfg, log=print if not args.quiet else (lambda *_: None), progress=not args.no_progress)
@@ -19,9 +19,9 @@ def _study(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline import cache_study
-    from pipeline.cli.config_args import add_config_arguments
-    from pipeline.extract import CODECS
+    from pipeline.studies import cache_study
+    from pipeline.infra.config_args import add_config_arguments
+    from pipeline.stages.extract import CODECS
 
     p = sub.add_parser("cache", help="token cache tools: compare codecs (study)",
                        description="Token cache tools.")

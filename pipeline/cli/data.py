@@ -1,7 +1,7 @@
 """``fr3d render`` and ``fr3d ingest``: the data stages.
 
-Their flags are the fields of :class:`pipeline.render.RenderConfig` and
-:class:`pipeline.ingest.IngestConfig` (``pipeline.cli.config_args``), so they cannot drift from the flows'
+Their flags are the fields of :class:`pipeline.stages.render.RenderConfig` and
+:class:`pipeline.stages.ingest.IngestConfig` (``pipeline.infra.config_args``), so they cannot drift from the flows'
 parameters; ``--no-progress`` is a display option of the command, not a stage setting.
 """
 
@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from pipeline.adapters.base import known_datasets
+from pipeline.adapters.registry import known_datasets
 
 
 def _json_object(text: str) -> dict:
@@ -26,8 +26,8 @@ def _json_object(text: str) -> dict:
 
 
 def _render(args) -> int:
-    from pipeline.cli.config_args import config_from_args
-    from pipeline.render import RenderConfig, render_world
+    from pipeline.infra.config_args import config_from_args
+    from pipeline.stages.render import RenderConfig, render_world
 
     s = render_world(config_from_args(RenderConfig, args), progress=not args.no_progress)
     print(f"rendered {s.frames_rendered} frames into {s.out}")
@@ -35,8 +35,8 @@ def _render(args) -> int:
 
 
 def _ingest(args) -> int:
-    from pipeline.cli.config_args import config_from_args
-    from pipeline.ingest import IngestConfig, ingest_frames
+    from pipeline.infra.config_args import config_from_args
+    from pipeline.stages.ingest import IngestConfig, ingest_frames
 
     s = ingest_frames(config_from_args(IngestConfig, args))
     print("\n".join(s.lines()))
@@ -44,9 +44,9 @@ def _ingest(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline.cli.config_args import add_config_arguments, field_help
-    from pipeline.ingest import IngestConfig
-    from pipeline.render import WORLDS, RenderConfig
+    from pipeline.infra.config_args import add_config_arguments, field_help
+    from pipeline.stages.ingest import IngestConfig
+    from pipeline.stages.render import WORLDS, RenderConfig
 
     fmt = argparse.ArgumentDefaultsHelpFormatter
     p = sub.add_parser(

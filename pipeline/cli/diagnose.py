@@ -2,8 +2,8 @@
 carry; how a run's held-out token loss and depth error moved over its checkpoints; whether a teacher sees the
 camera move.
 
-The flags are :class:`pipeline.diagnose.DiagnoseConfig`'s fields (``motion``:
-:class:`pipeline.motion_diagnosis.MotionDiagnosisConfig`'s)."""
+The flags are :class:`pipeline.studies.diagnose.DiagnoseConfig`'s fields (``motion``:
+:class:`pipeline.studies.motion_diagnosis.MotionDiagnosisConfig`'s)."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ from pathlib import Path
 
 def _run(args) -> int:
     from cache_schema.errors import ValidationError
-    from pipeline import diagnose as D
-    from pipeline import paths
-    from pipeline.atomic import atomic_path
-    from pipeline.cli.config_args import config_from_args
+    from pipeline.studies import diagnose as D
+    from pipeline.infra import paths
+    from pipeline.infra.atomic import atomic_path
+    from pipeline.infra.config_args import config_from_args
 
     cfg = config_from_args(D.DiagnoseConfig, args)
     log = print if args.verbose else (lambda *_: None)
@@ -26,7 +26,7 @@ def _run(args) -> int:
         rows = D.token_sensitivity(cfg, log)
         text = D.sensitivity_summary(rows)
     elif args.what == "curve":
-        from pipeline import learning_curve as LC
+        from pipeline.studies import learning_curve as LC
 
         rows = LC.learning_curve(cfg, log)
         text = LC.curve_summary(rows)
@@ -47,8 +47,8 @@ def _run(args) -> int:
 
 
 def _motion(args) -> int:
-    from pipeline import motion_diagnosis as MD
-    from pipeline.cli.config_args import config_from_args
+    from pipeline.studies import motion_diagnosis as MD
+    from pipeline.infra.config_args import config_from_args
 
     cfg = config_from_args(MD.MotionDiagnosisConfig, args)
     results = MD.diagnose_motion(cfg, log=print if args.verbose else (lambda *_: None))
@@ -58,9 +58,9 @@ def _motion(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline import diagnose
-    from pipeline import motion_diagnosis as MD
-    from pipeline.cli.config_args import add_config_arguments, field_help
+    from pipeline.studies import diagnose
+    from pipeline.studies import motion_diagnosis as MD
+    from pipeline.infra.config_args import add_config_arguments, field_help
 
     p = sub.add_parser(
         "diagnose",

@@ -1,6 +1,6 @@
 """``fr3d evaluate``: rollouts of every method on some splits, scored, as tables, a report and pictures.
 
-The flags are :class:`pipeline.evaluate.EvalConfig`'s fields (``pipeline.cli.config_args``)."""
+The flags are :class:`pipeline.stages.evaluate.EvalConfig`'s fields (``pipeline.infra.config_args``)."""
 
 from __future__ import annotations
 
@@ -23,9 +23,9 @@ def parse_horizons(values: list[str] | None):
 def _evaluate(args) -> int:
     import sys
 
-    from pipeline.cli.config_args import config_from_args
-    from pipeline.evaluate import EvalConfig, run_evaluation
-    from pipeline.report import headline
+    from pipeline.infra.config_args import config_from_args
+    from pipeline.stages.evaluate import EvalConfig, run_evaluation
+    from pipeline.reporting.report import headline
 
     cfg = config_from_args(EvalConfig, args, horizons=parse_horizons(args.horizons))
     given = (("splits", " ".join(cfg.splits)), ("tag", cfg.tag))
@@ -49,8 +49,8 @@ def _evaluate(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline.cli.config_args import add_config_arguments
-    from pipeline.evaluate import DEPTH_CROPS, EvalConfig
+    from pipeline.infra.config_args import add_config_arguments
+    from pipeline.stages.evaluate import DEPTH_CROPS, EvalConfig
 
     p = sub.add_parser(
         "evaluate",

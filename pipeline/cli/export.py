@@ -1,7 +1,7 @@
 """``fr3d export``: one rollout as PLY point clouds per horizon, camera paths (GLB, PLY line sets), pictures
 and, with rerun-sdk installed, a ``.rrd`` recording.
 
-The flags are :class:`pipeline.export.ExportConfig`'s fields (``pipeline.cli.config_args``)."""
+The flags are :class:`pipeline.tools.export.ExportConfig`'s fields (``pipeline.infra.config_args``)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import argparse
 
 
 def _export(args) -> int:
-    from pipeline.cli.config_args import config_from_args
+    from pipeline.infra.config_args import config_from_args
     from pipeline.cli.evaluate import parse_horizons
-    from pipeline.export import ExportConfig, export_rollout
+    from pipeline.tools.export import ExportConfig, export_rollout
 
     cfg = config_from_args(ExportConfig, args, horizons=parse_horizons(args.horizons))
     r = export_rollout(cfg, log=print)
@@ -21,8 +21,8 @@ def _export(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline import export
-    from pipeline.cli.config_args import add_config_arguments
+    from pipeline.tools import export
+    from pipeline.infra.config_args import add_config_arguments
     from pipeline.cli.evaluate import add_horizons_argument
 
     p = sub.add_parser(

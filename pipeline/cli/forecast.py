@@ -1,7 +1,7 @@
 """``fr3d forecast INPUT``: forecast a clip of your own (a folder of frames, a video, or dataset/split:sequence)
 into depth maps, point clouds, camera poses, a GLB scene and a self-contained 3D viewer (``forecast.html``).
 
-The flags are :class:`pipeline.forecast.ForecastConfig`'s fields (``pipeline.cli.config_args``)."""
+The flags are :class:`pipeline.tools.forecast.ForecastConfig`'s fields (``pipeline.infra.config_args``)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import argparse
 
 
 def _forecast(args) -> int:
-    from pipeline.cli.config_args import config_from_args
+    from pipeline.infra.config_args import config_from_args
     from pipeline.cli.evaluate import parse_horizons
-    from pipeline.forecast import ForecastConfig, forecast_clip
+    from pipeline.tools.forecast import ForecastConfig, forecast_clip
 
     cfg = config_from_args(ForecastConfig, args, horizons=parse_horizons(args.horizons))
     r = forecast_clip(cfg, progress=not args.no_progress, log=print)
@@ -22,8 +22,8 @@ def _forecast(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline import forecast
-    from pipeline.cli.config_args import add_config_arguments
+    from pipeline.tools import forecast
+    from pipeline.infra.config_args import add_config_arguments
     from pipeline.cli.evaluate import add_horizons_argument
 
     p = sub.add_parser(

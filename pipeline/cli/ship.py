@@ -1,5 +1,5 @@
 """``fr3d ship-students``: train the shipped students (A2, A6) on the full world, copy them into weights/ with
-their cards (see :mod:`pipeline.ship`). The flags are :class:`pipeline.ship.ShipConfig`'s fields."""
+their cards (see :mod:`pipeline.studies.ship`). The flags are :class:`pipeline.studies.ship.ShipConfig`'s fields."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import argparse
 
 
 def _ship(args) -> int:
-    from pipeline.cli.config_args import config_from_args
-    from pipeline.ship import ShipConfig, ship_students
+    from pipeline.infra.config_args import config_from_args
+    from pipeline.studies.ship import ShipConfig, ship_students
 
     r = ship_students(config_from_args(ShipConfig, args))
     for sid, w in r["weights"].items():
@@ -18,8 +18,8 @@ def _ship(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline import ship
-    from pipeline.cli.config_args import add_config_arguments
+    from pipeline.studies import ship
+    from pipeline.infra.config_args import add_config_arguments
 
     p = sub.add_parser("ship-students", help="train the shipped students on the full world; weights/ and cards",
                        description=ship.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

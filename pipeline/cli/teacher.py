@@ -8,7 +8,7 @@ produces; and ``fr3d eval-teacher``: a teacher's depth and poses scored against 
 
 Shapes come from running the modules on the meta device, so even the full-size preset costs no
 weights and no compute. ``eval-teacher``'s arguments are the fields of
-:class:`pipeline.eval_teacher.EvalTeacherConfig` (``pipeline.cli.config_args``).
+:class:`pipeline.stages.eval_teacher.EvalTeacherConfig` (``pipeline.infra.config_args``).
 """
 
 from __future__ import annotations
@@ -94,8 +94,8 @@ def _inspect(args) -> int:
 
 
 def _eval_teacher(args) -> int:
-    from pipeline.cli.config_args import config_from_args
-    from pipeline.eval_teacher import EvalTeacherConfig, evaluate_teacher, results_markdown
+    from pipeline.infra.config_args import config_from_args
+    from pipeline.stages.eval_teacher import EvalTeacherConfig, evaluate_teacher, results_markdown
 
     print(results_markdown(evaluate_teacher(config_from_args(EvalTeacherConfig, args))))
     return 0
@@ -103,8 +103,8 @@ def _eval_teacher(args) -> int:
 
 def register_eval_teacher(sub: argparse._SubParsersAction) -> None:
     """``fr3d eval-teacher WEIGHTS [--splits ...] [--device ...]``: the weights positional, the rest flags."""
-    from pipeline.cli.config_args import add_config_arguments, field_help
-    from pipeline.eval_teacher import EvalTeacherConfig
+    from pipeline.infra.config_args import add_config_arguments, field_help
+    from pipeline.stages.eval_teacher import EvalTeacherConfig
 
     p = sub.add_parser(
         "eval-teacher",

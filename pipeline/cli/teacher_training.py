@@ -1,6 +1,6 @@
 """``fr3d train-teacher`` and ``fr3d eval-teacher``: the small teacher, trained and scored on the synthetic world.
 
-The flags are :class:`pipeline.train_teacher.TeacherTrainConfig`'s fields (and ``EvalTeacherConfig``'s)."""
+The flags are :class:`pipeline.stages.train_teacher.TeacherTrainConfig`'s fields (and ``EvalTeacherConfig``'s)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ PROGRAMMATIC = ("model_overrides",)
 
 
 def _train(args) -> int:
-    from pipeline.cli.config_args import config_from_args
-    from pipeline.train_teacher import TeacherTrainConfig, train_teacher
+    from pipeline.infra.config_args import config_from_args
+    from pipeline.stages.train_teacher import TeacherTrainConfig, train_teacher
 
     r = train_teacher(config_from_args(TeacherTrainConfig, args), progress=not args.no_progress)
     print(f"teacher weights: {r['weights']} (run folder {r['run']})")
@@ -20,8 +20,8 @@ def _train(args) -> int:
 
 
 def _pairs(args) -> int:
-    from pipeline.cli.config_args import config_from_args
-    from pipeline.teacher_motion import PairStageConfig, train_pair_stage
+    from pipeline.infra.config_args import config_from_args
+    from pipeline.stages.teacher_motion import PairStageConfig, train_pair_stage
 
     r = train_pair_stage(config_from_args(PairStageConfig, args), progress=not args.no_progress)
     print(f"teacher weights: {r['weights']} (run folder {r['run']}); val: {r['val']}")
@@ -29,8 +29,8 @@ def _pairs(args) -> int:
 
 
 def _recurrent(args) -> int:
-    from pipeline.cli.config_args import config_from_args
-    from pipeline.teacher_motion import RecurrentStageConfig, train_recurrent_stage
+    from pipeline.infra.config_args import config_from_args
+    from pipeline.stages.teacher_motion import RecurrentStageConfig, train_recurrent_stage
 
     r = train_recurrent_stage(config_from_args(RecurrentStageConfig, args), progress=not args.no_progress)
     print(f"teacher weights: {r['weights']} (run folder {r['run']}); val: {r['val']}")
@@ -38,7 +38,7 @@ def _recurrent(args) -> int:
 
 
 def _curriculum(args) -> int:
-    from pipeline.cli.config_args import config_from_args
+    from pipeline.infra.config_args import config_from_args
     from pipeline.teacher_curriculum import CurriculumConfig, run_curriculum
 
     r = run_curriculum(config_from_args(CurriculumConfig, args), progress=not args.no_progress)
@@ -47,9 +47,9 @@ def _curriculum(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline.cli.config_args import add_config_arguments
+    from pipeline.infra.config_args import add_config_arguments
     from pipeline.cli.teacher import register_eval_teacher
-    from pipeline.train_teacher import TeacherTrainConfig
+    from pipeline.stages.train_teacher import TeacherTrainConfig
 
     p = sub.add_parser(
         "train-teacher",
@@ -66,7 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_train)
     register_eval_teacher(sub)
 
-    from pipeline.teacher_motion import PairStageConfig, RecurrentStageConfig
+    from pipeline.stages.teacher_motion import PairStageConfig, RecurrentStageConfig
 
     p = sub.add_parser(
         "train-teacher-pairs",

@@ -1,6 +1,6 @@
 """``fr3d extract``: teacher tokens of manifest splits into Zarr stores.
 
-Every option but ``--splits`` is a field of ``pipeline.extract.ExtractConfig`` (same name, same default).
+Every option but ``--splits`` is a field of ``pipeline.stages.extract.ExtractConfig`` (same name, same default).
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import dataclasses
 
 
 def _extract(args) -> int:
-    from pipeline.extract import ExtractConfig, extract_tokens
+    from pipeline.stages.extract import ExtractConfig, extract_tokens
 
     settings = {f.name: getattr(args, f.name) for f in dataclasses.fields(ExtractConfig) if f.name != "split"}
     for split in args.splits:
@@ -21,8 +21,8 @@ def _extract(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline.extract import CODECS
-    from pipeline.extract import ExtractConfig as D
+    from pipeline.stages.extract import CODECS
+    from pipeline.stages.extract import ExtractConfig as D
 
     p = sub.add_parser(
         "extract",

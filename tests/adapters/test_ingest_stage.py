@@ -7,7 +7,9 @@ from fixtures.nuscenes import write_nuscenes
 from fixtures.re10k import write_dre10k, write_re10k
 from fixtures.waymo import write_waymo
 
-from pipeline.ingest import ingest_frames, load_manifest
+from pipeline.stages.ingest import ingest_frames
+
+from pipeline.data.manifests import load_manifest
 
 
 @pytest.mark.parametrize(

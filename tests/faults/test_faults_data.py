@@ -1,6 +1,6 @@
 """Fault suite of the data stages, render and ingest: kill -9 at each point of a run, a second writer.
 
-Each killed run (``fr3d render`` / ``fr3d ingest`` in a child process, killed by ``pipeline.faults`` where
+Each killed run (``fr3d render`` / ``fr3d ingest`` in a child process, killed by ``pipeline.infra.faults`` where
 ``FR3D_FAULT_AT`` says) is rerun, and its output folder must equal an uninterrupted run's byte for byte: no
 half-written sequence or manifest, no temporary, no lock left behind.
 """
@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 
 from pipeline.cli import main
-from pipeline.ingest import ingest_frames
-from pipeline.locks import hold_lock, lock_path
-from pipeline.render import RenderConfig, render_world
+from pipeline.stages.ingest import ingest_frames
+from pipeline.infra.locks import hold_lock, lock_path
+from pipeline.stages.render import RenderConfig, render_world
 
 RUN_TIMEOUT_S = 300  # a child run of the tiny world takes seconds; this only bounds a hang
 SPLITS = ("train", "val")  # train: two sequences (a kill between them), val: a second split

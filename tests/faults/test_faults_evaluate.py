@@ -24,11 +24,12 @@ from cache_schema.errors import ValidationError
 from fr3d_core.student.checkpoint import save_student
 from fr3d_core.student.config import StudentConfig
 from fr3d_core.student.model import Forecaster
-from pipeline.atomic import TMP_SUFFIX
-from pipeline.evaluate import EvalConfig, evaluate_rollouts
-from pipeline.extract import ExtractConfig, extract_tokens
-from pipeline.ingest import ingest_frames, manifest_path
-from pipeline.stores import resolve_stores
+from pipeline.infra.atomic import TMP_SUFFIX
+from pipeline.stages.evaluate import EvalConfig, evaluate_rollouts
+from pipeline.stages.extract import ExtractConfig, extract_tokens
+from pipeline.stages.ingest import ingest_frames
+from pipeline.data.manifests import manifest_path
+from pipeline.data.stores import resolve_stores
 from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
 
 quiet = dict(progress=False, log=lambda *_: None)

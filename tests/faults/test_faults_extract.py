@@ -2,7 +2,7 @@
 
 Every killed run is rerun, and the store must equal an uninterrupted run's: every file byte for byte but the
 root ``zarr.json``, whose attributes may differ only in ``created`` and ``code_version``; nothing may be left
-beside the store (lock, half-made store, staged poses). The kill comes from ``pipeline.faults`` (the
+beside the store (lock, half-made store, staged poses). The kill comes from ``pipeline.infra.faults`` (the
 ``FR3D_FAULT_AT`` variable), the run is ``fr3d extract`` in a child process, as a user would run it.
 """
 
@@ -19,9 +19,10 @@ import pytest
 import zarr
 
 from pipeline.cli import main
-from pipeline.extract import DEFAULT_CODEC, ExtractConfig, StaleStoreError, extract_tokens, plan_store
-from pipeline.ingest import ingest_frames
-from pipeline.locks import hold_lock, lock_path
+from pipeline.data.stores import DEFAULT_CODEC
+from pipeline.stages.extract import ExtractConfig, StaleStoreError, extract_tokens, plan_store
+from pipeline.stages.ingest import ingest_frames
+from pipeline.infra.locks import hold_lock, lock_path
 from tests.factories import micro_teacher_file
 
 quiet = {"progress": False, "log": lambda *_: None}

@@ -40,10 +40,12 @@ from fr3d_core.student.config import StudentConfig
 from fr3d_core.student.model import Forecaster
 from fr3d_core.teacher.checkpoint import load_checkpoint, load_teacher, save_teacher
 from fr3d_core.weights import CheckpointError
-from pipeline import cli, images
-from pipeline.frames import load_sequences
-from pipeline.ingest import dataset_root_of, ingest_frames, load_manifest, manifest_path
-from pipeline.token_windows import TokenWindows
+from pipeline import cli
+from pipeline.data import images
+from pipeline.data.frames import load_sequences
+from pipeline.stages.ingest import ingest_frames
+from pipeline.data.manifests import dataset_root_of, load_manifest, manifest_path
+from pipeline.data.token_windows import TokenWindows
 from tests.factories import fake_token_store, micro_teacher_file
 
 quiet = {"log": lambda *_: None}

@@ -1,7 +1,7 @@
 """Fault suite of the two trainers: kill -9 at each point of the training loop, then resume.
 
-Each killed run (``python -m pipeline.train_teacher`` / ``python -m pipeline.train_student`` with a JSON config,
-in a child process killed by ``pipeline.faults`` where ``FR3D_FAULT_AT`` says) is rerun with the same config,
+Each killed run (``python -m pipeline.stages.train_teacher`` / ``python -m pipeline.stages.train_student`` with a JSON config,
+in a child process killed by ``pipeline.infra.faults`` where ``FR3D_FAULT_AT`` says) is rerun with the same config,
 and its run folder must equal an uninterrupted run's: the same files (the ``last`` link at the same
 checkpoint), the same loss curve (``loss.csv`` but its wall-clock columns), the same config but its ``out``,
 the loss plot byte for byte; no temporary and no lock left behind. Two kinds of file compare by content, as
@@ -25,11 +25,11 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from pipeline import train_student as ts
-from pipeline import train_teacher as tt
-from pipeline.ingest import ingest_frames
-from pipeline.locks import lock_path
-from pipeline.training_run import MetricsLog
+from pipeline.stages import train_student as ts
+from pipeline.stages import train_teacher as tt
+from pipeline.stages.ingest import ingest_frames
+from pipeline.infra.locks import lock_path
+from pipeline.training.training_run import MetricsLog
 from tests.factories import MICRO, fake_token_store
 
 RUN_TIMEOUT_S = 300  # a child run takes seconds; this only bounds a hang
@@ -150,7 +150,7 @@ def test_a_killed_teacher_run_resumes_to_the_uninterrupted_run(teacher_world, mo
     run = cfg.run_dir()
     if run.parent.exists():
         shutil.rmtree(run.parent)
-    _kill_and_resume("pipeline.train_teacher", config, env, "train-teacher", fault,
+    _kill_and_resume("pipeline.stages.train_teacher", config, env, "train-teacher", fault,
                      lambda: tt.train_teacher(cfg, progress=False, log=lambda *_: None))
     assert run.name == reference.name  # same config, same key
     assert run_folder(run) == run_folder(reference)
@@ -181,7 +181,7 @@ def test_a_killed_student_run_resumes_to_the_uninterrupted_run(student_stores, f
     out = Path(cfg.out)
     if out.exists():
         shutil.rmtree(out)
-    _kill_and_resume("pipeline.train_student", config, {}, "train-student", fault,
+    _kill_and_resume("pipeline.stages.train_student", config, {}, "train-student", fault,
                      lambda: ts.train_student(cfg, progress=False, log=lambda *_: None))
     run = out / reference.relative_to(reference.parents[1])
     assert run_folder(run) == run_folder(reference)

@@ -36,7 +36,7 @@ def write_mp4(frames: list[Path], path: Path, fps: float = 10.0) -> Path:
 @pytest.fixture(scope="session")
 def shipped_forecasts(tiny_world_dir, tmp_path_factory) -> ShippedForecasts:
     from pipeline.cli import main
-    from pipeline.forecast import FORMAT
+    from pipeline.tools.forecast_files import FORMAT
 
     root = tmp_path_factory.mktemp("forecast")
     frames = root / "frames"

@@ -1,4 +1,4 @@
-"""pipeline.api on the tiny world: a store as an xarray Dataset, decoded by its own teacher, joined to its
+"""pipeline.data.api on the tiny world: a store as an xarray Dataset, decoded by its own teacher, joined to its
 manifest rows."""
 
 from __future__ import annotations
@@ -13,11 +13,12 @@ import zarr
 from cache_schema.errors import ValidationError
 from fr3d_core.teacher.checkpoint import load_checkpoint
 from fr3d_core.teacher.tokens import FrameTokens
-from pipeline import api, images
-from pipeline.ingest import dataset_root_of, load_manifest
+from pipeline.data import api
+from pipeline.data import images
+from pipeline.data.manifests import dataset_root_of, load_manifest
 from tests.rollout_cache import tiny_token_cache
 
-pytest.importorskip("xarray")  # the notebook extra's; pipeline.api imports it when a store is opened
+pytest.importorskip("xarray")  # the notebook extra's; pipeline.data.api imports it when a store is opened
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""pipeline.machine and bench/report.py: the machine figures and the benchmark table + history CSV."""
+"""pipeline.infra.machine and bench/report.py: the machine figures and the benchmark table + history CSV."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import csv
 import json
 
 from bench.report import Report, goal_met
-from pipeline.machine import machine_description, matmul_gflops
+from pipeline.infra.machine import machine_description, matmul_gflops
 
 
 def test_machine_description_and_matmul():

@@ -10,14 +10,14 @@ import zarr
 from cache_schema.codecs import Uint8Quantize
 from cache_schema.errors import ValidationError
 from pipeline.cli import main as cli_main
-from pipeline.extract import ExtractConfig, extract_tokens
-from pipeline.ingest import ingest_frames
-from pipeline.stores import store_path
+from pipeline.stages.extract import ExtractConfig, extract_tokens
+from pipeline.stages.ingest import ingest_frames
+from pipeline.data.stores import store_path
 from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
 
 
 def test_study_table_for_two_codecs(tiny_world_copy, roots, tmp_path, capsys):
-    from pipeline.cache_study import CacheStudyConfig, run_study
+    from pipeline.studies.cache_study import CacheStudyConfig, run_study
 
     ingest_frames("synthetic", splits=["train", "val"], log=lambda *_: None)
     weights = micro_teacher_file(tmp_path / "micro.safetensors")

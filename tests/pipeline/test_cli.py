@@ -49,9 +49,9 @@ def _eval_teacher_parser():
 
 
 def test_render_and_ingest_flags_are_the_config_fields():
-    from pipeline.cli.config_args import config_from_args
-    from pipeline.ingest import IngestConfig
-    from pipeline.render import RenderConfig
+    from pipeline.infra.config_args import config_from_args
+    from pipeline.stages.ingest import IngestConfig
+    from pipeline.stages.render import RenderConfig
 
     parser = build_parser()
     args = parser.parse_args(["render", "--world", "tiny", "--splits", "val", "train", "--seed", "3",
@@ -84,8 +84,8 @@ def test_bad_flags_are_usage_errors(argv, message, capsys):
 
 
 def test_eval_teacher_arguments_are_the_config_fields():
-    from pipeline.cli.config_args import config_from_args
-    from pipeline.eval_teacher import EvalTeacherConfig
+    from pipeline.infra.config_args import config_from_args
+    from pipeline.stages.eval_teacher import EvalTeacherConfig
 
     parser = _eval_teacher_parser()
     assert config_from_args(EvalTeacherConfig, parser.parse_args(["eval-teacher", "w.safetensors"])) == \

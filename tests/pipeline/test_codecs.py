@@ -1,4 +1,4 @@
-"""The token store's codecs (cache_schema/codecs.py, pipeline.extract.CODECS) and the `fr3d cache study`."""
+"""The token store's codecs (cache_schema/codecs.py, pipeline.stages.extract.CODECS) and the `fr3d cache study`."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from cache_schema.codecs import (
     bitround_float16,
     quantize_u8,
 )
-from pipeline.extract import CODECS, LOSSY_CODECS, StaleStoreError, codec_kwargs, open_or_create_store
+from pipeline.stages.extract import CODECS, LOSSY_CODECS, StaleStoreError, codec_kwargs, open_or_create_store
 from tests.factories import fake_token_store
 
 GROUPS = {"encoder": [0, 8], "decoder_block_3": [8, 16], "decoder_block_4": [16, 24], "decoder_block_6": [24, 32]}

@@ -19,9 +19,9 @@ from pathlib import Path
 import pytest
 
 from pipeline.cli import main
-from pipeline.extract import ExtractConfig, extract_tokens
-from pipeline.ingest import ingest_frames
-from pipeline.locks import LockedError, hold_lock
+from pipeline.stages.extract import ExtractConfig, extract_tokens
+from pipeline.stages.ingest import ingest_frames
+from pipeline.infra.locks import LockedError, hold_lock
 from tests.factories import micro_teacher_file
 from tests.faults.test_faults_extract import assert_same_store
 

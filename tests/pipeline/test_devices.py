@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from cache_schema.errors import ValidationError
-from pipeline.devices import autocast, exact_fp32, resolve_device
+from pipeline.infra.devices import autocast, exact_fp32, resolve_device
 
 
 def test_cpu_and_default():

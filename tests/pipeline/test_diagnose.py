@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fr3d_core import rigid
-from pipeline.diagnose import fit_mlp, fit_ridge, r2, relative_motion
+from pipeline.studies.diagnose import fit_mlp, fit_ridge, r2, relative_motion
 
 
 def test_r2_of_perfect_and_of_mean_predictions():

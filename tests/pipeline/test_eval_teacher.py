@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.eval_teacher import evaluate_teacher, results_markdown
-from pipeline.ingest import ingest_frames
+from pipeline.stages.eval_teacher import evaluate_teacher, results_markdown
+from pipeline.stages.ingest import ingest_frames
 from tests.factories import micro_teacher_file
 
 
@@ -38,7 +38,7 @@ def test_scores_table_and_figures(tiny_world_copy, roots, tmp_path):
 
 
 def test_motion_correlation_tells_an_average_path_from_one_that_follows_the_camera():
-    from pipeline.eval_teacher import _correlation
+    from pipeline.stages.eval_teacher import _correlation
 
     true = np.array([0.2, 1.0, 0.5, 1.5, 0.0])
     assert _correlation(0.5 * true + 0.1, true) == pytest.approx(1.0)  # right up to scale: 1

@@ -13,13 +13,14 @@ import pytest
 from fr3d_core import metrics as M
 from fr3d_core import rigid
 from fr3d_core.horizons import horizon_steps
-from pipeline import images
+from pipeline.data import images
 from fr3d_core.rollout.methods import Forecast
 from fr3d_core.rollout.scoring import score_window
-from pipeline.evaluate import EvalConfig, evaluate_rollouts
-from pipeline.extract import ExtractConfig, extract_tokens
-from pipeline.ingest import dataset_root_of, ingest_frames, load_manifest
-from pipeline.train_student import StudentTrainConfig, train_student
+from pipeline.stages.evaluate import EvalConfig, evaluate_rollouts
+from pipeline.stages.extract import ExtractConfig, extract_tokens
+from pipeline.stages.ingest import ingest_frames
+from pipeline.data.manifests import dataset_root_of, load_manifest
+from pipeline.stages.train_student import StudentTrainConfig, train_student
 from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
 from tests.pipeline.test_export import viewer_figure
 
@@ -87,7 +88,7 @@ def test_report_tables_and_pictures_on_a_tiny_run(trained, tmp_path):
 
 
 def test_paired_differences_pair_windows_by_sequence_and_start():
-    from pipeline.report import paired_differences, paired_table
+    from pipeline.reporting.report import paired_differences, paired_table
 
     rows = []
     # two sequences x two windows; FR3D is 0.1 below Copy Last everywhere but in one window of s1 (0.3 below)
@@ -108,7 +109,7 @@ def test_paired_differences_pair_windows_by_sequence_and_start():
 
 
 def test_claim_checks_by_hand():
-    from pipeline.report import claim_checks, claims_table
+    from pipeline.reporting.report import claim_checks, claims_table
 
     rows = []
 
@@ -294,7 +295,7 @@ def test_evaluate_on_cuda_matches_cpu(trained, tmp_path):
 
 def test_diagnosis_sensitivity_agrees_with_the_evaluation(trained, tmp_path):
     """Untouched true tokens score as the Oracle, the student's whole forecast as the student, window by window."""
-    from pipeline.diagnose import DiagnoseConfig, token_sensitivity
+    from pipeline.studies.diagnose import DiagnoseConfig, token_sensitivity
 
     weights, student = trained
     r = evaluate_rollouts(_cfg(weights, student, tmp_path, pictures=False, runtime=False, shape_instances=False),
@@ -306,7 +307,7 @@ def test_diagnosis_sensitivity_agrees_with_the_evaluation(trained, tmp_path):
     special = {"none (Oracle)", "all (student)", "pose token"}
     groups = set(rows["replaced"]) - special
     import cache_schema.token_store as TS
-    from pipeline.stores import resolve_stores
+    from pipeline.data.stores import resolve_stores
 
     attrs = TS.validate_token_store(resolve_stores(("synthetic/val",), str(weights))[0])
     assert special <= set(rows["replaced"]) and groups == set(attrs["channel_groups"]) and "encoder" in groups
@@ -322,8 +323,8 @@ def test_diagnosis_sensitivity_agrees_with_the_evaluation(trained, tmp_path):
 
 def test_training_with_the_output_space_term_logs_it(trained, tmp_path):
     from fr3d_core.losses.distill import DistillLossWeights
-    from pipeline.train_student import run_key
-    from pipeline.training_run import MetricsLog
+    from pipeline.stages.train_student import run_key
+    from pipeline.training.training_run import MetricsLog
 
     weights, _ = trained
     base = dict(train=("synthetic/train",), teacher_weights=str(weights), steps=2, batch=2, max_horizon=2,
@@ -347,7 +348,7 @@ def test_a_moved_teacher_file_is_found_by_its_hash_or_named(trained, tmp_path):
 
     import cache_schema.token_store as TS
     from cache_schema.errors import ValidationError
-    from pipeline.stores import resolve_stores, store_teacher
+    from pipeline.data.stores import resolve_stores, store_teacher
 
     weights, student = trained
     moved = tmp_path / "moved" / "micro.safetensors"
@@ -372,8 +373,8 @@ def test_learning_curve_scores_every_checkpoint_as_the_evaluation_does(trained, 
     import zarr
 
     import cache_schema.token_store as TS
-    from pipeline.diagnose import DiagnoseConfig
-    from pipeline.learning_curve import curve_summary, learning_curve, plot_curve
+    from pipeline.studies.diagnose import DiagnoseConfig
+    from pipeline.studies.learning_curve import curve_summary, learning_curve, plot_curve
 
     weights, _ = trained
     r = train_student(StudentTrainConfig(train=("synthetic/train",), teacher_weights=str(weights), steps=3, batch=2,
@@ -398,7 +399,7 @@ def test_learning_curve_scores_every_checkpoint_as_the_evaluation_does(trained, 
             assert np.allclose(mine["value"].values, theirs["value"].values, rtol=1e-5), (step, metric)
     # Copy Last's token loss at 0.2 s by hand: the last context frame against the one k steps on (frame
     # stride 1; the split's one sequence starts at store frame 0)
-    from pipeline.stores import resolve_stores
+    from pipeline.data.stores import resolve_stores
 
     store = zarr.open_group(str(resolve_stores(("synthetic/val",), str(weights))[0]), mode="r")
     sp = torch.from_numpy(np.asarray(store[TS.SPATIAL][:], dtype=np.float32))
@@ -419,9 +420,9 @@ def test_shipped_students_of_the_stores_teacher_are_evaluated_first_with_the_rol
     "FR3D (A6, shipped)" and take the FR3D role; one of another teacher is left out; the card reports the
     gap closed from the evaluation's own numbers."""
     from fr3d_core.student.checkpoint import load_student, save_student
-    from pipeline import paths
-    from pipeline.evaluate import load_students
-    from pipeline.ship import card_text, gap_rows
+    from pipeline.infra import paths
+    from pipeline.stages.evaluate import load_students
+    from pipeline.studies.ship import card_text, gap_rows
 
     weights, student = trained
     shipped = tmp_path / "weights"
@@ -456,8 +457,8 @@ def test_shipped_students_of_the_stores_teacher_are_evaluated_first_with_the_rol
 def test_the_shipped_fr3d_trains_on_its_own_rollouts():
     """ShipConfig.rollout_loss reaches the autoregressive variant's training config and command; A2 (one-step
     windows) keeps the default, so its run folder is the one it had."""
-    from pipeline.ship import ShipConfig, command_of, ship_config
-    from pipeline.train_student import schedule_config
+    from pipeline.studies.ship import ShipConfig, command_of, ship_config
+    from pipeline.stages.train_student import schedule_config
 
     assert ship_config("A6", 1).rollout_loss == ShipConfig.rollout_loss == "all"
     assert ship_config("A6", 1, "last").rollout_loss == "last"
@@ -475,7 +476,7 @@ def test_the_shipped_fr3d_trains_on_its_own_rollouts():
 
 def _counting_records(monkeypatch):
     """Count, per method id, the sequences whose records the evaluation computes (not found in the cache)."""
-    import pipeline.evaluate as E
+    import pipeline.stages.evaluate as E
 
     calls: dict[str, int] = {}
     real = E.window_records
@@ -554,7 +555,7 @@ def test_background_evaluations_run_at_the_lowest_priority_and_fill_the_cache(tr
     import dataclasses
     import os
 
-    from pipeline.background_eval import NICE, background_evaluations
+    from pipeline.training.background_eval import NICE, background_evaluations
 
     weights, student = trained
     bg = dataclasses.replace(_cfg(weights, student, tmp_path), out=str(tmp_path / "bg"))

@@ -13,7 +13,7 @@ from cache_schema.errors import ValidationError
 from fr3d_core import rigid
 from fr3d_core.rollout.methods import ORACLE
 from pipeline.cli import main
-from pipeline.export import ExportConfig, rollout
+from pipeline.tools.export import ExportConfig, rollout
 from tests.rollout_cache import HORIZONS, tiny_token_cache
 
 PLY_TYPES = {"float": "<f4", "uchar": "u1", "int": "<i4"}
@@ -60,7 +60,7 @@ def read_glb(path):
 
 
 def viewer_figure(path):
-    """The plotly figure a viewer page (pipeline/viewer.py) holds."""
+    """The plotly figure a viewer page (pipeline/reporting/viewer.py) holds."""
     import re
 
     page = path.read_text()
@@ -116,7 +116,7 @@ def test_export_writes_clouds_paths_and_pictures_that_read_back(trained, tmp_pat
         assert len(line["vertex"]) == S + 1 and len(line["edge"]) == S
         np.testing.assert_allclose(np.stack([line["vertex"][c] for c in "xyz"], 1), want, atol=1e-5)
         assert [tuple(e) for e in line["edge"]] == [(j, j + 1) for j in range(S)]
-    # --html: the window's 3D viewer (pipeline/viewer.py), the Oracle beside the forecast
+    # --html: the window's 3D viewer (pipeline/reporting/viewer.py), the Oracle beside the forecast
     fig = viewer_figure(out / "forecast.html")
     names = [t["name"] for t in fig["data"]]
     assert record["files"]["html"] == str(out / "forecast.html")

@@ -22,8 +22,8 @@ import zarr
 import cache_schema.token_store as TS
 from cache_schema import ValidationError
 from fr3d_core.teacher.checkpoint import load_teacher
-import pipeline.stores as stores
-from pipeline.extract import (
+import pipeline.data.stores as stores
+from pipeline.stages.extract import (
     DEFAULT_CODEC,
     LOSSY_CODECS,
     ExtractConfig,
@@ -32,7 +32,8 @@ from pipeline.extract import (
     plan_extraction,
     sequence_tokens,
 )
-from pipeline.ingest import ingest_frames, load_manifest
+from pipeline.stages.ingest import ingest_frames
+from pipeline.data.manifests import load_manifest
 from tests.factories import micro_teacher_file
 
 quiet = dict(progress=False, log=lambda *_: None)
@@ -64,8 +65,8 @@ def test_store_layout_index_and_tokens_equal_a_direct_run(setup, codec):
     assert list(g["timestamp_ns"][:]) == [r["timestamp_ns"] for r in rows]
     assert list(g["frame_index"][:]) == [r["frame_index"] for r in rows]
     # tokens equal the teacher run directly on the same frames
-    from pipeline import images
-    from pipeline.ingest import dataset_root_of
+    from pipeline.data import images
+    from pipeline.data.manifests import dataset_root_of
 
     root = dataset_root_of(load_manifest("synthetic", "val"))
     imgs = np.stack([images.read_rgb(root / r["image_path"]) for r in rows])
@@ -120,7 +121,7 @@ def test_stale_store_is_refused_then_rebuilt_with_overwrite(setup, tmp_path):
 
 
 def test_incomplete_store_is_not_valid(setup, monkeypatch):
-    import pipeline.extract as ex
+    import pipeline.stages.extract as ex
 
     real = ex.extract_sequence
 
@@ -140,7 +141,7 @@ def test_incomplete_store_is_not_valid(setup, monkeypatch):
 def test_a_failure_in_the_reader_or_the_writer_thread_is_raised_as_it_was(setup, monkeypatch):
     import threading
 
-    import pipeline.extract as ex
+    import pipeline.stages.extract as ex
 
     cfg = ExtractConfig(split="train", weights=str(setup))
 
@@ -165,7 +166,7 @@ def test_a_failure_in_the_reader_or_the_writer_thread_is_raised_as_it_was(setup,
 
 _KILLABLE = """
 import sys, time
-import pipeline.extract as ex
+import pipeline.stages.extract as ex
 real = ex.extract_sequence
 def slow(store, i, threads=None, device="cpu"):
     r = real(store, i, threads, device)
@@ -213,7 +214,7 @@ def test_two_parallel_workers_lose_nothing(setup, tmp_path, monkeypatch):
 _WRITER = """
 import json, sys, time
 from pathlib import Path
-import pipeline.extract as ex
+import pipeline.stages.extract as ex
 store, i, meet = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])
 real, seen = ex._write_spatial, []
 def write(array, start, spatial):
@@ -229,7 +230,7 @@ print(json.dumps({**ex.extract_sequence(store, i), "overlapped": all(seen), "wri
 
 
 def test_two_writer_processes_of_one_store_lose_nothing(setup, tmp_path):
-    from pipeline.extract import finalize_extraction
+    from pipeline.stages.extract import finalize_extraction
     from tests.faults.test_faults_extract import assert_same_store
 
     env = {**os.environ, "PYTHONPATH": os.getcwd(), "OMP_NUM_THREADS": "1"}
@@ -307,7 +308,7 @@ def _no_teacher(*_, **__):
 
 
 def test_store_lookup_in_a_fresh_process_builds_no_teacher(setup, monkeypatch):
-    import pipeline.extract as ex
+    import pipeline.stages.extract as ex
 
     made = extract_tokens(ExtractConfig(split="val", weights=str(setup)), **quiet)
     first = stores.store_path("synthetic", "val", setup)
@@ -351,7 +352,7 @@ def test_a_corrupt_identity_memo_is_hashed_again(setup, roots, monkeypatch, corr
     assert json.loads(memo.read_text())[key]["sha256"] == first.sha256  # the memo is whole again
 
 
-@pytest.mark.parametrize("home", ["pipeline.extract", "flows.tokens"])
+@pytest.mark.parametrize("home", ["pipeline.stages.extract", "flows.tokens"])
 def test_a_local_cluster_leaves_the_environment_of_later_processes_as_it_was(home, monkeypatch):
     """Dask's nanny writes its workers' pre-spawn variables (MALLOC_TRIM_THRESHOLD_=65536 among them) into this
     process's environment; the demo's students, started after its extraction, inherited them and ran 1.5x

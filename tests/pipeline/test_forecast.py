@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from fr3d_core import rigid
-from pipeline import paths
+from pipeline.infra import paths
 from pipeline.cli import main
-from pipeline.forecast import FORMAT, file_sha256
+from pipeline.tools.forecast import file_sha256
+from pipeline.tools.forecast_files import FORMAT
 from tests.pipeline.test_export import read_glb, read_ply
 
 SHIPPED_FR3D = paths.WEIGHTS_DIR / paths.SHIPPED_STUDENTS["A6-shipped"]
@@ -42,7 +43,7 @@ def test_a_folder_of_frames_gets_every_output_and_each_reads_back(shipped_foreca
     assert r["intrinsics"]["source"] == "teacher focal" and np.array(r["intrinsics"]["K"])[0, 0] > 0
     assert not (out / "stale.txt").exists()  # the previous forecast there was replaced whole
     assert not list(out.parent.glob(f".{out.name}*"))  # and no temporary is left beside it
-    from pipeline.images import read_depth
+    from pipeline.data.images import read_depth
 
     for h in r["horizons"]:
         f = h["files"]
@@ -93,12 +94,12 @@ def test_folder_and_video_give_the_same_forecast(shipped_forecasts):
 
 
 def test_a_manifest_sequence_forecasts_exactly_what_export_does(tiny_world_copy, roots, shipped_forecasts, tmp_path):
-    from pipeline.clips import open_clip
-    from pipeline.export import ExportConfig, rollout
-    from pipeline.extract import ExtractConfig, extract_tokens
-    from pipeline.forecast import ForecastConfig, manifest_store, plan_window, store_tokens, teacher_tokens
-    from pipeline.ingest import ingest_frames
-    from pipeline.stores import frozen_teacher, teacher_identity, weights_path
+    from pipeline.data.clips import open_clip
+    from pipeline.tools.export import ExportConfig, rollout
+    from pipeline.stages.extract import ExtractConfig, extract_tokens
+    from pipeline.tools.forecast import ForecastConfig, manifest_store, plan_window, store_tokens, teacher_tokens
+    from pipeline.stages.ingest import ingest_frames
+    from pipeline.data.stores import frozen_teacher, teacher_identity, weights_path
 
     ingest_frames("synthetic", splits=["val"], log=lambda *_: None)
     extract_tokens(ExtractConfig(split="val"), progress=False, log=lambda *_: None)

@@ -11,8 +11,9 @@ import pytest
 
 from cache_schema import ValidationError
 from cache_schema import constants as C
-from pipeline.atomic import atomic_path, read_json, sweep_temporaries
-from pipeline.ingest import ingest_frames, load_manifest, manifest_path
+from pipeline.infra.atomic import atomic_path, read_json, sweep_temporaries
+from pipeline.stages.ingest import ingest_frames
+from pipeline.data.manifests import load_manifest, manifest_path
 
 quiet = {"log": lambda *_: None}
 

@@ -1,4 +1,4 @@
-"""One writer at a time (``pipeline.locks``): a held lock is a one-line error naming its holder, a wait ends
+"""One writer at a time (``pipeline.infra.locks``): a held lock is a one-line error naming its holder, a wait ends
 when the holder lets go, and a lock whose holder is gone (exited, or killed and not reaped) is taken over."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import time
 import pytest
 
 from cache_schema.errors import ValidationError
-from pipeline.locks import LockedError, hold_lock, lock_path
+from pipeline.infra.locks import LockedError, hold_lock, lock_path
 
 
 def test_a_held_lock_names_its_holder_in_one_line(tmp_path):

@@ -9,7 +9,7 @@ import pytest
 from fr3d_core.student.config import FR3D_TINY, get_variant
 from fr3d_core.student.model import Forecaster
 from fr3d_core.teacher.model import Teacher
-from pipeline.runtime import step_flops
+from pipeline.reporting.runtime import step_flops
 from tests.factories import micro_config
 
 

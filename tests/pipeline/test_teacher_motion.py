@@ -12,11 +12,12 @@ import torch
 from fr3d_core import rigid
 from fr3d_core.teacher.checkpoint import load_teacher
 from fr3d_core.teacher.pair import PAIR_PATH, pair_path_parameters, pair_pose_token
-from pipeline import teacher_motion as tm
-from pipeline.frames import load_sequences, prepare_for_teacher
-from pipeline.ingest import dataset_root_of, ingest_frames, load_manifest
-from pipeline.interrupts import Interrupted
-from pipeline.training_run import MetricsLog
+from pipeline.stages import teacher_motion as tm
+from pipeline.data.frames import load_sequences, prepare_for_teacher
+from pipeline.stages.ingest import ingest_frames
+from pipeline.data.manifests import dataset_root_of, load_manifest
+from pipeline.infra.interrupts import Interrupted
+from pipeline.training.training_run import MetricsLog
 from tests.factories import micro_teacher_file
 
 quiet = {"progress": False, "log": lambda *_: None}
@@ -146,7 +147,7 @@ def test_a_stopped_pair_stage_resumes_exactly_and_scores_each_checkpoint(ingeste
 
 
 def test_fresh_pairs_are_two_frame_windows_through_the_teachers_own_step(ingested):
-    from pipeline.motion_diagnosis import fresh_pair_steps
+    from pipeline.stages.teacher_motion import fresh_pair_steps
 
     model = load_teacher(ingested)
     (group,) = tm.encoder_bank(model, ("synthetic/val",), log=lambda *_: None).values()

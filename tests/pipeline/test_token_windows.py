@@ -11,8 +11,8 @@ import zarr
 
 import cache_schema.token_store as TS
 from cache_schema.errors import ValidationError
-from pipeline import extract
-from pipeline.token_windows import ChunkReader, TokenWindows, batch_indices
+from pipeline.stages import extract
+from pipeline.data.token_windows import ChunkReader, TokenWindows, batch_indices
 from tests.factories import fake_token_store
 
 

@@ -15,11 +15,11 @@ from cache_schema.errors import ValidationError
 from fr3d_core import rigid
 from fr3d_core.losses.teacher import teacher_loss
 from fr3d_core.teacher.checkpoint import load_teacher
-from pipeline import train_teacher as tt
-from pipeline.ingest import ingest_frames
-from pipeline.interrupts import Interrupted
-from pipeline.locks import LockedError, hold_lock
-from pipeline.training_run import MetricsLog
+from pipeline.stages import train_teacher as tt
+from pipeline.stages.ingest import ingest_frames
+from pipeline.infra.interrupts import Interrupted
+from pipeline.infra.locks import LockedError, hold_lock
+from pipeline.training.training_run import MetricsLog
 from tests.factories import MICRO
 
 quiet = {"progress": False, "log": lambda *_: None}

@@ -1,4 +1,4 @@
-"""The forecast viewer (pipeline/viewer.py): its geometry, its page, and the page in headless Chromium with the
+"""The forecast viewer (pipeline/reporting/viewer.py): its geometry, its page, and the page in headless Chromium with the
 network shut (tests/browser.py): it draws the forecast scene and asks for nothing outside the file."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fr3d_core import rigid
-from pipeline import viewer as V
+from pipeline.reporting import viewer as V
 from tests.browser import OfflineBrowser, canvas_stats, find_chromium
 
 

@@ -12,11 +12,11 @@ from fixtures.nuscenes import write_nuscenes
 from fixtures.waymo import write_waymo
 
 from fr3d_core.horizons import HORIZONS_10HZ, HORIZONS_12HZ
-from pipeline.evaluate import EvalConfig, depth_crop_mask, window_starts
-from pipeline.extract import ExtractConfig, extract_tokens
-from pipeline.ingest import ingest_frames
-from pipeline.train_student import StudentTrainConfig, train_student
-from pipeline.zeroshot import PROTOCOLS, present, protocol_config
+from pipeline.stages.evaluate import EvalConfig, depth_crop_mask, window_starts
+from pipeline.stages.extract import ExtractConfig, extract_tokens
+from pipeline.stages.ingest import ingest_frames
+from pipeline.stages.train_student import StudentTrainConfig, train_student
+from pipeline.stages.evaluate import PROTOCOLS, present, protocol_config
 from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
 
 quiet = dict(progress=False, log=lambda *_: None)
@@ -156,7 +156,7 @@ def test_anchored_windows_and_the_eigen_crop():
 
 
 def test_region_tables_are_left_out_without_motion_masks():
-    from pipeline.report import _method_tables
+    from pipeline.reporting.report import _method_tables
 
     rows = [{"dataset": "kitti", "split": "train", "method": m, "label": m, "role": "", "horizon": "1s",
              "seconds": 1.0, "steps": 5, "region": "all", "metric": k, "value": 0.2, "n": 3}

@@ -17,10 +17,10 @@ import pytest
 import torch
 
 from fr3d_core.student.checkpoint import load_student
-from pipeline import train_student as ts
-from pipeline.concurrent_training import threads_each
-from pipeline.machine import usable_cores
-from pipeline.training_run import MetricsLog, last_checkpoint
+from pipeline.stages import train_student as ts
+from pipeline.training.concurrent_training import threads_each
+from pipeline.infra.machine import usable_cores
+from pipeline.training.training_run import MetricsLog, last_checkpoint
 from tests.factories import fake_token_store, TINY_STUDENT as TINY
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -57,7 +57,7 @@ def test_variants_trained_at_once_are_the_runs_trained_one_after_another(stores,
 
 
 def test_a_failing_variant_is_named_and_the_others_still_finish(stores, tmp_path):
-    from pipeline.locks import hold_lock
+    from pipeline.infra.locks import hold_lock
 
     fields = _fields(stores, tmp_path / "par")
     lines: list[str] = []
@@ -135,7 +135,7 @@ def test_sigterm_stops_every_run_with_a_checkpoint_and_the_same_command_resumes(
 def test_the_last_run_left_takes_every_core(tmp_path):
     """A2's process fails at once (another writer holds its run), so A6 is the last one running: the launcher
     tells it to take every core and it says so."""
-    from pipeline.locks import hold_lock
+    from pipeline.infra.locks import hold_lock
 
     store = fake_token_store(tmp_path / "long.zarr", [20])
     out = tmp_path / "runs"
@@ -154,11 +154,11 @@ def test_a_run_told_to_grow_at_any_moment_of_its_life_still_finishes(stores, tmp
     """The launcher resends "take every core" until the last run confirms, so the signal can reach a run at
     any moment, its interpreter's shutdown included (where Python gives SIGUSR1 back its default: death).
     A run flooded with it from its start to its exit must finish with its summary, as the launcher reads it."""
-    from pipeline.concurrent_training import _ignore_usr1
+    from pipeline.training.concurrent_training import _ignore_usr1
 
     cfg = ts.schedule_config("A2", "demo", **_fields(stores, tmp_path, steps=2, threads=None))
     config = ts.config_file(cfg)
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.train_student", "--config", config, "--no-progress"],
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.stages.train_student", "--config", config, "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             preexec_fn=_ignore_usr1)
     while proc.poll() is None:

@@ -13,7 +13,7 @@ from dataclasses import asdict
 import torch
 
 from fr3d_core.student.checkpoint import load_student
-from pipeline import train_student as ts
+from pipeline.stages import train_student as ts
 from tests.student.test_training import _cfg
 
 TORCHRUN_TIMEOUT_S = 420  # two ranks start twice and train 6 tiny steps; this only bounds a hang
@@ -31,7 +31,7 @@ def test_a_killed_rank_restarts_and_resumes_from_the_last_checkpoint(stores, tmp
     # apart per attempt (train_student._attempt_store), restarted gloo ranks failed to connect or hung in 4
     # of 9 runs.
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "--max-restarts=1",
-           "-m", "pipeline.train_student", "--config", str(config)]
+           "-m", "pipeline.stages.train_student", "--config", str(config)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:

@@ -23,11 +23,11 @@ import cache_schema.token_store as TS
 from cache_schema.errors import ValidationError
 from fr3d_core.losses.distill import DistillLossWeights, distill_loss
 from fr3d_core.student.checkpoint import load_student
-from pipeline import train_student as ts
-from pipeline.interrupts import Interrupted
-from pipeline.schedules import LRSchedule, Schedule
-from pipeline.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
-from pipeline.training_run import MetricsLog, MetricsSpec, TrainingLoop, resume_checkpoint
+from pipeline.stages import train_student as ts
+from pipeline.infra.interrupts import Interrupted
+from pipeline.training.schedules import LRSchedule, Schedule
+from pipeline.data.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
+from pipeline.training.training_run import MetricsLog, MetricsSpec, TrainingLoop, resume_checkpoint
 from tests.factories import fake_token_store, TINY_STUDENT as TINY
 
 quiet = {"progress": False, "log": lambda *_: None}
@@ -452,7 +452,7 @@ def test_variants_sharing_one_out_folder_get_a_run_folder_each(stores, tmp_path)
 def test_a_second_writer_of_a_run_fails_with_one_line_naming_the_holder(stores, tmp_path):
     import os
 
-    from pipeline.locks import LockedError, hold_lock
+    from pipeline.infra.locks import LockedError, hold_lock
 
     cfg = _cfg(stores, tmp_path / "runs", steps=2)
     with hold_lock(_run_of(cfg), "student training run"), pytest.raises(LockedError) as e:

@@ -9,8 +9,8 @@ from fr3d_core import rigid
 from fr3d_core.geometry import intrinsics_matrix, project, unproject
 from fr3d_core.synthetic import make_scenario, render_frame
 from fr3d_core.synthetic.config import tiny_world
-from pipeline import images
-from pipeline.atomic import read_json
+from pipeline.data import images
+from pipeline.infra.atomic import read_json
 
 
 def _bilinear(img, uv):
@@ -126,7 +126,7 @@ def test_instance_ids_consistent_over_time(tiny_world_dir):
 
 def test_rendering_is_deterministic(tmp_path):
     """Same seed -> identical bytes; another seed -> other images."""
-    from pipeline.render import RenderConfig, render_world
+    from pipeline.stages.render import RenderConfig, render_world
 
     def render(out, seed):
         render_world(RenderConfig(world="tiny", splits=("val",), seed=seed, workers=1, out=out),

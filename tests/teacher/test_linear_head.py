@@ -20,8 +20,9 @@ from fr3d_core.teacher.checkpoint import load_official
 from fr3d_core.teacher.heads import LinearHead
 from fr3d_core.teacher.model import Teacher
 from fr3d_core.teacher.tokens import FrameTokens
-from pipeline import cli, stores
-from pipeline.extract import sequence_tokens
+from pipeline import cli
+from pipeline.data import stores
+from pipeline.stages.extract import sequence_tokens
 from tests.factories import TINY_STUDENT, micro_config
 
 H, W, T = 32, 48, 7  # 2 x 3 patches, 7 frames: context 0..3, future 4..6

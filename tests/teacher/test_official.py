@@ -23,7 +23,7 @@ from fr3d_core.teacher.checkpoint import (
 from fr3d_core.teacher.config import CUT3R_224_LINEAR, CUT3R_512_DPT
 from fr3d_core.teacher.official import ModelStringError, config_from_model_string, parse_model_string
 from fr3d_core.teacher.tokens import FrameTokens
-from pipeline.extract import sequence_tokens
+from pipeline.stages.extract import sequence_tokens
 
 from .helpers import (
     CUT3R_224_STRING,

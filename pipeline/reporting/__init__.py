@@ -1,0 +1,1 @@
+"""Tables, figures, viewers and the runtime profile that the evaluation writes."""

@@ -1,0 +1,1 @@
+"""Studies over the stages' outputs: diagnosis, the cache study, learning curves, shipping the students."""

@@ -1,0 +1,1 @@
+"""Commands built on the stages: export one rollout, forecast a clip."""
