@@ -77,9 +77,11 @@ eval-zeroshot: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest -q tests
 
-# ruff's rule selection is in pyproject.toml ([tool.ruff.lint]); the version is the lock's.
+# ruff's rule selection and the import contracts (the layers of pipeline/, no cycles) are in pyproject.toml
+# ([tool.ruff.lint], [tool.importlinter]); the versions are the lock's.
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 
 bench: $(STAMP)
 	$(BIN)/python bench/run.py

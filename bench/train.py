@@ -35,7 +35,8 @@ from fr3d_core.losses.distill import DistillLossWeights  # noqa: E402
 from pipeline.reporting.runtime import flop_counter  # noqa: E402
 from pipeline.data.stores import resolve_stores  # noqa: E402
 from pipeline.data.token_windows import TokenWindows, batch_indices  # noqa: E402
-from pipeline.stages.train_student import StudentTrainConfig, build_model, window_loss  # noqa: E402
+from pipeline.stages.train_student import build_model, window_loss  # noqa: E402
+from pipeline.training.student_runs import StudentTrainConfig
 
 LENGTH = 9
 

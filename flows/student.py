@@ -1,7 +1,7 @@
 """Flow ``train-student``: train FR3D forecasters (one task per ablation variant, or one task for all of them
 when they train side by side) on teacher token stores.
 
-Its parameters are :class:`pipeline.stages.train_student.StudentTrainConfig`'s fields (a test walks them) plus the
+Its parameters are :class:`pipeline.training.student_runs.StudentTrainConfig`'s fields (a test walks them) plus the
 variants to loop over, the named schedule, the torchrun process count and how many variants train at once.
 The fields the schedule sets (steps, batch, lr, warmup, final lr ratio) default to None: the schedule's value."""
 
@@ -10,7 +10,8 @@ from __future__ import annotations
 from prefect import flow, get_run_logger, task
 
 from pipeline.training.schedules import SCHEDULED_FIELDS
-from pipeline.stages.train_student import StudentTrainConfig, expand_variants, train_variants
+from pipeline.stages.train_student import train_variants
+from pipeline.training.student_runs import StudentTrainConfig, expand_variants
 
 
 @task(name="train-variants")

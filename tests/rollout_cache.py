@@ -18,7 +18,8 @@ def tiny_token_cache(tmp_path: Path, student: bool = True) -> tuple[Path, Path |
     val (and train), and train a student on train. Returns (teacher weights, student weights or None)."""
     from pipeline.stages.extract import ExtractConfig, extract_tokens
     from pipeline.stages.ingest import ingest_frames
-    from pipeline.stages.train_student import StudentTrainConfig, train_student
+    from pipeline.stages.train_student import train_student
+    from pipeline.training.student_runs import StudentTrainConfig
 
     splits = ["train", "val"] if student else ["val"]
     ingest_frames("synthetic", splits=splits, log=lambda *_: None)

@@ -61,7 +61,7 @@ STAGES = [
         cli_extra=DISPLAY | {"splits"},
     ),
     Stage(
-        "train-student", "pipeline.stages.train_student:StudentTrainConfig", "train-student",
+        "train-student", "pipeline.training.student_runs:StudentTrainConfig", "train-student",
         "flows.student:train_student_flow",
         # one config per variant, from the --variants list; the loss weights are --loss-* flags
         cli_sets=frozenset({"model_overrides", "variant"}),

@@ -1,6 +1,6 @@
 """``fr3d train-student``: distil the teacher's token dynamics into FR3D forecasters (one per variant).
 
-The flags are :class:`pipeline.stages.train_student.StudentTrainConfig`'s fields; the ones a named ``--schedule``
+The flags are :class:`pipeline.training.student_runs.StudentTrainConfig`'s fields; the ones a named ``--schedule``
 sets (steps, batch, lr, warmup, final lr ratio) come from it unless given."""
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ PROGRAMMATIC = ("model_overrides",)
 
 def _train(args) -> int:
     from pipeline.infra.config_args import fields_from_args
-    from pipeline.stages.train_student import StudentTrainConfig, train_variants
+    from pipeline.stages.train_student import train_variants
+    from pipeline.training.student_runs import StudentTrainConfig
 
     fields = fields_from_args(StudentTrainConfig, args)
     fields.pop("variant", None)
@@ -29,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from fr3d_core.student.config import PRESETS, VARIANTS
     from pipeline.infra.config_args import add_config_arguments
     from pipeline.training.schedules import SCHEDULED_FIELDS
-    from pipeline.stages.train_student import SCHEDULES, StudentTrainConfig
+    from pipeline.training.student_runs import SCHEDULES, StudentTrainConfig
 
     p = sub.add_parser(
         "train-student",

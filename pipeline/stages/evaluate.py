@@ -130,7 +130,7 @@ class EvalConfig:
 def load_students(cfg: EvalConfig) -> list[StudentMethod]:
     """The students of ``cfg`` (the trained variants when none are named), with their roles."""
     from pipeline.reporting.report import student_label
-    from pipeline.stages.train_student import trained_students
+    from pipeline.training.student_runs import trained_students
 
     named = cfg.students if cfg.students is not None else {
         **(shipped_for(cfg.teacher_weights) if cfg.shipped else {}),

@@ -206,7 +206,8 @@ def mean_abs_rel(pred: np.ndarray, ref: np.ndarray, align: str) -> float:
 def train_codec_student(cfg: CacheStudyConfig, train_store: Path, out: Path, progress: bool, log) -> str:
     """FR3D (``cfg.variant``) trained on one store with the demo schedule, ``cfg.student_steps`` steps; its
     weights. Every codec gets its own ``out``: the run key holds no codec, so one folder would be reused."""
-    from pipeline.stages.train_student import schedule_config, train_student
+    from pipeline.stages.train_student import train_student
+    from pipeline.training.student_runs import schedule_config
 
     scfg = schedule_config(cfg.variant, "demo", train=(str(train_store),), teacher_weights=cfg.teacher_weights,
                            steps=cfg.student_steps, batch=cfg.student_batch, seed=cfg.seed, device=cfg.device,

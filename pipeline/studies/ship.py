@@ -53,7 +53,7 @@ def _training_fields(variant: str, rollout_loss: str, extra_strides: tuple[int, 
 def ship_config(variant: str, seed: int = 0, rollout_loss: str = ShipConfig.rollout_loss,
                 extra_strides: tuple[int, ...] = ShipConfig.extra_strides):
     """The training config of a shipped student (its checkpoints all kept: they are its learning curve)."""
-    from pipeline.stages.train_student import schedule_config
+    from pipeline.training.student_runs import schedule_config
 
     return schedule_config(variant, "ship", seed=seed, train=SHIP_TRAIN, checkpoint_every=100, keep_checkpoints=0,
                            **_training_fields(variant, rollout_loss, extra_strides))

@@ -26,6 +26,7 @@ import torch
 from safetensors import safe_open
 
 from pipeline.stages import train_student as ts
+from pipeline.training import student_runs as runs
 from pipeline.stages import train_teacher as tt
 from pipeline.stages.ingest import ingest_frames
 from pipeline.infra.locks import lock_path
@@ -165,7 +166,7 @@ def student_stores(tmp_path_factory):
     """Two fake token stores and an uninterrupted student run on them: (config file, reference run folder)."""
     root = tmp_path_factory.mktemp("student_faults")
     stores = [fake_token_store(root / "a.zarr", [9, 12, 5]), fake_token_store(root / "b.zarr", [10], seed=1)]
-    cfg = ts.StudentTrainConfig(train=tuple(str(s) for s in stores), variant="A6", batch=4, lr=1e-3,
+    cfg = runs.StudentTrainConfig(train=tuple(str(s) for s in stores), variant="A6", batch=4, lr=1e-3,
                                 model_overrides=TINY_STUDENT, max_horizon=3, horizon_ramp=0.3, frame_stride=1,
                                 out=str(root / "reference"), **LOOP)
     ref = ts.train_student(cfg, progress=False, log=lambda *_: None)
@@ -177,7 +178,7 @@ def student_stores(tmp_path_factory):
 @pytest.mark.parametrize("fault", _points("train-student", LOOP_POINTS))
 def test_a_killed_student_run_resumes_to_the_uninterrupted_run(student_stores, fault):
     config, reference = student_stores
-    cfg = ts.config_from_json(config)
+    cfg = runs.config_from_json(config)
     out = Path(cfg.out)
     if out.exists():
         shutil.rmtree(out)

@@ -20,7 +20,8 @@ from pipeline.stages.evaluate import EvalConfig, evaluate_rollouts
 from pipeline.stages.extract import ExtractConfig, extract_tokens
 from pipeline.stages.ingest import ingest_frames
 from pipeline.data.manifests import dataset_root_of, load_manifest
-from pipeline.stages.train_student import StudentTrainConfig, train_student
+from pipeline.stages.train_student import train_student
+from pipeline.training.student_runs import StudentTrainConfig
 from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
 from tests.pipeline.test_export import viewer_figure
 
@@ -323,7 +324,7 @@ def test_diagnosis_sensitivity_agrees_with_the_evaluation(trained, tmp_path):
 
 def test_training_with_the_output_space_term_logs_it(trained, tmp_path):
     from fr3d_core.losses.distill import DistillLossWeights
-    from pipeline.stages.train_student import run_key
+    from pipeline.training.student_runs import run_key
     from pipeline.training.training_run import MetricsLog
 
     weights, _ = trained
@@ -458,7 +459,7 @@ def test_the_shipped_fr3d_trains_on_its_own_rollouts():
     """ShipConfig.rollout_loss reaches the autoregressive variant's training config and command; A2 (one-step
     windows) keeps the default, so its run folder is the one it had."""
     from pipeline.studies.ship import ShipConfig, command_of, ship_config
-    from pipeline.stages.train_student import schedule_config
+    from pipeline.training.student_runs import schedule_config
 
     assert ship_config("A6", 1).rollout_loss == ShipConfig.rollout_loss == "all"
     assert ship_config("A6", 1, "last").rollout_loss == "last"

@@ -15,7 +15,8 @@ from fr3d_core.horizons import HORIZONS_10HZ, HORIZONS_12HZ
 from pipeline.stages.evaluate import EvalConfig, depth_crop_mask, window_starts
 from pipeline.stages.extract import ExtractConfig, extract_tokens
 from pipeline.stages.ingest import ingest_frames
-from pipeline.stages.train_student import StudentTrainConfig, train_student
+from pipeline.stages.train_student import train_student
+from pipeline.training.student_runs import StudentTrainConfig
 from pipeline.stages.evaluate import PROTOCOLS, present, protocol_config
 from tests.factories import micro_teacher_file, TINY_STUDENT as TINY
 

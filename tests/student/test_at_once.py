@@ -18,6 +18,7 @@ import torch
 
 from fr3d_core.student.checkpoint import load_student
 from pipeline.stages import train_student as ts
+from pipeline.training import student_runs as runs
 from pipeline.training.concurrent_training import threads_each
 from pipeline.infra.machine import usable_cores
 from pipeline.training.training_run import MetricsLog, last_checkpoint
@@ -62,12 +63,12 @@ def test_a_failing_variant_is_named_and_the_others_still_finish(stores, tmp_path
     fields = _fields(stores, tmp_path / "par")
     lines: list[str] = []
     # A6's run is held by another writer, so its process fails; A2's trains to the end
-    with hold_lock(ts.planned_run(ts.schedule_config("A6", "demo", **fields)), "student training run"), \
+    with hold_lock(runs.planned_run(runs.schedule_config("A6", "demo", **fields)), "student training run"), \
             pytest.raises(RuntimeError, match=r"training failed for A6; the messages of each are above"):
         ts.train_variants(["A2", "A6"], "demo", overrides=fields, at_once=2, progress=False, log=lines.append)
     assert any(x.startswith("A6: ") and "LockedError" in x or "held" in x for x in lines), lines
     assert "A6: its process ended with exit code 1" in lines, lines
-    a2 = ts.finished_run(ts.schedule_config("A2", "demo", **fields))
+    a2 = runs.finished_run(runs.schedule_config("A2", "demo", **fields))
     assert a2 is not None and a2.exists()
 
 
@@ -139,10 +140,10 @@ def test_the_last_run_left_takes_every_core(tmp_path):
 
     store = fake_token_store(tmp_path / "long.zarr", [20])
     out = tmp_path / "runs"
-    a2 = ts.schedule_config("A2", "demo", steps=100000, batch=2, train=(str(store),), out=str(out))
+    a2 = runs.schedule_config("A2", "demo", steps=100000, batch=2, train=(str(store),), out=str(out))
     cmd = [sys.executable, "-m", "pipeline.cli", "train-student", "--variants", "A2", "A6", "--at-once", "2",
            "--steps", "100000", "--batch", "2", "--train", str(store), "--out", str(out), "--no-progress"]
-    with hold_lock(ts.planned_run(a2), "student training run"):
+    with hold_lock(runs.planned_run(a2), "student training run"):
         lines, rc = _run_until(cmd, lambda ls: any(x.startswith("A6: now on") for x in ls))
     assert rc == 2
     assert any(re.fullmatch(rf"A6: now on {usable_cores()} torch threads", x.strip()) for x in lines), lines[-20:]
@@ -156,7 +157,7 @@ def test_a_run_told_to_grow_at_any_moment_of_its_life_still_finishes(stores, tmp
     A run flooded with it from its start to its exit must finish with its summary, as the launcher reads it."""
     from pipeline.training.concurrent_training import _ignore_usr1
 
-    cfg = ts.schedule_config("A2", "demo", **_fields(stores, tmp_path, steps=2, threads=None))
+    cfg = runs.schedule_config("A2", "demo", **_fields(stores, tmp_path, steps=2, threads=None))
     config = ts.config_file(cfg)
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.stages.train_student", "--config", config, "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,

@@ -24,6 +24,7 @@ from cache_schema.errors import ValidationError
 from fr3d_core.losses.distill import DistillLossWeights, distill_loss
 from fr3d_core.student.checkpoint import load_student
 from pipeline.stages import train_student as ts
+from pipeline.training import student_runs as runs
 from pipeline.infra.interrupts import Interrupted
 from pipeline.training.schedules import LRSchedule, Schedule
 from pipeline.data.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
@@ -37,11 +38,11 @@ def _cfg(stores, out, **kw):
     base = {"train": tuple(str(s) for s in stores), "variant": "A6", "steps": 6, "batch": 4, "lr": 1e-3,
             "warmup_steps": 2, "log_every": 1, "checkpoint_every": 2, "model_overrides": TINY, "out": str(out),
             "max_horizon": 3, "horizon_ramp": 0.3, "frame_stride": 1}
-    return ts.StudentTrainConfig(**{**base, **kw})
+    return runs.StudentTrainConfig(**{**base, **kw})
 
 
-def _run_of(cfg: ts.StudentTrainConfig) -> Path:
-    return ts.run_dir(cfg, [TS.validate_token_store(s) for s in cfg.train])
+def _run_of(cfg: runs.StudentTrainConfig) -> Path:
+    return runs.run_dir(cfg, [TS.validate_token_store(s) for s in cfg.train])
 
 
 def _losses(run) -> list[tuple]:
@@ -135,7 +136,7 @@ def test_autoregressive_windows_use_the_students_own_predictions(stores):
 
 
 def test_horizon_schedule():
-    ar = ts.StudentTrainConfig(variant="A6", steps=100, batch=8, max_horizon=5, horizon_ramp=0.5)
+    ar = runs.StudentTrainConfig(variant="A6", steps=100, batch=8, max_horizon=5, horizon_ramp=0.5)
     ks = np.stack([ts.horizons_at(s, ar) for s in range(100)])
     assert ks.shape == (100, 8) and (ks[0] == 1).all() and ks.max() == 5 and ks.min() == 1
     assert all((row <= 1 + int(4 * min(1, s / 50))).all() for s, row in enumerate(ks))  # never ahead of the ramp
@@ -143,7 +144,7 @@ def test_horizon_schedule():
     assert np.array_equal(ks, np.stack([ts.horizons_at(s, ar) for s in range(100)]))  # seeded by (seed, step)
     per_batch = np.stack([ts.horizons_at(s, replace(ar, horizon_per="batch")) for s in range(100)])
     assert all(len(set(row)) == 1 for row in per_batch) and per_batch.max() == 5
-    assert (np.stack([ts.horizons_at(s, ts.StudentTrainConfig(variant="A5", steps=100)) for s in range(100)]) == 1).all()
+    assert (np.stack([ts.horizons_at(s, runs.StudentTrainConfig(variant="A5", steps=100)) for s in range(100)]) == 1).all()
     with pytest.raises(ValueError, match="horizon_per"):
         ts.horizons_at(60, replace(ar, horizon_per="sample"))
 
@@ -219,8 +220,8 @@ def test_the_all_steps_rollout_loss_grades_every_step_through_the_students_own_p
 def test_the_rollout_loss_is_keyed_only_when_it_is_not_the_default(stores):
     attrs = [TS.validate_token_store(s) for s in stores]
     base = _cfg(stores, "unused")
-    assert ts.run_key(replace(base, rollout_loss="last"), attrs) == ts.run_key(base, attrs)
-    assert ts.run_key(replace(base, rollout_loss="all"), attrs) != ts.run_key(base, attrs)
+    assert runs.run_key(replace(base, rollout_loss="last"), attrs) == runs.run_key(base, attrs)
+    assert runs.run_key(replace(base, rollout_loss="all"), attrs) != runs.run_key(base, attrs)
 
 
 @pytest.mark.parametrize("dropout", [0.0, 0.3])
@@ -364,13 +365,13 @@ def test_sigterm_stops_the_cli_with_a_checkpoint_of_the_last_step(tmp_path):
 def test_the_device_is_checked_and_not_part_of_the_run_key(stores, tmp_path):
     attrs = [{"dataset": "synthetic", "split": "train", "weights_sha256": "ab", "input_size": [144, 224],
               "manifest_fingerprint": "x"}]
-    demo = ts.schedule_config("A6", "demo", steps=400)  # the demo recipe as it was (400 steps until 2026-12-22)
+    demo = runs.schedule_config("A6", "demo", steps=400)  # the demo recipe as it was (400 steps until 2026-12-22)
     # the key of the demo run from before the device setting existed: existing run folders stay valid
-    assert ts.run_key(demo, attrs) == ts.run_key(replace(demo, device="cuda:1"), attrs) == "489c55fed458"
-    assert ts.run_key(replace(demo, lr=5e-4), attrs) != ts.run_key(demo, attrs)
+    assert runs.run_key(demo, attrs) == runs.run_key(replace(demo, device="cuda:1"), attrs) == "489c55fed458"
+    assert runs.run_key(replace(demo, lr=5e-4), attrs) != runs.run_key(demo, attrs)
     # the codec: a store of the codec every store had before keeps the key; another codec gets its own
-    assert ts.run_key(demo, [{**attrs[0], "codec": "blosc-zstd3-bitshuffle"}]) == "489c55fed458"
-    assert ts.run_key(demo, [{**attrs[0], "codec": "q8-groups"}]) != "489c55fed458"
+    assert runs.run_key(demo, [{**attrs[0], "codec": "blosc-zstd3-bitshuffle"}]) == "489c55fed458"
+    assert runs.run_key(demo, [{**attrs[0], "codec": "q8-groups"}]) != "489c55fed458"
     if not torch.cuda.is_available():
         with pytest.raises(ValidationError, match="device cuda: no CUDA device"):
             ts.train_student(_cfg(stores, tmp_path / "gpu", device="cuda"), progress=False, log=lambda *_: None)
@@ -382,17 +383,17 @@ def test_the_device_is_checked_and_not_part_of_the_run_key(stores, tmp_path):
 
 
 def test_schedules_are_typed_recipes():
-    demo = ts.SCHEDULES["demo"]
+    demo = runs.SCHEDULES["demo"]
     assert isinstance(demo, Schedule) and demo.name == "demo"
-    cfg = ts.schedule_config("A2", "demo", lr=5e-4)
+    cfg = runs.schedule_config("A2", "demo", lr=5e-4)
     assert (cfg.steps, cfg.batch, cfg.lr, cfg.warmup_steps, cfg.min_lr_ratio) == (300, 16, 5e-4, 20, 0.02)
-    pre = ts.schedule_config("A6", "paper-pretrain")
+    pre = runs.schedule_config("A6", "paper-pretrain")
     assert (pre.steps, pre.batch, pre.lr, pre.min_lr_ratio) == (100_000, 32, 1e-4, 0.0)
     lr = LRSchedule.of(cfg)
     assert lr.at(0) == pytest.approx(5e-4 / 20) and lr.at(19) == pytest.approx(5e-4)
     assert lr.at(399) == pytest.approx(5e-4 * 0.02, rel=1e-3) and lr.at(209) < lr.at(100)
     with pytest.raises(ValueError, match="unknown schedule"):
-        ts.schedule_config("A6", "fast")
+        runs.schedule_config("A6", "fast")
 
 
 @pytest.mark.gpu
@@ -518,10 +519,10 @@ def test_the_encoder_weight_scales_the_encoder_channels_errors_and_keeps_the_los
 def test_an_encoder_weighted_run_gets_its_own_key_and_trains(stores, tmp_path):
     attrs = [{"dataset": "synthetic", "split": "train", "weights_sha256": "ab", "input_size": [144, 224],
               "manifest_fingerprint": "x"}]
-    demo = ts.schedule_config("A6", "demo", steps=400)  # the 400-step demo recipe whose key is pinned below
+    demo = runs.schedule_config("A6", "demo", steps=400)  # the 400-step demo recipe whose key is pinned below
     heavy = replace(demo, loss=DistillLossWeights(encoder_weight=3.0))
-    assert ts.run_key(replace(demo, loss=DistillLossWeights(encoder_weight=1.0)), attrs) == "489c55fed458"
-    assert ts.run_key(heavy, attrs) != "489c55fed458"
+    assert runs.run_key(replace(demo, loss=DistillLossWeights(encoder_weight=1.0)), attrs) == "489c55fed458"
+    assert runs.run_key(heavy, attrs) != "489c55fed458"
     cfg = _cfg(stores, tmp_path / "enc", steps=2, loss=DistillLossWeights(encoder_weight=3.0))
     r = ts.train_student(cfg, **quiet)
     plain = ts.train_student(_cfg(stores, tmp_path / "plain", steps=2), **quiet)
@@ -532,6 +533,6 @@ def test_no_student_is_trained_in_a_cache_without_training_stores(roots):
     """A cache holding only an evaluation split (e.g. val drawn with another world seed) has no trained
     students: the evaluation then runs the baselines and the named or shipped students, not an error about
     a missing train store."""
-    assert ts.trained_students("demo") == {}
+    assert runs.trained_students("demo") == {}
     with pytest.raises(ValidationError, match="no manifest for synthetic/train"):
-        ts.finished_run(ts.schedule_config("A6", "demo"))  # training itself still says what is missing
+        runs.finished_run(runs.schedule_config("A6", "demo"))  # training itself still says what is missing
