@@ -52,17 +52,17 @@ def _file_key(path: Path) -> str:
     return f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
 
 
-_IDENTITIES: dict[str, TeacherIdentity] = {}
-
-
 def teacher_identity(weights: str | os.PathLike | None = None) -> TeacherIdentity:
     """Config and weights hash of a checkpoint; the model is built only the first time a file is seen."""
     path = weights_path(weights)
     if not path.is_file():
         raise ValidationError(str(path), "no such teacher weights file")
-    key = _file_key(path)
-    if key in _IDENTITIES:
-        return _IDENTITIES[key]
+    return _identity(_file_key(path), path)
+
+
+@functools.lru_cache(maxsize=None)
+def _identity(key: str, path: Path) -> TeacherIdentity:
+    """Once per file version and process; across processes the memo file under the cache remembers it."""
     memo_file = paths.cache_root() / IDENTITY_FILE
     ident = _remembered(_read_memo(memo_file).get(key), path)
     if ident is None:
@@ -71,7 +71,6 @@ def teacher_identity(weights: str | os.PathLike | None = None) -> TeacherIdentit
         ident = TeacherIdentity(config, weights_sha256(model), path)
         memo = {**_read_memo(memo_file), key: {"config": config.to_dict(), "sha256": ident.sha256}}
         write_json(memo_file, memo)
-    _IDENTITIES[key] = ident
     return ident
 
 

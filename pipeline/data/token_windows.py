@@ -11,15 +11,13 @@ by the batch, not the number of sequences. :meth:`TokenWindows.lazy` gives a win
 straight from the store folder, decoded by the array's own codec chain on a small thread pool into one
 preallocated float32 batch (zarr's per-chunk async overhead is ~8x the decode); stores that only zarr can read
 exactly (not a local folder, sharded, a codec without a synchronous decode) fall back to one Dask task per
-window. :class:`Prefetcher` reads the next batches on a background thread while the current step trains.
+window.
 """
 
 from __future__ import annotations
 
 import os
-import queue
 import threading
-from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -284,41 +282,6 @@ class ChunkReader:
         step = -(-n // min(tasks, n))
         for f in [pool.submit(run, range(a, min(a + step, n))) for a in range(0, n, step)]:
             f.result()
-
-
-class Prefetcher:
-    """Runs ``make(step)`` for ``steps`` in order on a background thread, ``depth`` batches ahead.
-
-    Iterate it to get ``(step, batch)``; an exception in the reader is raised in the consumer.
-    """
-
-    def __init__(self, make: Callable[[int], object], steps: range, depth: int = 2):
-        self._q: queue.Queue = queue.Queue(maxsize=depth)
-        self._steps = steps
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, args=(make,), daemon=True)
-        self._t.start()
-
-    def _run(self, make) -> None:
-        try:
-            for s in self._steps:
-                if self._stop.is_set():
-                    return
-                self._q.put((s, make(s)))
-        except BaseException as e:  # noqa: BLE001 - handed to the consumer
-            self._q.put((None, e))
-
-    def __iter__(self) -> Iterator[tuple[int, object]]:
-        for _ in self._steps:
-            s, item = self._q.get()
-            if s is None:
-                raise item
-            yield s, item
-
-    def close(self) -> None:
-        self._stop.set()
-        while not self._q.empty():
-            self._q.get_nowait()
 
 
 def token_statistics(windows: TokenWindows, max_frames: int = 512, seed: int = 0) -> dict[str, np.ndarray]:

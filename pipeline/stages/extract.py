@@ -63,6 +63,7 @@ from pipeline.data.frames import load_sequences, sequence_ids, store_crop, teach
 from pipeline.data.manifests import dataset_root_of, load_manifest, manifest_path
 from pipeline.infra.locks import hold_lock
 from pipeline.infra.machine import usable_cores
+from pipeline.infra.read_ahead import ReadAhead
 from pipeline.data.stores import (
     DEFAULT_CODEC,
     TeacherIdentity,
@@ -455,57 +456,6 @@ def _overlaps(device: str, threads: int | None = None) -> bool:
     return torch.device(device).type != "cpu" or (threads or torch.get_num_threads()) < usable_cores()
 
 
-class _ReadAhead:
-    """Iterates ``produce()`` in a daemon thread, at most ``depth`` items ahead of the consumer.
-
-    An exception in the thread is raised, as it was, where the consumer takes the next item; ``close`` stops
-    the thread (also one whose items were never taken)."""
-
-    def __init__(self, produce: Callable[[], Iterator], depth: int = PIPELINE_DEPTH, threaded: bool = True):
-        self._q: queue.Queue = queue.Queue(maxsize=depth)
-        self._closed = threading.Event()
-        self._inline = None if threaded else produce  # not threaded: produced in the caller, as it iterates
-        self._thread = threading.Thread(target=self._run, args=(produce,), name="fr3d-extract-read", daemon=True)
-        if threaded:
-            self._thread.start()
-
-    def _put(self, item) -> bool:
-        while not self._closed.is_set():
-            try:
-                self._q.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                pass
-        return False
-
-    def _run(self, produce: Callable[[], Iterator]) -> None:
-        try:
-            for item in produce():
-                if not self._put((None, item)):
-                    return
-        except BaseException as e:  # noqa: BLE001 - handed to the consumer, raised there
-            self._put((e, None))
-            return
-        self._put((None, _END))
-
-    def __iter__(self) -> Iterator:
-        if self._inline is not None:
-            yield from self._inline()
-            return
-        while True:
-            err, item = self._q.get()
-            if err is not None:
-                raise err
-            if item is _END:
-                return
-            yield item
-
-    def close(self) -> None:
-        self._closed.set()
-        if self._inline is None:
-            self._thread.join()
-
-
 class _WriteBehind:
     """Runs the writes handed to it in order, in one daemon thread, at most ``depth`` of them waiting.
 
@@ -565,24 +515,10 @@ def _sequence_input(store: str, seq_index: int) -> Iterator:
                              threads=1)[0].rgb
 
 
-_PREFETCHED: dict[tuple[str, int], _ReadAhead] = {}
-
-
-def _reader(store: str, seq_index: int, threaded: bool) -> _ReadAhead:
-    """The sequence's reader: the one :func:`_prefetch` started, else a new one."""
-    return _PREFETCHED.pop((store, seq_index), None) or _ReadAhead(lambda: _sequence_input(store, seq_index),
-                                                                   threaded=threaded)
-
-
-def _prefetch(store: str, seq_index: int) -> None:
-    """Start decoding a sequence's frames now, for the :func:`extract_sequence` call of it that follows."""
-    if (store, seq_index) not in _PREFETCHED:
-        _PREFETCHED[store, seq_index] = _ReadAhead(lambda: _sequence_input(store, seq_index))
-
-
-def _drop_prefetched(store: str) -> None:
-    for key in [k for k in _PREFETCHED if k[0] == store]:
-        _PREFETCHED.pop(key).close()
+def _reader(store: str, seq_index: int, threaded: bool = True) -> ReadAhead:
+    """The sequence's frames, decoded in a thread a batch or two ahead of the teacher."""
+    return ReadAhead(lambda: _sequence_input(store, seq_index), depth=PIPELINE_DEPTH, threaded=threaded,
+                     name="fr3d-extract-read")
 
 
 def _write_spatial(array, start: int, spatial: np.ndarray) -> None:
@@ -591,17 +527,15 @@ def _write_spatial(array, start: int, spatial: np.ndarray) -> None:
 
 # ----------------------------------------------------------------------------------------- extraction
 
-_MANIFESTS: dict[tuple, object] = {}
-
-
 def _manifest(dataset: str, split: str):
     """The split's manifest, read and validated once per worker process (and again if the file changed)."""
     path = manifest_path(dataset, split)
-    key = (dataset, split, path.stat().st_mtime_ns)
-    if key not in _MANIFESTS:
-        _MANIFESTS.clear()
-        _MANIFESTS[key] = load_manifest(dataset, split)
-    return _MANIFESTS[key]
+    return _read_manifest(str(path), path.stat().st_mtime_ns, dataset, split)
+
+
+@functools.lru_cache(maxsize=1)
+def _read_manifest(path: str, mtime_ns: int, dataset: str, split: str):  # path and mtime: the cache key
+    return load_manifest(dataset, split)
 
 
 @torch.no_grad()
@@ -646,19 +580,21 @@ def sequence_tokens(teacher, images: torch.Tensor) -> tuple[np.ndarray, np.ndarr
     return np.concatenate([b[1] for b in blocks]), np.concatenate([b[2] for b in blocks])
 
 
-def extract_sequence(store: str, seq_index: int, threads: int | None = None, device: str = "cpu") -> dict:
+def extract_sequence(store: str, seq_index: int, threads: int | None = None, device: str = "cpu",
+                     reader: ReadAhead | None = None) -> dict:
     """Step 2: extract one sequence into the store (a worker's unit of work: paths and ids in, a small dict
     out); a sequence already complete is skipped.
 
     Where :func:`_overlaps` says a core is free, a reader thread decodes the frames a batch or two ahead of
     the teacher and a writer thread writes the spatial tokens a batch behind it; the flag is written once
-    the writer has finished."""
+    the writer has finished. ``reader``: the sequence's :func:`_reader`, started earlier by the caller (it is
+    closed here)."""
     t0 = time.perf_counter()
     if threads:
         torch.set_num_threads(threads)
     target = resolve_device(device)  # again here: a worker may run on a machine without the planner's GPU
     threaded = _overlaps(str(target))
-    reader = _reader(store, seq_index, threaded)
+    reader = reader or _reader(store, seq_index, threaded)
     try:
         frames = iter(reader)
         seq = next(frames)
@@ -750,13 +686,17 @@ def _extract_in_process(plan: ExtractionPlan, done: Callable[[dict], None]) -> N
     decoded while the current one runs, so the teacher does not wait at a sequence's start either."""
     store, threads = str(plan.store), plan.worker_threads(on_dask=False)
     ahead = _overlaps(plan.device, threads)
+    reader = following = None  # following: the next sequence's reader, started before the current one runs
     try:
         for k, i in enumerate(plan.todo):
+            reader, following = following, None
             if ahead and k + 1 < len(plan.todo):
-                _prefetch(store, plan.todo[k + 1])
-            done(extract_sequence(store, i, threads, plan.device))
+                following = _reader(store, plan.todo[k + 1])
+            done(extract_sequence(store, i, threads, plan.device, reader=reader))
     finally:
-        _drop_prefetched(store)  # readers of sequences not reached (an error stopped the run)
+        for r in (reader, following):  # an error stopped the run: the readers it left (closing twice is harmless)
+            if r is not None:
+                r.close()
 
 
 def _extract_on_dask(plan: ExtractionPlan, done: Callable[[dict], None]) -> None:

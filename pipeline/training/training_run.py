@@ -46,7 +46,7 @@ from pipeline.infra.atomic import atomic_path, sweep_temporaries
 from pipeline.infra.faults import fault_point
 from pipeline.infra.interrupts import Interrupted, signals_held
 from pipeline.training.schedules import LRSchedule
-from pipeline.data.token_windows import Prefetcher
+from pipeline.infra.read_ahead import ReadAhead
 
 CHECKPOINTS = "checkpoints"
 LAST = "last"
@@ -420,7 +420,8 @@ class TrainingLoop:
     def _batches(self, start: int):
         steps = range(start, self.cfg.steps)
         if self.prefetch:
-            return Prefetcher(self.make_batch, steps, depth=self.prefetch)
+            return ReadAhead(lambda: ((s, self.make_batch(s)) for s in steps), depth=self.prefetch,
+                             name="fr3d-batches")
         return ((s, self.make_batch(s)) for s in steps)
 
     def _step(self, step: int, micro: Sequence[Any], p: _Progress, log) -> None:

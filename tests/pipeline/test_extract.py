@@ -125,10 +125,10 @@ def test_incomplete_store_is_not_valid(setup, monkeypatch):
 
     real = ex.extract_sequence
 
-    def fail_second(store, i, threads=None, device="cpu"):
+    def fail_second(store, i, threads=None, device="cpu", reader=None):
         if i == 1:
             raise RuntimeError("worker died")
-        return real(store, i, threads, device)
+        return real(store, i, threads, device, reader=reader)
 
     monkeypatch.setattr(ex, "extract_sequence", fail_second)
     with pytest.raises(RuntimeError):
@@ -161,15 +161,15 @@ def test_a_failure_in_the_reader_or_the_writer_thread_is_raised_as_it_was(setup,
         extract_tokens(cfg, **quiet)
     g = zarr.open_group(ex.plan_store(cfg)[0], mode="r")
     assert not g[TS.SEQ_COMPLETE][:].any()  # no flag without its tokens
-    assert not ex._PREFETCHED and not [t for t in threading.enumerate() if t.name.startswith("fr3d-extract")]
+    assert not [t for t in threading.enumerate() if t.name.startswith("fr3d-extract")]  # no reader or writer left
 
 
 _KILLABLE = """
 import sys, time
 import pipeline.stages.extract as ex
 real = ex.extract_sequence
-def slow(store, i, threads=None, device="cpu"):
-    r = real(store, i, threads, device)
+def slow(store, i, threads=None, device="cpu", reader=None):
+    r = real(store, i, threads, device, reader=reader)
     print("done", i, flush=True)
     time.sleep(30)  # the test kills us here, after the first sequence is complete
     return r
@@ -312,7 +312,7 @@ def test_store_lookup_in_a_fresh_process_builds_no_teacher(setup, monkeypatch):
 
     made = extract_tokens(ExtractConfig(split="val", weights=str(setup)), **quiet)
     first = stores.store_path("synthetic", "val", setup)
-    monkeypatch.setattr(stores, "_IDENTITIES", {})  # a new process: only the memo file remembers the teacher
+    stores._identity.cache_clear()  # a new process: only the memo file remembers the teacher
     for module in (stores, ex):
         monkeypatch.setattr(module, "frozen_teacher", _no_teacher)
     monkeypatch.setattr(stores, "load_checkpoint", _no_teacher)
@@ -330,7 +330,7 @@ def test_rewritten_weights_are_another_identity(setup, roots, monkeypatch):
     second = stores.teacher_identity(setup)
     assert second.sha256 != first.sha256 and second.store_name != first.store_name
     assert stores.store_path("synthetic", "val", setup).parent.name == second.store_name
-    monkeypatch.setattr(stores, "_IDENTITIES", {})
+    stores._identity.cache_clear()
     monkeypatch.setattr(stores, "frozen_teacher", _no_teacher)
     assert stores.teacher_identity(setup).sha256 == second.sha256  # remembered for the new file too
     assert len(json.loads((roots[1] / stores.IDENTITY_FILE).read_text())) == 2
@@ -343,7 +343,7 @@ def test_a_corrupt_identity_memo_is_hashed_again(setup, roots, monkeypatch, corr
     key = next(iter(json.loads(memo.read_text())))
     memo.write_text({"truncated": '{"' + key[:10], "not a mapping": "[]",
                      "entry without config": json.dumps({key: {"sha256": first.sha256}})}[corrupt])
-    monkeypatch.setattr(stores, "_IDENTITIES", {})
+    stores._identity.cache_clear()
     built = []
     real = stores.frozen_teacher
     monkeypatch.setattr(stores, "frozen_teacher", lambda *a, **k: built.append(a) or real(*a, **k))

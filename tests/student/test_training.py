@@ -27,7 +27,7 @@ from pipeline.stages import train_student as ts
 from pipeline.training import student_runs as runs
 from pipeline.infra.interrupts import Interrupted
 from pipeline.training.schedules import LRSchedule, Schedule
-from pipeline.data.token_windows import Prefetcher, TokenWindows, batch_indices, token_statistics
+from pipeline.data.token_windows import TokenWindows, batch_indices, token_statistics
 from pipeline.training.training_run import MetricsLog, MetricsSpec, TrainingLoop, resume_checkpoint
 from tests.factories import fake_token_store, TINY_STUDENT as TINY
 
@@ -107,8 +107,6 @@ def test_token_statistics_and_batches_are_deterministic(stores):
     a, b = batch_indices(len(w), 4, 0, 7), batch_indices(len(w), 4, 0, 7)
     assert np.array_equal(a, b) and len(set(a.tolist())) == 4
     assert not np.array_equal(a, batch_indices(len(w), 4, 0, 8))
-    got = [s for s, _ in Prefetcher(lambda s: s * 2, range(3, 7))]
-    assert got == [3, 4, 5, 6]
 
 
 def test_autoregressive_windows_use_the_students_own_predictions(stores):
