@@ -52,7 +52,7 @@ class CurriculumConfig:
             init=init, data=self.joint_data, steps=self.joint_steps, frames_per_step=40, window_lengths=(8, 16, 40),
             lr=2e-4, warmup_steps=50, freeze_encoder=True, prompt_views=2, seed=self.seed, checkpoint_every=50,
             threads=self.threads, device=self.device,
-            out=str((Path(self.out) if self.out else paths.cache_root() / "teacher-motion") / "joint"),
+            out=str((Path(self.out) if self.out else paths.artefact("teacher-motion-runs")) / "joint"),
             # the frame-to-frame terms keep what stages 1-2 taught while the pointmap heads adapt to the decoders
             loss=TeacherLossWeights(pose_rel_t=2.0, pose_rel_r=1.0),
         )

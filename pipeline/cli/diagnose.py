@@ -38,7 +38,7 @@ def _run(args) -> int:
         rows = D.ego_motion_probe(cfg, log)
         text = D.probe_summary(rows)
     if args.what != "curve":
-        out = Path(args.out) if args.out else paths.results_dir() / "diagnose" / f"{args.what}-{cfg.split}.csv"
+        out = Path(args.out) if args.out else paths.artefact("diagnose") / f"{args.what}-{cfg.split}.csv"
     with atomic_path(out) as tmp:
         rows.to_csv(tmp, index=False)
     print(text)

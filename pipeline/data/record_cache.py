@@ -106,7 +106,7 @@ class RecordCache:
     """Entries under one folder (default ``$FR3D_CACHE/results/records``)."""
 
     def __init__(self, root: Path | None = None):
-        self.root = Path(root) if root is not None else paths.results_dir() / "records"
+        self.root = Path(root) if root is not None else paths.artefact("records")
 
     @staticmethod
     def key(case_key: str, method_key: str) -> str:

@@ -26,8 +26,6 @@ from pipeline.infra import paths
 from pipeline.infra.atomic import write_json
 from pipeline.data.manifests import manifest_path
 
-IDENTITY_FILE = "teacher-identities.json"
-
 
 @dataclass(frozen=True)
 class TeacherIdentity:
@@ -63,7 +61,7 @@ def teacher_identity(weights: str | os.PathLike | None = None) -> TeacherIdentit
 @functools.lru_cache(maxsize=None)
 def _identity(key: str, path: Path) -> TeacherIdentity:
     """Once per file version and process; across processes the memo file under the cache remembers it."""
-    memo_file = paths.cache_root() / IDENTITY_FILE
+    memo_file = paths.artefact("teacher-identities")
     ident = _remembered(_read_memo(memo_file).get(key), path)
     if ident is None:
         model = frozen_teacher(path)

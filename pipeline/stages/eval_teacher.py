@@ -41,7 +41,7 @@ class EvalTeacherConfig:
     out: str | None = None
 
     def out_path(self) -> Path:
-        default = paths.results_dir() / "teacher" / f"{Path(self.weights).stem}.json"
+        default = paths.artefact("teacher-scores") / f"{Path(self.weights).stem}.json"
         return Path(self.out) if self.out else default
 
 

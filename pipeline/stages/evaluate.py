@@ -121,7 +121,7 @@ class EvalConfig:
     zeroshot: bool = False
 
     def out_dir(self) -> Path:
-        return Path(self.out) if self.out else paths.results_dir() / "rollouts" / self.tag
+        return Path(self.out) if self.out else paths.artefact("rollouts") / self.tag
 
 
 # ------------------------------------------------------------------------------------------- methods
@@ -655,7 +655,7 @@ def evaluate_zeroshot(cfg: EvalConfig, log=print, command: str | None = None, pr
 
     t0 = time.perf_counter()
     # a zero-shot run never means the val folder: the default tag becomes ZEROSHOT_TAG, a tag given is kept
-    out = cfg.out_dir() if cfg.out or cfg.tag != EvalConfig.tag else paths.results_dir() / "rollouts" / ZEROSHOT_TAG
+    out = cfg.out_dir() if cfg.out or cfg.tag != EvalConfig.tag else paths.artefact("rollouts") / ZEROSHOT_TAG
     found, skipped = present(cfg)  # the callers say the skipped ones (the command always, whatever its verbosity)
     if not found:
         raise ValidationError(str(paths.manifests_dir()), "no zero-shot dataset/split has both a manifest and a "

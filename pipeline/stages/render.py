@@ -74,7 +74,7 @@ class RenderConfig:
 
     def out_dir(self) -> Path:
         # "" (an empty form field) means the default too
-        return Path(self.out) if self.out else paths.data_root() / "synthetic"
+        return Path(self.out) if self.out else paths.artefact("synthetic-world")
 
 
 @dataclass

@@ -93,7 +93,7 @@ class PairStageConfig:
                 raise ValidationError(f"pair stage --{name.replace('_', '-')}", "must be in [0, 1]")
 
     def run_dir(self) -> Path:
-        root = Path(self.out) if self.out else paths.cache_root() / "teacher-motion"
+        root = Path(self.out) if self.out else paths.artefact("teacher-motion-runs")
         return root / f"pair-{run_key(self)}"
 
 
@@ -141,7 +141,7 @@ def _bank_dir(model: Teacher, specs: tuple[str, ...]) -> Path:
     d = {"version": BANK_VERSION, "encoder": encoder_hash(model), "long_side": model.config.long_side,
          "data": [[s, manifest_fingerprint(*s.split("/", 1))] for s in specs]}
     key = hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
-    return paths.cache_root() / "teacher-motion" / "encoder-tokens" / key
+    return paths.artefact("teacher-motion-runs") / "encoder-tokens" / key
 
 
 @torch.no_grad()
@@ -383,7 +383,7 @@ class RecurrentStageConfig:
             raise ValidationError("recurrent stage --window-lengths", "windows need at least 2 frames")
 
     def run_dir(self) -> Path:
-        root = Path(self.out) if self.out else paths.cache_root() / "teacher-motion"
+        root = Path(self.out) if self.out else paths.artefact("teacher-motion-runs")
         return root / f"recurrent-{run_key(self)}"
 
     def window_length(self, step: int) -> int:

@@ -101,7 +101,7 @@ class TeacherTrainConfig:
 
     def run_dir(self) -> Path:
         """This config's run folder: ``<out>/<preset>-<key>`` (:func:`run_key`)."""
-        root = Path(self.out) if self.out else paths.cache_root() / "teacher"
+        root = Path(self.out) if self.out else paths.artefact("teacher-runs")
         return root / f"{self.preset}-{run_key(self)}"
 
 

@@ -68,7 +68,7 @@ class CacheStudyConfig:
         if self.out:
             return Path(self.out)
         s = Path(self.store)
-        return paths.cache_root() / "cache-study" / f"{s.parent.parent.name}-{s.parent.name}-{s.stem}"
+        return paths.artefact("cache-study") / f"{s.parent.parent.name}-{s.parent.name}-{s.stem}"
 
 
 @dataclass

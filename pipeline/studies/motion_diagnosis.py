@@ -45,7 +45,7 @@ class MotionDiagnosisConfig:
     out: str | None = None  # results JSON (None: $FR3D_CACHE/results/teacher/<weights stem>-motion.json)
 
     def out_path(self) -> Path:
-        default = paths.results_dir() / "teacher" / f"{Path(self.weights).stem}-motion.json"
+        default = paths.artefact("teacher-scores") / f"{Path(self.weights).stem}-motion.json"
         return Path(self.out) if self.out else default
 
 

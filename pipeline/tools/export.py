@@ -226,7 +226,7 @@ def export_rollout(cfg: ExportConfig, log=print) -> dict:
     """Roll out one window and write its clouds, paths, pictures and ``rollout.json``; returns that record."""
     r = rollout(cfg)
     s, m = r.sample, r.method
-    out = Path(cfg.out) if cfg.out else paths.results_dir() / "export" / f"{cfg.dataset}-{cfg.split}-{s.sequence}-{s.start}"
+    out = Path(cfg.out) if cfg.out else paths.artefact("export") / f"{cfg.dataset}-{cfg.split}-{s.sequence}-{s.start}"
     out.mkdir(parents=True, exist_ok=True)
     files, clouds = {}, {}
     for who, name in ((m, "forecast"), (ORACLE, "oracle")):

@@ -169,7 +169,7 @@ def parse_start(text: str | None, frame_s: float) -> int | None:
 
 def default_out(cfg: ForecastConfig, clip: Clip) -> Path:
     name = re.sub(r"[^\w.-]+", "-", Path(clip.source).stem if clip.kind != "manifest" else clip.source).strip("-")
-    return paths.results_dir() / "forecast" / f"{name or 'clip'}-{cfg.start or 'last'}"
+    return paths.artefact("forecast") / f"{name or 'clip'}-{cfg.start or 'last'}"
 
 
 def check_out(out: Path) -> None:

@@ -102,7 +102,7 @@ def _store_identity(attrs: dict) -> dict:
 
 def run_dir(cfg: StudentTrainConfig, store_attrs: list[dict]) -> Path:
     """This config's run folder: ``<out>/<variant>/<preset>-<key>`` (:func:`run_key`)."""
-    root = Path(cfg.out) if cfg.out else paths.cache_root() / "students"
+    root = Path(cfg.out) if cfg.out else paths.artefact("student-runs")
     return root / get_variant(cfg.variant).name / f"{cfg.preset}-{run_key(cfg, store_attrs)}"
 
 

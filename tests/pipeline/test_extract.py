@@ -23,6 +23,7 @@ import cache_schema.token_store as TS
 from cache_schema import ValidationError
 from fr3d_core.teacher.checkpoint import load_teacher
 import pipeline.data.stores as stores
+from pipeline.infra import paths
 from pipeline.stages.extract import (
     DEFAULT_CODEC,
     LOSSY_CODECS,
@@ -333,13 +334,13 @@ def test_rewritten_weights_are_another_identity(setup, roots, monkeypatch):
     stores._identity.cache_clear()
     monkeypatch.setattr(stores, "frozen_teacher", _no_teacher)
     assert stores.teacher_identity(setup).sha256 == second.sha256  # remembered for the new file too
-    assert len(json.loads((roots[1] / stores.IDENTITY_FILE).read_text())) == 2
+    assert len(json.loads((paths.artefact("teacher-identities", roots[1])).read_text())) == 2
 
 
 @pytest.mark.parametrize("corrupt", ["truncated", "not a mapping", "entry without config"])
 def test_a_corrupt_identity_memo_is_hashed_again(setup, roots, monkeypatch, corrupt):
     first = stores.teacher_identity(setup)
-    memo = roots[1] / stores.IDENTITY_FILE
+    memo = paths.artefact("teacher-identities", roots[1])
     key = next(iter(json.loads(memo.read_text())))
     memo.write_text({"truncated": '{"' + key[:10], "not a mapping": "[]",
                      "entry without config": json.dumps({key: {"sha256": first.sha256}})}[corrupt])
