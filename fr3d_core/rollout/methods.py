@@ -28,6 +28,7 @@ import torch
 from fr3d_core import rigid
 from fr3d_core.geometry import forward_warp_depth
 from fr3d_core.teacher.raymap import build_raymap
+from fr3d_core.teacher.stream import stream
 from fr3d_core.teacher.tokens import FrameTokens
 
 FR3D, FORESIGHT = "fr3d", "foresight"  # roles
@@ -197,11 +198,9 @@ class CutPrompt(Baseline):
         H, W = images.shape[-2:]
         by_end: dict[int, Forecast] = {}
         with torch.no_grad():
-            state, memory = teacher.init_state(1)
-            for t in range(max(w.ends) + 1):
-                _, state, memory = teacher.step(state, memory, teacher.encode(images[t : t + 1]))
-                if t in w.ends:
-                    by_end[t] = self._query(teacher, state, memory, w, t, H, W)
+            for s in stream(teacher, (teacher.encode(images[t : t + 1]) for t in range(max(w.ends) + 1))):
+                if s.t in w.ends:
+                    by_end[s.t] = self._query(teacher, s.state, s.memory, w, s.t, H, W)
         return [by_end[e] for e in w.ends]
 
     @staticmethod

@@ -8,6 +8,8 @@ Pure compute apart from :mod:`fr3d_core.teacher.checkpoint` (the one place that 
     state, memory = teacher.init_state(B)
     tokens, state, memory = teacher.step(state, memory, encoded)  # tokens.pose, tokens.spatial
     out = teacher.decode(tokens)                                  # depth, pointmaps, pose, K, ...
+
+A sequence goes through :func:`fr3d_core.teacher.stream.stream`, the one frame loop (state and memory carried).
 """
 
 from fr3d_core.teacher.checkpoint import (

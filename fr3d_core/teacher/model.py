@@ -5,6 +5,8 @@
     tokens, state, memory = teacher.step(state, memory, encoded)
     out = teacher.decode(tokens)                           # also decodes a student's forecast tokens
 
+A sequence is stepped through by :func:`fr3d_core.teacher.stream.stream` (the one frame loop).
+
 Parameter names reproduce the official ``cut3r_512_dpt_4_64.pth`` keys, which is why the encoder and
 decoder modules are attributes of :class:`Teacher` itself rather than of sub-modules. Batch first
 everywhere; images are (B, 3, H, W) in [-1, 1] with H and W multiples of 16 (see ``preprocess``).
@@ -26,6 +28,7 @@ from fr3d_core.teacher.focal import estimate_focal, intrinsics_from_focal
 from fr3d_core.teacher.heads import build_downstream_head, pose_to_matrix
 from fr3d_core.teacher.memory import PoseMemory, PoseRetriever
 from fr3d_core.teacher.rope import RoPE2D
+from fr3d_core.teacher.stream import stream
 from fr3d_core.teacher.tokens import EncodedFrame, FrameTokens
 
 
@@ -266,15 +269,13 @@ class Teacher(nn.Module):
         # Encoder and heads are per-frame, so they run on all B*T frames at once; only the step recurs.
         enc = self.encode(images.flatten(0, 1))
         frame_tokens = enc.tokens.unflatten(0, (B, T))  # (B, T, N, C_enc)
-        state, memory = self.init_state(B)
         poses, spatials = [], []
-        for t in range(T):
-            frame = EncodedFrame(tokens=frame_tokens[:, t], pos=enc.pos, grid=enc.grid)
-            tokens, state, memory = self.step(state, memory, frame)
-            poses.append(tokens.pose)
-            spatials.append(tokens.spatial)
-            if t == state_after:
-                kept = {"state": state, "memory": memory}
+        frames = (EncodedFrame(tokens=frame_tokens[:, t], pos=enc.pos, grid=enc.grid) for t in range(T))
+        for s in stream(self, frames, B):
+            poses.append(s.tokens.pose)
+            spatials.append(s.tokens.spatial)
+            if s.t == state_after:
+                kept = {"state": s.state, "memory": s.memory}
         stacked = FrameTokens(
             pose=torch.stack(poses, 1).flatten(0, 1), spatial=torch.stack(spatials, 1).flatten(0, 1)
         )

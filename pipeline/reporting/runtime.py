@@ -8,6 +8,7 @@ import time
 
 import torch
 
+from fr3d_core.teacher.stream import stream
 from fr3d_core.teacher.tokens import FrameTokens
 
 
@@ -40,12 +41,10 @@ def runtime_profile(teacher, student, height: int, width: int, context: int = 4,
     for _ in range(repeats):
         sync()
         t0 = time.perf_counter()
-        state, memory = teacher.init_state(1)
         poses, spatial = [], []
-        for t in range(context):
-            tok, state, memory = teacher.step(state, memory, teacher.encode(images[t]))
-            poses.append(tok.pose)
-            spatial.append(tok.spatial)
+        for s in stream(teacher, (teacher.encode(images[t]) for t in range(context))):
+            poses.append(s.tokens.pose)
+            spatial.append(s.tokens.spatial)
         sync()
         t1 = time.perf_counter()
         fp, fs = student.forecast(torch.stack(poses, 1), torch.stack(spatial, 1), steps=steps)

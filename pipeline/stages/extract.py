@@ -56,6 +56,7 @@ from cache_schema import constants as C
 from cache_schema.codecs import Float16BitRound, Uint8Quantize
 from cache_schema.errors import ValidationError
 from fr3d_core.teacher.tokens import EncodedFrame
+from fr3d_core.teacher.stream import stream
 from pipeline.infra.atomic import TMP_SUFFIX, atomic_path
 from pipeline.infra.devices import exact_fp32, resolve_device
 from pipeline.infra.faults import fault_point
@@ -553,15 +554,13 @@ def token_blocks(teacher, batches, block: int = ENCODE_BATCH) -> Iterator[tuple[
     with exact_fp32(device):
         for images in batches:
             enc = teacher.encode(images.to(device))
-            if state is None:
-                state, memory = teacher.init_state(1)
             poses, spatial = [], []
-            for j in range(len(images)):
-                frame = EncodedFrame(tokens=enc.tokens[j : j + 1], pos=enc.pos, grid=enc.grid)
-                tok, state, memory = teacher.step(state, memory, frame)
-                poses.append(tok.pose[0])
-                spatial.append(tok.spatial[0])
-                if len(spatial) == block or j == len(images) - 1:
+            frames = (EncodedFrame(tokens=enc.tokens[j : j + 1], pos=enc.pos, grid=enc.grid) for j in range(len(images)))
+            for s in stream(teacher, frames, state=state, memory=memory):  # carried from the batch before
+                state, memory = s.state, s.memory
+                poses.append(s.tokens.pose[0])
+                spatial.append(s.tokens.spatial[0])
+                if len(spatial) == block or s.t == len(images) - 1:
                     yield start, torch.stack(poses).cpu().numpy(), torch.stack(spatial).cpu().numpy()
                     start += len(spatial)
                     poses, spatial = [], []

@@ -42,6 +42,7 @@ from fr3d_core.teacher.checkpoint import load_teacher, save_teacher, weights_sha
 from fr3d_core.teacher.encoder import grid_positions
 from fr3d_core.teacher.model import IMAGE_ENCODER, Teacher
 from fr3d_core.teacher.pair import PAIR_PATH, pair_path_parameters, pair_pose_token
+from fr3d_core.teacher.stream import stream
 from fr3d_core.teacher.tokens import EncodedFrame
 from pipeline.infra import paths
 from pipeline.infra.atomic import atomic_path, write_json
@@ -263,10 +264,8 @@ def fresh_pair_steps(model: Teacher, group: TokenGroup, k: int, chunk: int = 256
     pred = []
     for i in range(0, len(pairs["ref"]), chunk):
         a, b = pairs["ref"][i : i + chunk], pairs["view"][i : i + chunk]
-        state, memory = model.init_state(len(a))
-        for frame in (a, b):
-            tokens, state, memory = model.step(state, memory, EncodedFrame(tokens=frame, pos=pos, grid=group.grid))
-        pred.append(model.decode_pose(tokens.pose)["pose_enc"][:, :3].norm(dim=-1))
+        *_, last = stream(model, (EncodedFrame(tokens=frame, pos=pos, grid=group.grid) for frame in (a, b)), len(a))
+        pred.append(model.decode_pose(last.tokens.pose)["pose_enc"][:, :3].norm(dim=-1))
     return torch.cat(pred).double().numpy(), pairs["rel_c2w"][:, :3, 3].norm(dim=-1).double().numpy()
 
 
@@ -427,16 +426,8 @@ def recurrent_poses(model: Teacher, tokens: torch.Tensor, pos: torch.Tensor, gri
                     chunk: int | None = None) -> torch.Tensor:
     """Pose tokens (B, L, D_dec) of windows of cached encoder tokens (B, L, N, C_enc) stepped through the teacher
     from its initial state; the gradient is cut every ``chunk`` frames (None: never)."""
-    from fr3d_core.teacher.memory import PoseMemory
-
-    state, memory = model.init_state(tokens.shape[0])
-    poses = []
-    for t in range(tokens.shape[1]):
-        if chunk and t and t % chunk == 0:
-            state, memory = state.detach(), PoseMemory(memory.tokens.detach(), memory.primed)
-        out, state, memory = model.step(state, memory, EncodedFrame(tokens=tokens[:, t], pos=pos, grid=grid))
-        poses.append(out.pose)
-    return torch.stack(poses, dim=1)
+    frames = (EncodedFrame(tokens=tokens[:, t], pos=pos, grid=grid) for t in range(tokens.shape[1]))
+    return torch.stack([s.tokens.pose for s in stream(model, frames, tokens.shape[0], cut_every=chunk)], dim=1)
 
 
 def window_loss(model: Teacher, batch: dict, cfg: RecurrentStageConfig, device: torch.device):

@@ -40,6 +40,7 @@ from fr3d_core.teacher.checkpoint import load_teacher, save_teacher
 from fr3d_core.teacher.config import get_preset
 from fr3d_core.teacher.model import Teacher
 from fr3d_core.teacher.raymap import build_raymap
+from fr3d_core.teacher.stream import stream
 from cache_schema.errors import ValidationError
 from pipeline.infra import paths
 from pipeline.infra.atomic import write_json
@@ -221,9 +222,8 @@ def prompt_readouts(model: Teacher, batch: dict[str, torch.Tensor], grad_through
         state, memory = state_memory
     else:
         with contextlib.nullcontext() if grad_through_images else torch.no_grad():
-            state, memory = model.init_state(B)
-            for t in range(s_obs + 1):
-                _, state, memory = model.step(state, memory, model.encode(images[:, t]))
+            for s in stream(model, (model.encode(images[:, t]) for t in range(s_obs + 1)), B):
+                state, memory = s.state, s.memory
     outs = [model.query(state, memory, build_raymap(batch["rel_c2w"][:, q], batch["K"][:, q], H, W),
                         with_intrinsics=False) for q in frames]
     return {k: torch.stack([o[k] for o in outs], 1) for k in outs[0]}
