@@ -47,8 +47,16 @@ def _curriculum(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline.infra.config_args import add_config_arguments
     from pipeline.cli.teacher import register_eval_teacher
+
+    _register_train_teacher(sub)
+    register_eval_teacher(sub)
+    _register_motion_stages(sub)
+    _register_curriculum(sub)
+
+
+def _register_train_teacher(sub: argparse._SubParsersAction) -> None:
+    from pipeline.infra.config_args import add_config_arguments
     from pipeline.stages.train_teacher import TeacherTrainConfig
 
     p = sub.add_parser(
@@ -64,8 +72,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_arguments(p, TeacherTrainConfig, skip=PROGRAMMATIC, nested=("loss",))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
-    register_eval_teacher(sub)
 
+
+def _register_motion_stages(sub: argparse._SubParsersAction) -> None:
+    from pipeline.infra.config_args import add_config_arguments
     from pipeline.stages.teacher_motion import PairStageConfig, RecurrentStageConfig
 
     p = sub.add_parser(
@@ -96,7 +106,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_recurrent)
 
+
+def _register_curriculum(sub: argparse._SubParsersAction) -> None:
     from pipeline import teacher_curriculum
+    from pipeline.infra.config_args import add_config_arguments
     from pipeline.teacher_curriculum import CurriculumConfig
 
     p = sub.add_parser(

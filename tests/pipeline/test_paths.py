@@ -2,11 +2,10 @@
 
 import importlib.util
 import re
-from pathlib import Path
 
 from pipeline.infra import paths
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = paths.REPO_ROOT
 # an artefact folder made in place: a literal joined onto a root instead of paths.artefact(NAME)
 BUILT_IN_PLACE = re.compile(r"(cache_root|results_dir|data_root)\(\)\s*/\s*[\"']")
 
