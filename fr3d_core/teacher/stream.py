@@ -43,4 +43,3 @@ def stream(teacher, frames: Iterable[EncodedFrame], batch: int = 1, state: Tenso
             state, memory = state.detach(), PoseMemory(memory.tokens.detach(), memory.primed)
         tokens, state, memory = teacher.step(state, memory, frame)
         yield Step(t, tokens, state, memory)
-

@@ -42,7 +42,6 @@ from pipeline.infra.locks import hold_lock
 from pipeline.data.manifests import manifest_path
 
 
-
 @dataclass
 class IngestConfig:
     """Settings of the stage; ``fr3d ingest``'s flags and the ``ingest-frames`` flow's parameters are these

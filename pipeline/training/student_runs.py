@@ -73,14 +73,16 @@ class StudentTrainConfig:
 def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
     """Hash of everything that decides the result: the config (minus logging/placement) and the stores."""
     d = asdict(cfg)
+    # A field at the value that trains as if it were absent stays out of the key, so that runs keyed before the
+    # field existed keep their folders.
     if not d["loss"]["depth_weight"]:
-        del d["loss"]["depth_weight"]  # added later: runs without it keep the folders they had
+        del d["loss"]["depth_weight"]
     if d["loss"]["encoder_weight"] == 1.0:
-        del d["loss"]["encoder_weight"]  # likewise
+        del d["loss"]["encoder_weight"]
     if d["rollout_loss"] == "last":
-        del d["rollout_loss"]  # likewise
+        del d["rollout_loss"]
     if not d["extra_strides"]:
-        del d["extra_strides"]  # likewise
+        del d["extra_strides"]
     for k in ("out", "log_every", "checkpoint_every", "keep_checkpoints", "prefetch", "threads", "device",
               "train", "teacher_weights"):
         d.pop(k)
@@ -107,8 +109,8 @@ def run_dir(cfg: StudentTrainConfig, store_attrs: list[dict]) -> Path:
 
 
 # Named recipes. "demo" is what `make demo` / `make train` run on the synthetic caches; the paper's two
-# stages are here so a GPU user gets them by name. The demo's 300 steps (400 until 2026-12-22) keep `make demo`
-# within 20 minutes here: on val they score as 400 did (docs/student.md, "The demo at 300 steps").
+# stages are here so a GPU user gets them by name. The demo's 300 steps keep `make demo` within 20 minutes on
+# 2 cores and score on val as 400 do (docs/student.md, "The demo at 300 steps").
 SCHEDULES: MappingProxyType[str, Schedule] = MappingProxyType({s.name: s for s in (
     Schedule("demo", "minutes per variant on 2 CPU cores (make demo / make train)",
              steps=300, batch=16, lr=1e-3, warmup_steps=20, min_lr_ratio=0.02),
