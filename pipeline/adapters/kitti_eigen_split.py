@@ -9,7 +9,9 @@ trailing ``*`` marks the 45 frames outside the 652-frame "Eigen benchmark" subse
 
 from __future__ import annotations
 
-_EIGEN_TEST = {
+from types import MappingProxyType
+
+_EIGEN_TEST = MappingProxyType({
     "2011_09_26/2011_09_26_drive_0002_sync": (
         "69 54 42 57 30 27 12 75* 36 33 15 72* 3* 39 9 51 60 21 0* 24 45 18 48 6 63"
     ),
@@ -96,7 +98,7 @@ _EIGEN_TEST = {
     "2011_10_03/2011_10_03_drive_0047_sync": (
         "96 800 320 576 0* 480 640 32 384 160 704 736 672 64 288 352 512 544 608 128 224 416 192 448 768"
     ),
-}
+})
 
 
 def eigen_test_frames() -> list[tuple[str, int, bool]]:

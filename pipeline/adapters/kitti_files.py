@@ -22,7 +22,7 @@ VELO_TO_CAM = "calib_velo_to_cam.txt"
 IMU_TO_VELO = "calib_imu_to_velo.txt"
 CALIB_FILES = (CAM_TO_CAM, VELO_TO_CAM, IMU_TO_VELO)
 # Keys whose values are text, not numbers.
-_TEXT_KEYS = {"calib_time"}
+_TEXT_KEYS = frozenset({"calib_time"})
 
 
 def read_calib_file(path: Path) -> dict[str, np.ndarray | str]:

@@ -61,12 +61,12 @@ MIN_DEPTH_M = 1.0  # the devkit's map_pointcloud_to_image default
 # devkit box_velocity: a neighbour further than this (s) gives no velocity (doubled when centred)
 MAX_VELOCITY_GAP_S = 1.5
 MOVING_ATTRIBUTES_SUFFIX = ".moving"
-STATIC_ATTRIBUTES = {
+STATIC_ATTRIBUTES = frozenset({
     "vehicle.stopped",
     "vehicle.parked",
     "pedestrian.standing",
     "pedestrian.sitting_lying_down",
-}
+})
 
 
 @dataclass

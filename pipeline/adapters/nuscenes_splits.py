@@ -8,7 +8,9 @@ Scene names are ``scene-NNNN``; the lists below hold the NNNN.
 
 from __future__ import annotations
 
-_SPLITS = {
+from types import MappingProxyType
+
+_SPLITS = MappingProxyType({
     "val": (
         "0003 0012 0013 0014 0015 0016 0017 0018 0035 0036 0038 0039 0092 0093 0094 0095 0096 0097 0098 "
         "0099 0100 0101 0102 0103 0104 0105 0106 0107 0108 0109 0110 0221 0268 0269 0270 0271 0272 0273 "
@@ -70,15 +72,15 @@ _SPLITS = {
         "1075 1076 1077 1078 1079 1080 1081 1082 1083 1084 1085 1086 1087 1088 1089 1090 1091 1092 1093 "
         "1094 1095 1096 1097 1098 1099 1100 1101 1102 1104 1105 1106 1107 1108 1109 1110"
     ),
-}
+})
 
 
 # Which splits each release folder holds.
-VERSION_SPLITS = {
+VERSION_SPLITS = MappingProxyType({
     "v1.0-trainval": ("train", "val"),
     "v1.0-mini": ("mini_train", "mini_val"),
     "v1.0-test": ("test",),
-}
+})
 
 
 def split_scenes(split: str) -> frozenset[str]:

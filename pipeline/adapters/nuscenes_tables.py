@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 
@@ -17,7 +18,7 @@ from fr3d_core.sensors import quaternion
 from pipeline.adapters.common import as_matrix, load_json
 
 # table -> fields every record must have
-REQUIRED = {
+REQUIRED = MappingProxyType({
     "scene": ("token", "name", "log_token"),
     "sample": ("token", "timestamp", "scene_token"),
     "sample_data": (
@@ -34,9 +35,9 @@ REQUIRED = {
     "sensor": ("token", "channel", "modality"),
     "calibrated_sensor": ("token", "sensor_token", "translation", "rotation", "camera_intrinsic"),
     "ego_pose": ("token", "translation", "rotation", "timestamp"),
-}
+})
 # Needed for motion masks only; without them the adapter writes no masks and says so.
-OPTIONAL = {
+OPTIONAL = MappingProxyType({
     "sample_annotation": (
         "token",
         "sample_token",
@@ -50,7 +51,7 @@ OPTIONAL = {
     ),
     "attribute": ("token", "name"),
     "log": ("token", "location"),
-}
+})
 
 
 @dataclass

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import pyarrow as pa
@@ -74,7 +75,7 @@ COMPONENTS = (
     wp.LIDAR_POSE,
     wp.LIDAR_BOX,
 )
-_NAME_OF = {v: k for k, v in wp.CAMERA_NAMES.items()}
+_NAME_OF = MappingProxyType({v: k for k, v in wp.CAMERA_NAMES.items()})
 
 
 @dataclass

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import pyarrow as pa
@@ -63,8 +64,8 @@ BOX_HEADING = f"{_BOX}.box.heading"
 BOX_TYPE = f"{_BOX}.type"
 BOX_SPEED = tuple(f"{_BOX}.speed.{a}" for a in "xy")
 
-CAMERA_NAMES = {"FRONT": 1, "FRONT_LEFT": 2, "FRONT_RIGHT": 3, "SIDE_LEFT": 4, "SIDE_RIGHT": 5}
-LASER_NAMES = {"TOP": 1, "FRONT": 2, "SIDE_LEFT": 3, "SIDE_RIGHT": 4, "REAR": 5}
+CAMERA_NAMES = MappingProxyType({"FRONT": 1, "FRONT_LEFT": 2, "FRONT_RIGHT": 3, "SIDE_LEFT": 4, "SIDE_RIGHT": 5})
+LASER_NAMES = MappingProxyType({"TOP": 1, "FRONT": 2, "SIDE_LEFT": 3, "SIDE_RIGHT": 4, "REAR": 5})
 TOP_LASER = 1
 
 

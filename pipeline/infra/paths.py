@@ -108,7 +108,7 @@ def default_teacher_weights() -> Path:
 
 # Students trained by the project (make reproduce) on the shipped teacher's tokens of the full synthetic world;
 # the evaluation shows them next to the students a run trains, as "<variant>-shipped".
-SHIPPED_STUDENTS = {"A2-shipped": "fr3d-tiny-A2-full.safetensors", "A6-shipped": "fr3d-tiny-A6-full.safetensors"}
+SHIPPED_STUDENTS = MappingProxyType({"A2-shipped": "fr3d-tiny-A2-full.safetensors", "A6-shipped": "fr3d-tiny-A6-full.safetensors"})
 
 
 def shipped_students() -> dict[str, Path]:

@@ -8,14 +8,15 @@ from __future__ import annotations
 
 import itertools
 import math
+from types import MappingProxyType
 
 from fr3d_core.rollout.methods import BASELINE_IDS, CONST_VEL, COPY_LAST, FORESIGHT, FR3D, ORACLE, PRIVILEGED
 from fr3d_core.stats import paired_difference
 
 # Display labels of the students trained by variant (their ids are the variant names).
-STUDENT_LABELS = {"A2": "CUT3R-Foresight (A2)", "A3": "A3: A2 + M_z", "A4": "A4: A3 + autoregressive",
-                  "A5": "A5: A3 + info share", "A6": "FR3D (A6)"}
-ROLE_NAMES = {FR3D: "FR3D", FORESIGHT: "CUT3R-Foresight"}
+STUDENT_LABELS = MappingProxyType({"A2": "CUT3R-Foresight (A2)", "A3": "A3: A2 + M_z", "A4": "A4: A3 + autoregressive",
+                  "A5": "A5: A3 + info share", "A6": "FR3D (A6)"})
+ROLE_NAMES = MappingProxyType({FR3D: "FR3D", FORESIGHT: "CUT3R-Foresight"})
 
 
 SHIPPED = "-shipped"  # id suffix of the shipped students (pipeline.infra.paths.SHIPPED_STUDENTS)
@@ -395,8 +396,8 @@ def headline(df, split: str) -> dict:
 
 # ------------------------------------------------------------------------------------ the zero-shot table
 
-DATASET_NAMES = {"synthetic": "Synthetic", "kitti": "KITTI", "nuscenes": "nuScenes", "waymo": "Waymo",
-                 "re10k": "RE10K", "dre10k": "D-RE10K"}
+DATASET_NAMES = MappingProxyType({"synthetic": "Synthetic", "kitti": "KITTI", "nuscenes": "nuScenes", "waymo": "Waymo",
+                 "re10k": "RE10K", "dre10k": "D-RE10K"})
 ZEROSHOT_METRICS = ("abs_rel_ss", "delta1_ss", "abs_rel_med", "delta1_med", "ate", NONFINITE)
 ZEROSHOT_COLUMNS = ["dataset", "split", "method", "label", "role", "horizon", "seconds", "steps", "metric", "value",
                     "lo", "hi", "n", "sequences"]

@@ -35,6 +35,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import torch
@@ -299,7 +300,7 @@ def window_starts(cfg: EvalConfig, extras: list[dict], context: int, max_steps: 
 
 # Crops of the original frame, as fractions (top, bottom, left, right): Garg et al.'s crop of the KITTI Eigen
 # split, as monodepth2 and the depth literature apply it (rows 0.408-0.992 H, columns 0.036-0.964 W).
-DEPTH_CROPS = {"eigen": (0.40810811, 0.99189189, 0.03594771, 0.96405229)}
+DEPTH_CROPS = MappingProxyType({"eigen": (0.40810811, 0.99189189, 0.03594771, 0.96405229)})
 
 
 def depth_crop_mask(name: str, size: tuple[int, int], crop) -> np.ndarray:

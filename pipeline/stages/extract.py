@@ -45,6 +45,7 @@ import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import torch
@@ -89,7 +90,7 @@ def _blosc_zstd3_bitshuffle():
 # apply to the spatial tokens only: the pose array (96 values a frame, 0.2 % of the bytes) stays lossless with
 # blosc zstd bitshuffle (:func:`pose_codec_kwargs`). Lossy codecs are cache_schema.codecs's; ratios and their
 # effect on decoded depth and on FR3D's forecasts: `fr3d cache study` (docs in pipeline/studies/cache_study.py).
-CODECS = {
+CODECS = MappingProxyType({
     "none": lambda groups=None: {"compressors": None},
     "zstd1": lambda groups=None: {"compressors": ZstdCodec(level=1)},
     "zstd3": lambda groups=None: {"compressors": ZstdCodec(level=3)},
@@ -108,7 +109,7 @@ CODECS = {
     "q8-groups": lambda groups=None: {"serializer": Uint8Quantize(channel_groups=sorted(groups.values())
                                                                   if groups else None),
                                       "compressors": ZstdCodec(level=3)},
-}
+})
 LOSSY_CODECS = frozenset(n for n in CODECS if n.startswith(("bitround-", "q8")))
 
 

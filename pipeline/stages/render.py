@@ -25,6 +25,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 from tqdm import tqdm
@@ -45,8 +46,8 @@ from cache_schema.synthetic import META, SPLIT_RECORD, frame_name, sequence_id
 from pipeline.infra.faults import fault_point
 from pipeline.infra.locks import hold_lock
 
-WORLDS = {"default": default_world, "full": full_world, "teacher": teacher_world, "teacher-mixed": teacher_mixed_world,
-          "teacher-motion": teacher_motion_world, "tiny": tiny_world}
+WORLDS = MappingProxyType({"default": default_world, "full": full_world, "teacher": teacher_world, "teacher-mixed": teacher_mixed_world,
+          "teacher-motion": teacher_motion_world, "tiny": tiny_world})
 
 
 @dataclass
