@@ -41,7 +41,7 @@ from fr3d_core.losses.teacher import pair_pose_loss
 from fr3d_core.teacher.checkpoint import load_teacher, save_teacher, weights_sha256
 from fr3d_core.teacher.encoder import grid_positions
 from fr3d_core.teacher.model import IMAGE_ENCODER, Teacher
-from fr3d_core.teacher.pair import PAIR_PATH, pair_path_parameters, pair_pose_token
+from fr3d_core.teacher.pair import PAIR_PATH, pair_pose_token
 from fr3d_core.teacher.stream import stream
 from fr3d_core.teacher.tokens import EncodedFrame
 from pipeline.infra import paths
@@ -286,18 +286,44 @@ def _finished(run: Path, steps: int, state: dict, log) -> dict | None:
     return {"run": str(run), "weights": str(final), "steps": steps, "val": rows[-1] if rows else {}}
 
 
+def _pair_scores(model: Teacher, val_group: TokenGroup, device: torch.device) -> dict[str, float]:
+    out = {}
+    for k in (1, 3):
+        s = score_pairs(model, val_pairs(val_group, k), device)
+        out.update({f"corr_k{k}": s["corr"], f"step_err_k{k}": s["step_err"]})
+    return out
+
+
 def train_pair_stage(cfg: PairStageConfig, progress: bool = True, log=print) -> dict:
     """Train (or resume) the pair stage; returns the run folder, the weights and the last val scores."""
+
+    def build() -> Teacher:
+        seed_rngs(cfg.seed)
+        return load_teacher(cfg.init, frozen=False)
+
+    return _train_on_tokens(
+        cfg, "teacher pair stage", build, PAIR_PATH,
+        make_batch=lambda bank, step: make_pairs(bank, cfg, step),
+        loss=lambda model, b, device: pair_pose_loss(pair_forward(model, b, device), b["rel_c2w"].to(device),
+                                                     cfg.rotation_weight),
+        metrics=dataclasses.replace(METRICS, rate=("pairs_per_s", cfg.pairs_per_step)), val_fields=VAL_FIELDS,
+        scores=_pair_scores, progress=progress, log=log)
+
+
+def _train_on_tokens(cfg, label: str, build, prefixes: tuple[str, ...], make_batch, loss, metrics: MetricsSpec,
+                     val_fields: tuple[str, ...], scores, progress: bool, log) -> dict:
+    """What both stages share: the run folder and its lock, the teacher (``build()``) with only the parameters
+    under ``prefixes`` trained, resume, the banks, the val split scored at the start and at every checkpoint
+    (``scores(model, val_group, device)`` -> floats, a row of ``val.csv``), and the loop."""
     device = resolve_device(cfg.device)
     run = cfg.run_dir()
     run.mkdir(parents=True, exist_ok=True)
     configure_torch(cfg.threads)
-    with hold_lock(run, "teacher pair stage"):
+    with hold_lock(run, label):
         write_json(run / "config.json", asdict(cfg))
-        seed_rngs(cfg.seed)
-        model = load_teacher(cfg.init, frozen=False).to(device)
+        model = build().to(device)
         model.requires_grad_(False)
-        trainable = pair_path_parameters(model)
+        trainable = [p for n, p in model.named_parameters() if n.startswith(prefixes)]
         for p in trainable:
             p.requires_grad_(True)
         opt = torch.optim.AdamW(trainable, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
@@ -305,30 +331,26 @@ def train_pair_stage(cfg: PairStageConfig, progress: bool = True, log=print) -> 
         if (done := _finished(run, cfg.steps, state, log)) is not None:
             return done
         bank = encoder_bank(model, cfg.data, log)
-        val_group = next(iter(encoder_bank(model, (cfg.val,), log).values()))
-        val = {k: val_pairs(val_group, k) for k in (1, 3)}
-        val_log = MetricsLog(run / "val.csv", VAL_FIELDS, int(state.get("step", 0)))
-        scores: dict = {}
+        (val_group,) = encoder_bank(model, (cfg.val,), log).values()
+        val_log = MetricsLog(run / "val.csv", val_fields, int(state.get("step", 0)))
+        last: dict = {}
 
         def score(step: int) -> None:
-            s = {k: score_pairs(model, pairs, device) for k, pairs in val.items()}
-            scores.update(step=step, **{f"corr_k{k}": v["corr"] for k, v in s.items()},
-                          **{f"step_err_k{k}": v["step_err"] for k, v in s.items()})
-            val_log.append({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in scores.items()})
-            log(f"val at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items() if k != "step"))
+            was = model.training
+            model.eval()
+            last.update(step=step, **scores(model, val_group, device))
+            model.train(was)
+            val_log.append({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in last.items()})
+            log(f"val at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in last.items() if k != "step"))
 
         start = int(state.get("step", 0))
         if not any(int(r["step"]) == start for r in MetricsLog.read(run / "val.csv")):
             score(start)  # the init's scores, or a checkpoint killed before its score was written
-        spec = dataclasses.replace(METRICS, rate=("pairs_per_s", cfg.pairs_per_step))
-        loop = TrainingLoop(cfg, run, model, opt, make_batch=lambda step: [make_pairs(bank, cfg, step)],
-                            micro_loss=lambda b: pair_pose_loss(pair_forward(model, b, device),
-                                                                b["rel_c2w"].to(device), cfg.rotation_weight),
-                            write_model=lambda p: save_teacher(model, p), metrics=spec, prefetch=1,
-                            on_checkpoint=score)
+        loop = TrainingLoop(cfg, run, model, opt, make_batch=lambda step: [make_batch(bank, step)],
+                            micro_loss=lambda b: loss(model, b, device), write_model=lambda p: save_teacher(model, p),
+                            metrics=metrics, prefetch=1, on_checkpoint=score)
         r = loop.train(state, run / "teacher.safetensors", progress, log)
-        return {**r, "val": scores}
-
+        return {**r, "val": last}
 
 
 # ----------------------------------------------------------------------------------- stage 2: recurrent
@@ -478,62 +500,34 @@ RECURRENT_METRICS = MetricsSpec(desc="teacher-recurrent", title="teacher recurre
 RECURRENT_VAL = ("step", "fresh_k1", "fresh_k3", "seq_corr", "ratio_early", "ratio_late")
 
 
+# The recurrent stage also trains the state's register tokens (the pair stage had no state of its own).
+PAIR_PATH_RECURRENT = (*PAIR_PATH, "register_tokens")
+
+
 def recurrent_teacher(cfg: RecurrentStageConfig) -> Teacher:
     """The init's teacher, with a fresh state of ``cfg.state_size`` tokens where that differs from the init's."""
+    seed_rngs(cfg.seed)
     model = load_teacher(cfg.init, frozen=False)
     if cfg.state_size is None or cfg.state_size == model.config.state_size:
         return model
-    seed_rngs(cfg.seed)
     fresh = Teacher(dataclasses.replace(model.config, state_size=cfg.state_size))
     kept = {k: v for k, v in model.state_dict().items() if not k.startswith("register_tokens")}
     fresh.load_state_dict(kept, strict=False)
     return fresh
 
 
+def _recurrent_scores(model: Teacher, val_group: TokenGroup, device: torch.device) -> dict[str, float]:
+    fresh = {k: float(np.corrcoef(*fresh_pair_steps(model, val_group, k))[0, 1]) for k in (1, 3)}
+    seq = score_sequences(model, val_group, device)
+    return {"fresh_k1": fresh[1], "fresh_k3": fresh[3], "seq_corr": seq["corr"], "ratio_early": seq["ratio_early"],
+            "ratio_late": seq["ratio_late"]}
+
+
 def train_recurrent_stage(cfg: RecurrentStageConfig, progress: bool = True, log=print) -> dict:
     """Train (or resume) the recurrent stage; returns the run folder, the weights and the last val scores."""
-    device = resolve_device(cfg.device)
-    run = cfg.run_dir()
-    run.mkdir(parents=True, exist_ok=True)
-    configure_torch(cfg.threads)
-    with hold_lock(run, "teacher recurrent stage"):
-        write_json(run / "config.json", asdict(cfg))
-        seed_rngs(cfg.seed)
-        model = recurrent_teacher(cfg).to(device)
-        model.requires_grad_(False)
-        trainable = [p for n, p in model.named_parameters() if n.startswith((*PAIR_PATH_RECURRENT,))]
-        for p in trainable:
-            p.requires_grad_(True)
-        opt = torch.optim.AdamW(trainable, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
-        state = resume_checkpoint(run, lambda p: model.load_state_dict(load_teacher(p).state_dict()), opt, log)
-        if (done := _finished(run, cfg.steps, state, log)) is not None:
-            return done
-        bank = encoder_bank(model, cfg.data, log)
-        (val_group,) = encoder_bank(model, (cfg.val,), log).values()
-        val_log = MetricsLog(run / "val.csv", RECURRENT_VAL, int(state.get("step", 0)))
-        scores: dict = {}
+    return _train_on_tokens(
+        cfg, "teacher recurrent stage", lambda: recurrent_teacher(cfg), PAIR_PATH_RECURRENT,
+        make_batch=lambda bank, step: make_windows(bank, cfg, step),
+        loss=lambda model, b, device: window_loss(model, b, cfg, device), metrics=RECURRENT_METRICS,
+        val_fields=RECURRENT_VAL, scores=_recurrent_scores, progress=progress, log=log)
 
-        def score(step: int) -> None:
-            was = model.training
-            model.eval()
-            fresh = {k: np.corrcoef(*fresh_pair_steps(model, val_group, k))[0, 1] for k in (1, 3)}
-            model.train(was)
-            seq = score_sequences(model, val_group, device)
-            scores.update(step=step, fresh_k1=float(fresh[1]), fresh_k3=float(fresh[3]), seq_corr=seq["corr"],
-                          ratio_early=seq["ratio_early"], ratio_late=seq["ratio_late"])
-            val_log.append({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in scores.items()})
-            log(f"val at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items() if k != "step"))
-
-        start = int(state.get("step", 0))
-        if not any(int(r["step"]) == start for r in MetricsLog.read(run / "val.csv")):
-            score(start)
-        loop = TrainingLoop(cfg, run, model, opt, make_batch=lambda step: [make_windows(bank, cfg, step)],
-                            micro_loss=lambda b: window_loss(model, b, cfg, device),
-                            write_model=lambda p: save_teacher(model, p), metrics=RECURRENT_METRICS, prefetch=1,
-                            on_checkpoint=score)
-        r = loop.train(state, run / "teacher.safetensors", progress, log)
-        return {**r, "val": scores}
-
-
-# The recurrent stage also trains the state's register tokens (the pair stage had no state of its own).
-PAIR_PATH_RECURRENT = (*PAIR_PATH, "register_tokens")
