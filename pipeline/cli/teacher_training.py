@@ -20,19 +20,22 @@ def _train(args) -> int:
 
 
 def _pairs(args) -> int:
-    from pipeline.infra.config_args import config_from_args
     from pipeline.stages.teacher_motion import PairStageConfig, train_pair_stage
 
-    r = train_pair_stage(config_from_args(PairStageConfig, args), progress=not args.no_progress)
-    print(f"teacher weights: {r['weights']} (run folder {r['run']}); val: {r['val']}")
-    return 0
+    return _token_stage(args, PairStageConfig, train_pair_stage)
 
 
 def _recurrent(args) -> int:
-    from pipeline.infra.config_args import config_from_args
     from pipeline.stages.teacher_motion import RecurrentStageConfig, train_recurrent_stage
 
-    r = train_recurrent_stage(config_from_args(RecurrentStageConfig, args), progress=not args.no_progress)
+    return _token_stage(args, RecurrentStageConfig, train_recurrent_stage)
+
+
+def _token_stage(args, config_cls, train) -> int:
+    """Run one of the curriculum's token stages from its flags and say where its weights went."""
+    from pipeline.infra.config_args import config_from_args
+
+    r = train(config_from_args(config_cls, args), progress=not args.no_progress)
     print(f"teacher weights: {r['weights']} (run folder {r['run']}); val: {r['val']}")
     return 0
 

@@ -37,9 +37,11 @@ import torch
 
 from cache_schema.errors import ValidationError
 from fr3d_core import rigid
-from fr3d_core.losses.teacher import pair_pose_loss
+from fr3d_core.losses.teacher import pair_pose_loss, relative_motion_errors
+from fr3d_core.metrics import length_ratio, step_lengths
 from fr3d_core.teacher.checkpoint import load_teacher, save_teacher, weights_sha256
 from fr3d_core.teacher.encoder import grid_positions
+from fr3d_core.teacher.heads import pose_to_matrix
 from fr3d_core.teacher.model import IMAGE_ENCODER, Teacher
 from fr3d_core.teacher.pair import PAIR_PATH, pair_pose_token
 from fr3d_core.teacher.stream import stream
@@ -49,6 +51,7 @@ from pipeline.infra.atomic import atomic_path, write_json
 from pipeline.infra.devices import resolve_device
 from pipeline.data.frames import load_sequences, prepare_for_teacher
 from pipeline.data.manifests import dataset_root_of, load_manifest, manifest_fingerprint
+from pipeline.data.stores import teacher_identity
 from pipeline.infra.locks import hold_lock
 from pipeline.training.training_run import MetricsLog, MetricsSpec, TrainingLoop, configure_torch, resume_checkpoint, seed_rngs
 
@@ -107,7 +110,7 @@ def run_key(cfg: PairStageConfig) -> str:
     d = asdict(cfg)
     for k in UNKEYED:
         d.pop(k)
-    d["init"] = weights_sha256(load_teacher(cfg.init))
+    d["init"] = teacher_identity(cfg.init).sha256
     d["data"] = [[spec, manifest_fingerprint(*spec.split("/", 1))] for spec in cfg.data]
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -198,16 +201,22 @@ def encoder_bank(model: Teacher, specs: tuple[str, ...], log=print) -> dict[tupl
 # ------------------------------------------------------------------------------------------------ pairs
 
 
+def _draw_sequences(bank: dict[tuple[int, int], TokenGroup], rng: np.random.Generator,
+                    n: int) -> tuple[TokenGroup, np.ndarray]:
+    """One input size's group (drawn by its share of frames) and ``n`` of its sequences (drawn by length)."""
+    keys = sorted(bank)
+    frames = np.array([bank[k].starts[-1] for k in keys], dtype=np.float64)
+    g = bank[keys[rng.choice(len(keys), p=frames / frames.sum())]]
+    return g, rng.choice(len(g.lengths), size=n, p=g.lengths / g.lengths.sum())
+
+
 def make_pairs(bank: dict[tuple[int, int], TokenGroup], cfg: PairStageConfig, step: int) -> dict:
     """The pairs of ``step``, deterministic in (seed, step): one input size (drawn by its share of frames),
     sequences by their length, k, direction and mirroring as the config says."""
     rng = np.random.default_rng([cfg.seed, step])
-    keys = sorted(bank)
-    frames = np.array([bank[k].starts[-1] for k in keys], dtype=np.float64)
-    g = bank[keys[rng.choice(len(keys), p=frames / frames.sum())]]
-    lengths = g.lengths
     B = cfg.pairs_per_step
-    seq = rng.choice(len(lengths), size=B, p=lengths / lengths.sum())
+    g, seq = _draw_sequences(bank, rng, B)
+    lengths = g.lengths
     k = rng.integers(1, cfg.max_offset + 1, size=B)
     k = np.where(rng.random(B) < cfg.still_share, 0, np.minimum(k, lengths[seq] - 1))
     t = g.starts[seq] + (rng.random(B) * (lengths[seq] - k)).astype(np.int64)
@@ -415,13 +424,10 @@ def make_windows(bank: dict[tuple[int, int], TokenGroup], cfg: RecurrentStageCon
     """The windows of ``step``, deterministic in (seed, step): one input size, ``frames_per_step // L`` windows of
     the curriculum's length L, each with its own stride, direction, mirroring and maybe a stop."""
     rng = np.random.default_rng([cfg.seed, step])
-    keys = sorted(bank)
-    frames = np.array([bank[k].starts[-1] for k in keys], dtype=np.float64)
-    g = bank[keys[rng.choice(len(keys), p=frames / frames.sum())]]
     L = cfg.window_length(step)
     B = max(1, cfg.frames_per_step // L)
+    g, seq = _draw_sequences(bank, rng, B)
     lengths = g.lengths
-    seq = rng.choice(len(lengths), size=B, p=lengths / lengths.sum())
     idx, mirror = [], (rng.random(B) < 0.5) if cfg.flip else np.zeros(B, bool)
     for i in range(B):
         n = int(lengths[seq[i]])
@@ -454,8 +460,6 @@ def recurrent_poses(model: Teacher, tokens: torch.Tensor, pos: torch.Tensor, gri
 
 def window_loss(model: Teacher, batch: dict, cfg: RecurrentStageConfig, device: torch.device):
     """Step (frame to frame) and absolute (to the window's first frame) pose losses of one batch of windows."""
-    from fr3d_core.losses.teacher import relative_motion_errors
-    from fr3d_core.teacher.heads import pose_to_matrix
 
     z = recurrent_poses(model, batch["tokens"].to(device), batch["pos"].to(device), batch["grid"], cfg.chunk)
     pose = model.decode_pose(z.flatten(0, 1))["pose_enc"]
@@ -471,7 +475,6 @@ def window_loss(model: Teacher, batch: dict, cfg: RecurrentStageConfig, device: 
 def score_sequences(model: Teacher, group: TokenGroup, device: torch.device, late_from: int = 16) -> dict:
     """Whole sequences of cached tokens through the recurrent path: the correlation of decoded and true step
     lengths over the split, and the median motion ratio of the steps before and from frame ``late_from``."""
-    from fr3d_core.metrics import length_ratio, step_lengths
 
     was = model.training
     model.eval()

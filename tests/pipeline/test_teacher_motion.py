@@ -120,16 +120,22 @@ def test_the_pair_readout_reads_the_reference_and_trains_only_the_pair_path(inge
     assert any(n.startswith("dec_blocks_state") for n in got)  # the reference is read through the state stream
 
 
-def test_a_stopped_pair_stage_resumes_exactly_and_scores_each_checkpoint(ingested, tmp_path, monkeypatch):
-    full = tm.train_pair_stage(_cfg(ingested, tmp_path / "full"), **quiet)
-    real = tm.make_pairs
+def _stop_at(monkeypatch, name: str, at: int):
+    """Make ``tm.<name>`` (a stage's batch maker) raise what ctrl-C raises at step ``at``; returns the real one."""
+    real = getattr(tm, name)
 
     def stopped(bank, cfg, step):
-        if step == 3:
+        if step == at:
             raise KeyboardInterrupt
         return real(bank, cfg, step)
 
-    monkeypatch.setattr(tm, "make_pairs", stopped)
+    monkeypatch.setattr(tm, name, stopped)
+    return real
+
+
+def test_a_stopped_pair_stage_resumes_exactly_and_scores_each_checkpoint(ingested, tmp_path, monkeypatch):
+    full = tm.train_pair_stage(_cfg(ingested, tmp_path / "full"), **quiet)
+    real = _stop_at(monkeypatch, "make_pairs", 3)
     with pytest.raises(Interrupted, match="stopped after step 3 of 4"):
         tm.train_pair_stage(_cfg(ingested, tmp_path / "resumed"), **quiet)
     monkeypatch.setattr(tm, "make_pairs", real)
@@ -225,14 +231,7 @@ def test_the_recurrent_stage_grows_a_state_of_its_own_and_resumes_exactly(ingest
     full = tm.train_recurrent_stage(_rcfg(ingested, tmp_path / "full"), **quiet)
     trained = load_teacher(full["weights"])
     assert trained.config.state_size == 24 and trained.register_tokens.weight.shape[0] == 24
-    real = tm.make_windows
-
-    def stopped(bank, cfg, step):
-        if step == 3:
-            raise KeyboardInterrupt
-        return real(bank, cfg, step)
-
-    monkeypatch.setattr(tm, "make_windows", stopped)
+    real = _stop_at(monkeypatch, "make_windows", 3)
     with pytest.raises(Interrupted, match="stopped after step 3 of 4"):
         tm.train_recurrent_stage(_rcfg(ingested, tmp_path / "resumed"), **quiet)
     monkeypatch.setattr(tm, "make_windows", real)
