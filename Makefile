@@ -128,19 +128,21 @@ serve: $(STAMP)
 
 # The runner first, and the server only once the runner has exited: on SIGTERM the runner pauses its
 # deployments through the API, which takes about 4 s with the server up; with the server already gone it
-# retries for a minute or more (80 s measured after one deployment run). A pid counts as running while its
-# command line is still the one `make serve` started (a stale pid file may name another process by now, and
-# an exited process may linger as a zombie).
+# retries for a minute or more (80 s measured after one deployment run). A pid is ours when its command line
+# is the one `make serve` started (a stale pid file may name another process by now); once signalled it has
+# stopped only when it is gone or a zombie with no thread left (ps stat "Z", not "Zl"): an exiting process
+# loses its command line before it is a zombie, so the command line alone said "stopped" too early (CI saw it).
 SERVE_STOP_WAIT ?= 90
 serve-stop:
-	@running() { ps -o args= -p $$1 2>/dev/null | grep -q "$$2"; }; \
+	@ours() { ps -o args= -p $$1 2>/dev/null | grep -q "$$2"; }; \
+	alive() { s=$$(ps -o stat= -p $$1 2>/dev/null) || return 1; case $$s in Z*l*) return 0;; Z*|"") return 1;; esac; }; \
 	for p in "serve:flows.serve" "server:server start"; do \
 	  name=$${p%%:*}; cmd=$${p#*:}; pidfile=$(PREFECT_HOME)/$$name.pid; \
 	  test -f $$pidfile || continue; pid=$$(cat $$pidfile); \
-	  if running $$pid "$$cmd"; then \
+	  if ours $$pid "$$cmd"; then \
 	    kill $$pid; \
-	    for i in $$(seq $$(( $(SERVE_STOP_WAIT) * 5 ))); do running $$pid "$$cmd" || break; sleep 0.2; done; \
-	    if running $$pid "$$cmd"; then \
+	    for i in $$(seq $$(( $(SERVE_STOP_WAIT) * 5 ))); do alive $$pid || break; sleep 0.2; done; \
+	    if alive $$pid; then \
 	      echo "$$name (pid $$pid) is still stopping after $(SERVE_STOP_WAIT) s (log: $(PREFECT_HOME)/$$name.log);" \
 	        "run 'make serve-stop' again later"; exit 1; \
 	    fi; \
