@@ -19,13 +19,21 @@ export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 90
 # The torch that CI tests; pyproject.toml allows a range (a user's own CUDA build), the lock pins this one.
 TORCH     := 2.13.0
 
+# uv installs the venv (35 s from a cold cache here, against about 3 min for pip). torch first and exactly, the
+# CPU build from TORCH_FIND_LINKS: a looser spec pulls a multi-GB CUDA build. uv reads no pip.conf, so pip's
+# PIP_FIND_LINKS (where the CPU wheel lies on this project's machines) is passed on; elsewhere PyTorch's CPU index.
+UV_VERSION       ?= 0.13.15
+TORCH_FIND_LINKS ?= $(or $(PIP_FIND_LINKS),https://download.pytorch.org/whl/cpu/torch/)
+UV               := $(BIN)/uv pip
+UV_PY             = --python $(BIN)/python
+
 venv: $(STAMP)
 
-# torch first and exactly: the local CPU wheel; a looser spec pulls a multi-GB CUDA build.
 $(STAMP): pyproject.toml setup.py requirements.lock
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --disable-pip-version-check torch==$(TORCH)
-	$(BIN)/pip install -q --disable-pip-version-check -c requirements.lock -e '.[test,notebook]'
+	test -x $(BIN)/uv || $(BIN)/pip install -q --disable-pip-version-check uv==$(UV_VERSION)
+	$(UV) install $(UV_PY) -q torch==$(TORCH)+cpu --find-links $(TORCH_FIND_LINKS)
+	$(UV) install $(UV_PY) -q -c requirements.lock -e '.[test,notebook]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -95,15 +103,11 @@ bench-full: $(STAMP)
 #   make lock UPGRADE='--upgrade-package zarr'       one package (repeat the flag for more)
 # torch resolves to the CPU build of $(TORCH) (--find-links: pip's, or the PyTorch CPU index), so the lock gets
 # none of the CUDA wheels a PyPI torch depends on; it is written as torch==$(TORCH), the Makefile's pin.
-# To move torch: change TORCH above, then `make lock`. Takes a few seconds (1.3 s for uv itself, its cache
-# warm); uv reads no pip.conf, so pip's PIP_FIND_LINKS (where the CPU wheel lies here) is passed on.
-UV_VERSION       ?= 0.13.15
-TORCH_FIND_LINKS ?= $(or $(PIP_FIND_LINKS),https://download.pytorch.org/whl/cpu/torch/)
+# To move torch: change TORCH above, then `make lock`. Takes a few seconds (1.3 s for uv itself, its cache warm).
 UPGRADE          ?=
 lock: $(STAMP)
-	test -x $(BIN)/uv || $(BIN)/pip install -q --disable-pip-version-check uv==$(UV_VERSION)
 	echo "torch==$(TORCH)+cpu" > $(VENV)/torch-cpu.txt
-	$(BIN)/uv pip compile pyproject.toml --extra test --extra notebook --python $(BIN)/python \
+	$(UV) compile pyproject.toml --extra test --extra notebook $(UV_PY) \
 	  -c $(VENV)/torch-cpu.txt --find-links $(TORCH_FIND_LINKS) $(UPGRADE) \
 	  --no-annotate --no-header --quiet -o requirements.lock
 	{ echo "# Versions that CI tests (a pip constraints file), resolved by 'make lock' from pyproject.toml."; \
