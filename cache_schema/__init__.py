@@ -1,4 +1,4 @@
-"""Schemas and validators for every on-disk artefact of fr3d (manifests now, token stores later).
+"""Schemas and validators for every on-disk artefact of fr3d (manifests, token stores, codecs, the world).
 
 Nothing here knows how an artefact is produced; producers and readers both validate through it.
 """

@@ -17,8 +17,9 @@ class DistillLossWeights:
     beta: float = 0.1  # SmoothL1 transition point (in the space the tokens are compared in)
     pose_weight: float = 10.0  # lambda: total = L_spatial + lambda * L_pose
     # mu: + mu * L1(log depth of the forecast, log depth of the true tokens) through the teacher's depth head;
-    # 0 = off (the paper's loss). docs/student.md: 73-80 % of the students' depth error comes from the encoder
-    # channels, a third of the spatial channels, which token-space SmoothL1 weighs like the rest.
+    # 0 = off (the paper's loss). docs/lab/2026-12-15-diagnosis.md: 73-80 % of the students' depth error
+    # comes from the encoder channels, a third of the spatial channels, which token-space SmoothL1 weighs
+    # like the rest.
     depth_weight: float = 0.0
     # weight of the encoder's channels (the first enc_dim of the spatial tokens, what the depth head reads most)
     # against the decoder hooks' in the spatial SmoothL1; the weights are scaled to a mean of 1 over the

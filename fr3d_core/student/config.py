@@ -123,7 +123,7 @@ FR3D_TINY = StudentConfig(
 )
 
 # Twice fr3d-tiny's widths, for the question whether the tiny student's 128-wide bottleneck under 416-channel tokens
-# is what holds it near Copy Last (docs/student.md, "A wider student").
+# is what holds it near Copy Last (docs/lab/2026-12-21-wider-student.md).
 FR3D_SMALL = dataclasses.replace(FR3D_TINY, name="fr3d-small", spatial_hidden=256, pose_hidden=256)
 
 PRESETS: dict[str, StudentConfig] = {c.name: c for c in (FR3D_PAPER, FR3D_TINY, FR3D_SMALL)}

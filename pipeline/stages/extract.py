@@ -217,7 +217,8 @@ def environ_restored() -> Iterator[None]:
     environment (``MALLOC_TRIM_THRESHOLD_=65536``, ``OMP_NUM_THREADS=1``, ...) into the *parent's*
     ``os.environ`` before each spawn (distributed.yaml: "this leaks variables into the nanny process"), and
     every process started later inherits it: the demo's students, trained in subprocesses after its
-    extraction, spent a third of their time in the kernel returning freed memory (docs/performance.md)."""
+    extraction, spent a third of their time in the kernel returning freed memory
+    (docs/lab/2026-12-22-demo-environment-leak.md)."""
     saved = os.environ.copy()
     try:
         yield
@@ -334,8 +335,8 @@ def _reusable(path: Path, attrs: dict, overwrite: bool) -> bool:
     refused unless ``overwrite`` (then it is not reusable and gets rebuilt)."""
     existing = _existing_attrs(path)
     if existing is None:
-        # Stores are now created beside their path and renamed into place: only older code, or a store
-        # damaged from outside, leaves one without attributes. Nothing in it can be trusted.
+        # Stores are created beside their path and renamed into place, so one without attributes was made some
+        # other way or damaged from outside: nothing in it can be trusted.
         if not overwrite:
             raise StaleStoreError(str(path), "half-made token store (no readable attributes: a run was stopped "
                                              "while creating it); rerun with --overwrite to rebuild it")

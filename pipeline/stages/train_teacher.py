@@ -118,10 +118,10 @@ def run_key(cfg: TeacherTrainConfig) -> str:
     d = dataclasses.asdict(cfg)
     for k in UNKEYED:
         d.pop(k)
-    if not cfg.prompt_views:  # runs from before the ray-map path could be trained keep their keys
+    if not cfg.prompt_views:  # fields at a neutral value stay out, so runs keyed without them keep their folders
         for k in ("prompt_views", "prompt_weight", "ray_path_only"):
             d.pop(k)
-    if not cfg.freeze_encoder:  # nor do runs from before the encoder could be kept
+    if not cfg.freeze_encoder:  # the same for the frozen encoder
         d.pop("freeze_encoder")
     d["init"] = teacher_identity(cfg.init).sha256 if cfg.init else None
     d["data"] = [[spec, manifest_fingerprint(*spec.split("/", 1))] for spec in cfg.data]
@@ -187,7 +187,7 @@ def make_batch(seqs: list[dict], cfg: TeacherTrainConfig, step: int) -> dict[str
         "rel_c2w": torch.from_numpy(np.stack(rels)).float(),
         "rgb": images.permute(0, 1, 3, 4, 2),
     }
-    if cfg.prompt_views:  # drawn last, so the windows of a config without prompts are those it always had
+    if cfg.prompt_views:  # drawn last: a config with prompts draws the same windows as one without
         n = images.shape[1]
         s_obs = int(rng.integers(n - 1)) if n > 1 else 0
         later = np.arange(s_obs + 1, n)

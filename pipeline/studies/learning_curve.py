@@ -6,7 +6,7 @@ and is scored twice, in the space it is trained in and in the space it is judged
 
     token     SmoothL1 (the training loss's beta) of the forecast spatial tokens against the true ones, per
               horizon step; ``token_encoder`` the same on the encoder channels only (what the depth head
-              reads most, docs/student.md)
+              reads most, docs/lab/2026-12-15-diagnosis.md)
     depth     AbsRel of the decoded depth against GT, scale & shift (``abs_rel_ss``) and GT-median
               (``abs_rel_med``) alignment, as the evaluation scores it
 

@@ -32,8 +32,8 @@ class ShipConfig:
     variants: tuple[str, ...] = ("A2", "A6")  # which shipped students (each is in pipeline.infra.paths.SHIPPED_STUDENTS)
     seed: int = 0  # training seed
     splits: tuple[str, ...] = SHIP_SPLITS  # splits the cards' scores come from
-    # The autoregressive variants' (A6's) rollout loss; A2 trains one step either way (docs/student.md, "Training
-    # on the student's own rollouts").
+    # The autoregressive variants' (A6's) rollout loss; A2 trains one step either way
+    # (docs/lab/2026-12-20-rollout-loss.md).
     rollout_loss: str = "all"
     # further frames per step of the training windows (StudentTrainConfig.extra_strides)
     extra_strides: tuple[int, ...] = ()

@@ -50,7 +50,8 @@ class StudentTrainConfig:
     horizon_per: str = "window"  # draw k per "window" (every batch mixes horizons) or one per "batch"
     # Which steps of an autoregressive window are graded: "last" rolls k - 1 steps without gradients and grades
     # step k; "all" backpropagates through the whole k-step rollout (the student's own predictions as context)
-    # and grades every step. docs/student.md: single-step-trained students stop improving at 1-2 s rollouts.
+    # and grades every step. docs/lab/2026-12-15-learning-curves-8x.md: single-step-trained students stop
+    # improving at 1-2 s rollouts.
     rollout_loss: str = "last"
     # Per-channel token standardisation (statistics of the training stores). Off by measurement on the shipped
     # teacher (docs/student.md): A5, 300 steps, val AbsRel at 1.0 / 2.0 s 0.313 / 0.340 with, 0.308 / 0.335 without.
@@ -90,7 +91,8 @@ def run_key(cfg: StudentTrainConfig, store_attrs: list[dict]) -> str:
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
-# Every store had this codec before the codec became a choice: runs on such stores keep the keys they had.
+# The codec of the stores keyed before the codec was a choice: it stays out of a store's identity, so that
+# the runs on such stores keep their folders.
 _FIRST_CODEC = "blosc-zstd3-bitshuffle"
 
 
@@ -110,7 +112,7 @@ def run_dir(cfg: StudentTrainConfig, store_attrs: list[dict]) -> Path:
 
 # Named recipes. "demo" is what `make demo` / `make train` run on the synthetic caches; the paper's two
 # stages are here so a GPU user gets them by name. The demo's 300 steps keep `make demo` within 20 minutes on
-# 2 cores and score on val as 400 do (docs/student.md, "The demo at 300 steps").
+# 2 cores and score on val as 400 do (docs/lab/2026-12-22-demo-300-steps.md).
 SCHEDULES: MappingProxyType[str, Schedule] = MappingProxyType({s.name: s for s in (
     Schedule("demo", "minutes per variant on 2 CPU cores (make demo / make train)",
              steps=300, batch=16, lr=1e-3, warmup_steps=20, min_lr_ratio=0.02),
