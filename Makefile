@@ -14,7 +14,7 @@ export PREFECT_SERVER_UI_ENABLED := false
 export PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW := ignore
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 90
 
-.PHONY: venv demo test lint bench lock render ingest train train-long teacher-data teacher-pairs teacher-curriculum eval eval-zeroshot reproduce clean-cache serve serve-stop
+.PHONY: venv demo test smoke lint bench lock render ingest train train-long teacher-data teacher-pairs teacher-curriculum eval eval-zeroshot reproduce clean-cache serve serve-stop
 
 # The torch that CI tests; pyproject.toml allows a range (a user's own CUDA build), the lock pins this one.
 TORCH     := 2.13.0
@@ -84,6 +84,10 @@ eval-zeroshot: $(STAMP)
 
 test: lint
 	$(BIN)/python -m pytest -q tests
+
+# About a minute: every module imports, every command's help renders, a one-sequence pipeline runs (flows/smoke.py).
+smoke: $(STAMP)
+	$(BIN)/python -m flows.smoke
 
 # ruff's rule selection and the import contracts (the layers of pipeline/, no cycles) are in pyproject.toml
 # ([tool.ruff.lint], [tool.importlinter]); the versions are the lock's.

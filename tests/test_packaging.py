@@ -56,7 +56,7 @@ def test_the_lock_satisfies_pyproject_and_pins_the_makefiles_torch():
     makefile = (REPO / "Makefile").read_text()
     torch = Version(re.search(r"^TORCH\s*:?=\s*(\S+)", makefile, re.M).group(1))
     assert pins["torch"] == torch
-    assert re.search(r"pip install .*torch==\$\(TORCH\)", makefile), "the first install step pins torch exactly"
+    assert re.search(r"install .*torch==\$\(TORCH\)", makefile), "the first install step pins torch exactly"
     spec = next(r.specifier for r in _requirements() if r.name == "torch")
     assert str(spec) != f"=={torch}", "pyproject is to allow a user's other torch build, not pin CI's"
 

@@ -124,6 +124,9 @@ def resolve_stores(specs, teacher_weights: str | None = None, codec: str | None 
     for spec in specs:
         if spec.rstrip("/").endswith(".zarr"):
             path = Path(spec)
+        elif "/" not in spec:
+            raise ValidationError(spec, "a token store is named dataset/split (e.g. synthetic/train) or by its "
+                                        ".zarr path")
         else:
             dataset, split = spec.split("/", 1)
             path = store_path(dataset, split, teacher_weights, codec=codec)

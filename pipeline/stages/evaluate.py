@@ -456,6 +456,11 @@ def evaluate_split(cfg: EvalConfig, split: str, students: list[StudentMethod], l
             sample = PictureSample.of(case, methods, forecasts)
         log(f"evaluate {cfg.dataset}/{split}/{w.sequence}: {len(w)} windows at stride {w.stride}, "
             f"{len(methods)} methods ({hits} from the record cache)")
+    if n == 0:
+        lengths = sorted({L for _, _, L in src.sequences()})
+        raise ValidationError(str(src.store), f"no evaluation window fits in any sequence ({lengths} frames): a "
+                              f"window needs {context} context frames and the longest horizon after them; "
+                              f"ask for shorter ones, e.g. --horizons frames:1,3")
     return SplitResult(records, sample, n, sorted(strides), step_s, diverged(records, students, f"{cfg.dataset}/{split}"))
 
 
