@@ -1,7 +1,9 @@
-"""Run-wide fixtures: isolated data/cache roots and a tiny rendered synthetic world."""
+"""Run-wide fixtures: isolated data/cache roots, a tiny rendered synthetic world, the official-format parity
+checkpoints."""
 
 from __future__ import annotations
 
+import lzma
 import os
 import shutil
 from pathlib import Path
@@ -47,6 +49,23 @@ def tiny_world_copy(tiny_world_dir, roots) -> Path:
     dst = roots[0] / "synthetic"
     shutil.copytree(tiny_world_dir, dst)
     return dst
+
+
+# The official-format parity fixtures (tests/fixtures/cut3r_parity, see its README), read by the teacher tests
+# and by those of `fr3d teacher inspect`.
+PARITY = Path(__file__).resolve().parent / "fixtures" / "cut3r_parity"
+PARITY_MODELS = ("dpt-small", "linear-small")
+
+
+@pytest.fixture(scope="session")
+def parity_checkpoints(tmp_path_factory) -> dict[str, Path]:
+    """name -> the unpacked official checkpoint (``dpt-small.pth``, ``linear-small.pth``); read-only."""
+    folder = tmp_path_factory.mktemp("cut3r_parity")
+    out = {}
+    for name in PARITY_MODELS:
+        out[name] = folder / f"{name}.pth"
+        out[name].write_bytes(lzma.decompress((PARITY / f"{name}.pth.xz").read_bytes()))
+    return out
 
 
 def pytest_sessionfinish(session, exitstatus):

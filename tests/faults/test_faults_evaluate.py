@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from fixtures.waymo import SEGMENT, write_waymo
+from tests.fixtures.waymo import SEGMENT, write_waymo
 
 import cache_schema.token_store as TS
 from cache_schema.errors import ValidationError

@@ -102,7 +102,7 @@ KILL_POINTS = [
 ]
 
 
-# Covered in CI by tests/pipeline/test_extract.py's kill between sequences; here with FR3D_FAULTS=full.
+# Covered in CI by tests/pipeline/stages/test_extract.py's kill between sequences; here with FR3D_FAULTS=full.
 EXHAUSTIVE = {"after-sequence", "all-sequences"}
 
 

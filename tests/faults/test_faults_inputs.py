@@ -27,8 +27,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-from fixtures.nuscenes import VERSION, write_nuscenes
-from fixtures.re10k import DRE_CLIP, write_dre10k
+from tests.fixtures.nuscenes import VERSION, write_nuscenes
+from tests.fixtures.re10k import DRE_CLIP, write_dre10k
 from safetensors.torch import save_file
 
 from cache_schema import constants as C
@@ -575,7 +575,7 @@ def test_saving_weights_on_a_full_disk_keeps_the_old_file(tmp_path, monkeypatch)
 def _official_with(path: Path, model: str | None, cut: bool = False) -> Path:
     """The micro teacher's weights saved as the official trainer saves a checkpoint, with ``model`` as its
     args.model; ``cut``: only the first half of the file."""
-    from tests.teacher.helpers import save_official_checkpoint, with_official_wrapping
+    from tests.fr3d_core.teacher.helpers import save_official_checkpoint, with_official_wrapping
 
     sd = load_teacher(micro_teacher_file(path.with_suffix(".safetensors"))).state_dict()
     save_official_checkpoint(path, with_official_wrapping(dict(sd)), model)
@@ -595,7 +595,7 @@ def _official_with(path: Path, model: str | None, cut: bool = False) -> Path:
 def test_bad_official_checkpoint_given_to_extract(roots, capsys, name, model, cut, rule):
     """The official file's sizes come from its model string: one that cannot be read, weights that do not
     match it, or a cut file stop ``fr3d extract`` with one line naming the file, before any store exists."""
-    from tests.teacher.helpers import CUT3R_512_STRING
+    from tests.fr3d_core.teacher.helpers import CUT3R_512_STRING
 
     root, cache = write_dre10k(roots[0]), roots[1]
     assert cli.main(["ingest", "--dataset", "dre10k", "--root", str(root), "--splits", "test"]) == 0

@@ -1,4 +1,4 @@
-"""Fixtures of the pipeline tests that are costly enough to make once per run."""
+"""Fixtures of the pipeline tests: small token stores, and what is costly enough to make once per run."""
 
 from __future__ import annotations
 
@@ -7,6 +7,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+from tests.factories import fake_token_store
+
+
+@pytest.fixture
+def stores(tmp_path):
+    """Two small token stores: sequences of 9, 12 and 5 frames, and one of 10."""
+    return [fake_token_store(tmp_path / "a.zarr", [9, 12, 5]), fake_token_store(tmp_path / "b.zarr", [10], seed=1)]
 
 
 @dataclass
