@@ -1,11 +1,13 @@
-"""Run-wide fixtures: isolated data/cache roots, a tiny rendered synthetic world, the official-format parity
-checkpoints."""
+"""Run-wide fixtures: isolated data/cache roots, a tiny rendered synthetic world and its token cache with a trained
+student, the official-format parity checkpoints."""
 
 from __future__ import annotations
 
 import lzma
 import os
 import shutil
+import stat
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -49,6 +51,51 @@ def tiny_world_copy(tiny_world_dir, roots) -> Path:
     dst = roots[0] / "synthetic"
     shutil.copytree(tiny_world_dir, dst)
     return dst
+
+
+@dataclass(frozen=True)
+class TinyTokenCache:
+    """What ``tests.rollout_cache.tiny_token_cache`` builds, in folders of its own."""
+
+    data: Path  # $FR3D_DATA it was built with (the tiny world under synthetic/)
+    cache: Path  # $FR3D_CACHE: the manifests and the micro teacher's token stores of train and val
+    teacher: Path  # the micro teacher's weights
+    student: Path  # the 3-step student's weights (its run folder beside them)
+
+
+def _read_only(*paths: Path) -> None:
+    """Take the write bits off every file and folder under ``paths``: a test that writes there fails loudly."""
+    for top in paths:
+        for p in [top, *top.rglob("*")] if top.is_dir() else [top]:
+            p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+
+
+@pytest.fixture(scope="session")
+def tiny_token_cache_dir(tiny_world_dir, tmp_path_factory) -> TinyTokenCache:
+    """The tiny world ingested, its tokens extracted by the micro teacher and a student trained on them, once per
+    run (14 tests read it; a build is ~1.5 s on 2 busy cores). Its frames, teacher and student are read-only, so
+    a test that would change them fails; tests take a private copy of the cache (``tiny_trained``)."""
+    from tests.rollout_cache import tiny_token_cache
+
+    root = tmp_path_factory.mktemp("tiny_token_cache")
+    data, cache = root / "data", root / "cache"
+    shutil.copytree(tiny_world_dir, data / "synthetic")
+    cache.mkdir()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("FR3D_DATA", str(data))
+        mp.setenv("FR3D_CACHE", str(cache))
+        teacher, student = tiny_token_cache(root)
+    _read_only(data, teacher, student.parent)
+    return TinyTokenCache(data, cache, teacher, student)
+
+
+@pytest.fixture
+def tiny_trained(tiny_token_cache_dir, roots) -> tuple[Path, Path]:
+    """(teacher weights, student weights) of the run-wide tiny token cache, with this test's $FR3D_CACHE a copy
+    of its cache (manifests, stores: the test may add to it). Frames, teacher and student stay shared and
+    read-only: a test that changes them builds its own with ``tests.rollout_cache.tiny_token_cache``."""
+    shutil.copytree(tiny_token_cache_dir.cache, roots[1], dirs_exist_ok=True)
+    return tiny_token_cache_dir.teacher, tiny_token_cache_dir.student
 
 
 # The official-format parity fixtures (tests/fixtures/cut3r_parity, see its README), read by the teacher tests

@@ -1,5 +1,6 @@
 """A tiny world's manifests, micro-teacher token stores and a 3-step student: what the Jupyter API, the
-notebook and ``fr3d export`` read (tests of pipeline/data/api.py, pipeline/tools/export.py and notebooks/)."""
+notebook, ``fr3d export`` and the evaluation read (tests of pipeline/data/api.py, pipeline/tools/export.py,
+notebooks/ and pipeline/stages/evaluate.py). ``tiny_token_cache_dir`` (tests/conftest.py) builds it once a run."""
 
 from __future__ import annotations
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.rollout_cache import HORIZONS, tiny_token_cache
+from tests.rollout_cache import HORIZONS
 
 pytest.importorskip("xarray")  # the notebook extra
 pytest.importorskip("ipykernel")
@@ -16,8 +16,8 @@ nbclient = pytest.importorskip("nbclient")
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "inspect_cache.ipynb"
 
 
-def test_inspect_cache_notebook_runs_on_the_tiny_world(tiny_world_copy, roots, tmp_path, monkeypatch):
-    weights, student = tiny_token_cache(tmp_path)
+def test_inspect_cache_notebook_runs_on_the_tiny_world(tiny_trained, monkeypatch):
+    weights, student = tiny_trained
     # the kernel inherits the environment: the tiny caches, their teacher and student
     monkeypatch.setenv("FR3D_NB_TEACHER", str(weights))
     monkeypatch.setenv("FR3D_NB_STUDENT", str(student))

@@ -30,7 +30,17 @@ COLUMNS = ["dataset", "split", "method", "label", "role", "horizon", "seconds", 
 
 
 @pytest.fixture
-def trained(tiny_world_copy, roots, tmp_path):
+def trained(tiny_trained):
+    """(teacher, student) of the run-wide tiny token cache (tests/conftest.py): a copy of its cache is this test's
+    $FR3D_CACHE; its frames, teacher and student are shared and read-only. The student as train_student gives it
+    (a str), as in ``trained_own``."""
+    weights, student = tiny_trained
+    return weights, str(student)
+
+
+@pytest.fixture
+def trained_own(tiny_world_copy, roots, tmp_path):
+    """The same, built for this one test: for tests that change the frames, the ground truth or the teacher file."""
     ingest_frames("synthetic", splits=["train", "val"], log=lambda *_: None)
     weights = micro_teacher_file(tmp_path / "micro.safetensors")
     for split in ("train", "val"):
@@ -151,8 +161,8 @@ def test_claim_checks_by_hand():
     assert "| FR3D pose ATE beats Const. velocity | 2s | +1.000 [+1.000, +1.000] | **no** | yes |" in text
 
 
-def test_corrupting_future_images_leaves_forecasts_unchanged(trained, tmp_path):
-    weights, student = trained
+def test_corrupting_future_images_leaves_forecasts_unchanged(trained_own, tmp_path):
+    weights, student = trained_own
     cfg = _cfg(weights, student, tmp_path, max_windows=1, baselines=("oracle",), pictures=False, runtime=False)
     before = pd.read_parquet(evaluate_rollouts(cfg, log=lambda *_: None)["results"])
     # the only window has context frames 0-3: overwrite every later image with noise
@@ -342,7 +352,7 @@ def test_training_with_the_output_space_term_logs_it(trained, tmp_path):
     assert r["weights"].endswith("student.safetensors")
 
 
-def test_a_moved_teacher_file_is_found_by_its_hash_or_named(trained, tmp_path):
+def test_a_moved_teacher_file_is_found_by_its_hash_or_named(trained_own, tmp_path):
     """Stores record their teacher's path; once that file moves, the configured weights of the same hash are
     used, and without them the error names the store (not a traceback from deep inside the loader)."""
     import shutil
@@ -351,7 +361,7 @@ def test_a_moved_teacher_file_is_found_by_its_hash_or_named(trained, tmp_path):
     from cache_schema.errors import ValidationError
     from pipeline.data.stores import resolve_stores, store_teacher
 
-    weights, student = trained
+    weights, student = trained_own
     moved = tmp_path / "moved" / "micro.safetensors"
     moved.parent.mkdir()
     shutil.move(str(weights), moved)
@@ -515,14 +525,14 @@ def test_a_rerun_takes_every_record_from_the_cache_and_writes_the_same_tables(tr
     assert set(calls) == set(raw1["method"])
 
 
-def test_a_changed_student_or_changed_gt_is_computed_again(trained, tmp_path, monkeypatch):
+def test_a_changed_student_or_changed_gt_is_computed_again(trained_own, tmp_path, monkeypatch):
     """Entries are keyed by what the records come from: other weights miss for that student only; a changed
     GT depth frame misses for every method, and its new records differ from the old."""
     import torch
 
     from fr3d_core.student.checkpoint import load_student, save_student
 
-    weights, student = trained
+    weights, student = trained_own
     calls = _counting_records(monkeypatch)
     base = dict(pictures=False, runtime=False, baselines=("oracle", "copy-last"))
     evaluate_rollouts(_cfg(weights, student, tmp_path, **base), log=lambda *_: None)

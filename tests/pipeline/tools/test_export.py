@@ -14,7 +14,7 @@ from fr3d_core import rigid
 from fr3d_core.rollout.methods import ORACLE
 from pipeline.cli import main
 from pipeline.tools.export import ExportConfig, rollout
-from tests.rollout_cache import HORIZONS, tiny_token_cache
+from tests.rollout_cache import HORIZONS
 
 PLY_TYPES = {"float": "<f4", "uchar": "u1", "int": "<i4"}
 
@@ -67,13 +67,8 @@ def viewer_figure(path):
     return json.loads(re.search(r'id="fr3d-figure">(.*?)</script>', page, re.S)[1].replace("<\\/", "</"))
 
 
-@pytest.fixture
-def trained(tiny_world_copy, roots, tmp_path):
-    return tiny_token_cache(tmp_path)
-
-
-def test_export_writes_clouds_paths_and_pictures_that_read_back(trained, tmp_path, capsys):
-    weights, student = trained
+def test_export_writes_clouds_paths_and_pictures_that_read_back(tiny_trained, tmp_path, capsys):
+    weights, student = tiny_trained
     out = tmp_path / "export"
     argv = ["export", "--student", str(student), "--teacher-weights", str(weights), "--horizons",
             *map(str, HORIZONS), "--start", "1", "--max-depth", "30", "--html", "--out", str(out)]
