@@ -150,16 +150,17 @@ def evaluate_reference(waymo_store, tmp_path):
     return weights, student, out, reference
 
 
-@pytest.mark.parametrize("fault", EVAL_KILLS, ids=[f.split(":", 1)[1] for f in EVAL_KILLS])
-def test_a_killed_evaluation_then_a_rerun_equals_an_uninterrupted_one(evaluate_reference, fault, request):
+# Only the last point runs in CI; the others are exhaustive, marked here so that they are skipped before their
+# reference evaluation is made (the fixture costs ~10 s a case).
+EVAL_CASES = [pytest.param(f, id=f.split(":", 1)[1], marks=[pytest.mark.kill_point("evaluate", f.split(":", 1)[1])]
+                           + ([] if f == EVAL_KILLS[-1] else [pytest.mark.exhaustive])) for f in EVAL_KILLS]
+
+
+@pytest.mark.parametrize("fault", EVAL_CASES)
+def test_a_killed_evaluation_then_a_rerun_equals_an_uninterrupted_one(evaluate_reference, fault):
     """Killed (SIGKILL) at each point, an evaluation leaves no half-written file under a final name and no
     report.md before everything else is written; the rerun's files equal an uninterrupted run's byte for
     byte."""
-    request.applymarker(pytest.mark.kill_point("evaluate", fault.split(":", 1)[1]))
-    if fault != EVAL_KILLS[-1]:
-        request.applymarker(pytest.mark.exhaustive)
-        if os.environ.get("FR3D_FAULTS") != "full":
-            pytest.skip("exhaustive fault case: run with FR3D_FAULTS=full")
     weights, student, out, reference = evaluate_reference
     killed = _evaluate_child(weights, student, out, fault)
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
