@@ -606,3 +606,26 @@ def test_bad_official_checkpoint_given_to_extract(roots, capsys, name, model, cu
                      "--no-progress"]) == 2
     _one_line(capsys.readouterr().err, f"fr3d extract: error: {weights}: {rule}")
     assert _digest(cache) == before and not (cache / C.TOKENS_DIR).exists()  # no store, no identity memo
+
+
+@pytest.mark.bad_input("evaluation horizons longer than every sequence")
+def test_evaluate_with_no_window_that_fits_names_the_store(tiny_trained, roots, capsys):
+    """Horizons no sequence is long enough for used to end in a KeyError deep in the report: now one line
+    naming the store, the sequence lengths and a way out, with no table or report written."""
+    teacher, student = tiny_trained
+    out = roots[1] / "no-window"
+    assert cli.main(["evaluate", "--splits", "val", "--students", f"A6={student}", "--teacher-weights", str(teacher),
+                     "--no-shipped", "--horizons", "frames:30", "--no-pictures", "--no-runtime",
+                     "--out", str(out), "--no-progress"]) == 2
+    _one_line(capsys.readouterr().err, "fr3d evaluate: error: ", ".zarr: no evaluation window fits in any sequence (",
+              "--horizons frames:1,3")
+    assert not (out / "report.md").exists() and not (out / "results.csv").exists()
+
+
+@pytest.mark.bad_input("token store named without its dataset")
+def test_a_store_spec_without_a_dataset_is_one_line(tiny_trained, roots, capsys):
+    """``--train val`` (not ``synthetic/val``) used to end in a tuple-unpacking traceback."""
+    out = roots[1] / "students-bad"
+    assert cli.main(["train-student", "--train", "val", "--steps", "1", "--out", str(out), "--no-progress"]) == 2
+    _one_line(capsys.readouterr().err, "fr3d train-student: error: val: a token store is named dataset/split")
+    assert not out.exists()
