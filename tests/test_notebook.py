@@ -16,6 +16,7 @@ nbclient = pytest.importorskip("nbclient")
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "inspect_cache.ipynb"
 
 
+@pytest.mark.slow  # ~15 s: a Jupyter kernel runs every cell
 def test_inspect_cache_notebook_runs_on_the_tiny_world(tiny_trained, monkeypatch):
     weights, student = tiny_trained
     # the kernel inherits the environment: the tiny caches, their teacher and student

@@ -157,6 +157,7 @@ EVAL_CASES = [pytest.param(f, id=f.split(":", 1)[1], marks=[pytest.mark.kill_poi
 
 
 @pytest.mark.parametrize("fault", EVAL_CASES)
+@pytest.mark.slow  # ~26 s a case: three child evaluations
 def test_a_killed_evaluation_then_a_rerun_equals_an_uninterrupted_one(evaluate_reference, fault):
     """Killed (SIGKILL) at each point, an evaluation leaves no half-written file under a final name and no
     report.md before everything else is written; the rerun's files equal an uninterrupted run's byte for

@@ -122,6 +122,7 @@ def test_a_kill_then_a_rerun_equals_an_uninterrupted_run(reference, cache, fault
 
 @pytest.mark.kill_point("extract", "two-runs-racing")
 @pytest.mark.parametrize("lock_wait", ["0", "300"])
+@pytest.mark.slow  # ~11 s a case: two extract processes
 def test_two_runs_started_together_lose_nothing(reference, cache, lock_wait):
     """The issue's race (two ``fr3d extract --splits train`` at once): without waiting, one may be refused
     with one line naming the other; with ``--lock-wait`` both succeed. Never a traceback, never a store

@@ -7,6 +7,9 @@ import pytest
 pytest.importorskip("prefect")
 from prefect.testing.utilities import prefect_test_harness  # noqa: E402
 
+# ~11 s to start the Prefect test server the module's tests share: whichever runs first pays it
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def prefect_harness(tmp_path_factory):

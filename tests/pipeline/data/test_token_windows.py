@@ -39,6 +39,7 @@ def _all_sync(path) -> bool:
 
 
 @pytest.mark.parametrize("stride", [1, 2, (2, 3)])
+@pytest.mark.slow  # ~13-18 s a stride: a store per codec
 def test_fast_path_equals_zarr_for_every_codec(tmp_path, stride):
     names = sorted(extract.CODECS)  # looked up now: codecs added later are covered too
     assert names

@@ -218,6 +218,7 @@ def test_score_window_by_hand():
     assert recs2[("t+3", "dynamic", "abs_rel_ss")] > 2 * recs2[("t+3", "static", "abs_rel_ss")]
 
 
+@pytest.mark.slow  # ~40 s: Prefect flows, two students trained side by side
 def test_train_and_evaluate_flows_skip_finished_work(trained, tmp_path):
     from flows.evaluate import evaluate_rollouts_flow
     from flows.student import train_student_flow
@@ -560,6 +561,7 @@ def test_a_changed_student_or_changed_gt_is_computed_again(trained_own, tmp_path
     assert not np.allclose(a.values, b.reindex(a.index).values, equal_nan=True)
 
 
+@pytest.mark.slow  # ~30 s, minutes beside a busy CPU: the niced evaluations wait
 def test_background_evaluations_run_at_the_lowest_priority_and_fill_the_cache(trained, tmp_path, monkeypatch):
     """What a background evaluation computed, the evaluation after it does not compute again; one that fails is
     named in the log and does not stop the caller."""

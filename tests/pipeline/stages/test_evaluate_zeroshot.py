@@ -54,6 +54,7 @@ def real_datasets(roots, tmp_path):
     torch.set_num_threads(threads)
 
 
+@pytest.mark.slow  # ~20 s: three datasets ingested, extracted, a student trained
 def test_zeroshot_on_real_layout_datasets_end_to_end(real_datasets, tmp_path, capsys):
     """What `make eval-zeroshot` runs, on the fixture datasets: their table, and a line per absent one."""
     from flows.cli import main

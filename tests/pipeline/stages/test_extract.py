@@ -197,6 +197,7 @@ def test_kill9_then_rerun_equals_uninterrupted(setup, roots, tmp_path):
     assert all(np.array_equal(resumed[k], fresh[k]) for k in TS.DIMS)
 
 
+@pytest.mark.slow  # ~20 s: two worker processes
 def test_two_parallel_workers_lose_nothing(setup, tmp_path, monkeypatch):
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     par = extract_tokens(ExtractConfig(split="train", weights=str(setup), workers=2), **quiet)
@@ -230,6 +231,7 @@ print(json.dumps({**ex.extract_sequence(store, i), "overlapped": all(seen), "wri
 """
 
 
+@pytest.mark.slow  # ~15 s: two writer processes
 def test_two_writer_processes_of_one_store_lose_nothing(setup, tmp_path):
     from pipeline.stages.extract import finalize_extraction
     from tests.faults.test_faults_extract import assert_same_store

@@ -112,6 +112,7 @@ def _cli_extract(weights: Path, address: str) -> int:
                  "--no-progress"])
 
 
+@pytest.mark.slow  # ~50 s: a dask scheduler and two workers, the command, then the flow
 def test_the_command_and_the_flow_on_an_existing_cluster_equal_a_serial_run(serial, roots, tmp_path):
     weights, serial_store = serial
     with cluster(tmp_path) as c:
@@ -141,6 +142,7 @@ def test_the_command_and_the_flow_on_an_existing_cluster_equal_a_serial_run(seri
         assert_same_store(store, serial_store)
 
 
+@pytest.mark.slow  # ~20 s: a dask cluster, a worker killed and its sequence redone
 def test_a_worker_killed_mid_sequence_loses_nothing(serial, roots, tmp_path):
     """Worker ``doomed`` dies with SIGKILL after writing a sequence's spatial tokens, before its flag; the
     sequence goes back to the scheduler, a worker started afterwards writes it again."""

@@ -408,6 +408,7 @@ def test_training_on_cuda_follows_the_cpu_run(stores, tmp_path):
 
 
 @pytest.mark.parametrize("rollout_loss", ["last", "all"])
+@pytest.mark.slow  # ~10-12 s a case: two gloo ranks
 def test_two_process_ddp_step_equals_single_process_with_the_doubled_batch(stores, tmp_path, rollout_loss):
     kw = {"steps": 2, "batch": 4, "rollout_loss": rollout_loss, "horizon_ramp": 0.0}  # k up to 3 from step 0
     single = ts.train_student(_cfg(stores, tmp_path / "single", **kw), progress=False, log=lambda *_: None)

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from dataclasses import asdict
 
+import pytest
 import torch
 
 from fr3d_core.student.checkpoint import load_student
@@ -19,6 +20,7 @@ from tests.pipeline.stages.test_train_student import _cfg
 TORCHRUN_TIMEOUT_S = 420  # two ranks start twice and train 6 tiny steps; this only bounds a hang
 
 
+@pytest.mark.slow  # ~14-17 s: torchrun starts two ranks twice
 def test_a_killed_rank_restarts_and_resumes_from_the_last_checkpoint(stores, tmp_path):  # noqa: F811
     cfg = _cfg(stores, tmp_path / "ddp", steps=6, batch=4, checkpoint_every=2)
     config = tmp_path / "run.json"

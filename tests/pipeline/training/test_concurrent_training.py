@@ -33,6 +33,7 @@ def _fields(stores, out, **kw):
             "out": str(out), **kw}
 
 
+@pytest.mark.slow  # ~12 s: four runs of 10 steps
 def test_variants_trained_at_once_are_the_runs_trained_one_after_another(stores, tmp_path):
     # 10 steps: the loop's first log line (every 10 rows), which must come back through the launcher
     one_by_one = ts.train_variants(["A2", "A6"], "demo", overrides=_fields(stores, tmp_path / "seq", steps=10),
@@ -57,6 +58,7 @@ def test_variants_trained_at_once_are_the_runs_trained_one_after_another(stores,
     assert [r.get("skipped") for r in again] == [True, True]
 
 
+@pytest.mark.slow  # ~10 s: a process per variant
 def test_a_failing_variant_is_named_and_the_others_still_finish(stores, tmp_path):
     from pipeline.infra.locks import hold_lock
 
@@ -99,6 +101,7 @@ def _run_until(cmd, ready, timeout=120) -> tuple[list[str], int]:
     return lines, proc.returncode
 
 
+@pytest.mark.slow  # ~23 s: the command twice, stopped once
 def test_sigterm_stops_every_run_with_a_checkpoint_and_the_same_command_resumes(tmp_path):
     """The real ``fr3d train-student --at-once 2``: SIGTERM once both runs logged steps -> exit 2, one line,
     each run a checkpoint, no child left; the same command again -> both resume from their checkpoints."""
@@ -133,6 +136,7 @@ def test_sigterm_stops_every_run_with_a_checkpoint_and_the_same_command_resumes(
 
 
 @pytest.mark.skipif(usable_cores() < 2, reason="needs two cores to share")
+@pytest.mark.slow  # ~9-12 s: a process per variant
 def test_the_last_run_left_takes_every_core(tmp_path):
     """A2's process fails at once (another writer holds its run), so A6 is the last one running: the launcher
     tells it to take every core and it says so."""
