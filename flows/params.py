@@ -1,7 +1,7 @@
 """Flow parameters are a stage config's fields: one helper builds the config from a flow's arguments.
 
 Prefect hands tuples over as JSON lists; the configs hold tuples (hashable, and what the CLI builds), so
-list values of tuple fields are converted back. A test (tests/test_flows.py) walks every field of every stage
+list values of tuple fields are converted back. A test (tests/test_stage_settings.py) walks every field of every stage
 config against its flow's signature: same names, same defaults.
 """
 

@@ -2,7 +2,7 @@
 
 Kept in the package so that ingest does not depend on files outside the repository. Generated from
 ``shared/reference/kitti_eigen_test_files.txt`` (itself the monodepth2 ``splits/eigen`` and
-``splits/eigen_benchmark`` lists); ``tests/adapters/test_kitti_real.py`` checks that the two agree.
+``splits/eigen_benchmark`` lists); ``tests/pipeline/adapters/test_kitti_files.py`` checks that the two agree.
 Format: drive folder (relative to the KITTI raw root) -> frame indices in the original list order; a
 trailing ``*`` marks the 45 frames outside the 652-frame "Eigen benchmark" subset (no annotated GT).
 """

@@ -2,7 +2,7 @@
 ``create_splits_scenes``): train 700, val 150, test 150, mini_train 8, mini_val 2 scenes.
 
 Kept in the package so that ingest does not depend on files outside the repository; generated from
-``shared/reference/nuscenes_splits.txt``, and ``tests/adapters/test_nuscenes.py`` checks that they agree.
+``shared/reference/nuscenes_splits.txt``, and ``tests/pipeline/adapters/test_nuscenes.py`` checks that they agree.
 Scene names are ``scene-NNNN``; the lists below hold the NNNN.
 """
 

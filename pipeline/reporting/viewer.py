@@ -3,7 +3,7 @@
 The page (``forecast.html`` of ``fr3d forecast``, ``fr3d export --html`` and the evaluation's pictured window)
 holds everything it shows: plotly.js (the bundle of the installed ``plotly`` package, embedded, MIT), the point
 clouds as base64 float32 arrays, the depth pictures as PNG data URIs. No script, font, style or image is fetched,
-so it opens from the file system with the network off (tests/pipeline/test_viewer.py loads it in headless
+so it opens from the file system with the network off (tests/pipeline/reporting/test_viewer.py loads it in headless
 Chromium and checks that no request is made).
 
 What it draws, in the last context camera (OpenCV x right, y down, z forward; shown with up = -y):

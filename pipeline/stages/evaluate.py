@@ -8,7 +8,7 @@ keyed by the method's id (``oracle``, ``copy-last``, ..., a student's name) and 
 under test, ``foresight``: the CUT3R-Foresight it is compared with); labels are for display only.
 
 Context tokens are the token store's: the teacher stepped causally through the sequence up to the last
-context frame, so nothing after it is read (tests/pipeline/test_evaluate.py corrupts future images to
+context frame, so nothing after it is read (tests/pipeline/stages/test_evaluate.py corrupts future images to
 prove it). Depth is scored at the teacher's input resolution against GT up to 80 m, per frame, after
 least-squares scale-and-shift and after GT-median scaling, on all / static / dynamic pixels (motion
 masks; the alignment is the whole frame's, so a region gets no fit of its own; without masks only "all"),

@@ -209,7 +209,7 @@ def _setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
 def _attempt_store(world: int) -> dist.Store:
     """torchrun's store, its keys prefixed with the restart count. Under ``--max-restarts`` with the plain
     store, restarted gloo ranks tried a peer address that no longer listened ("Gloo connectFullMesh failed
-    ... Connection refused", or a hang) in 4 of 9 runs of tests/student/test_torchrun_restart.py here, as
+    ... Connection refused", or a hang) in 4 of 9 runs of tests/pipeline/stages/test_train_student_torchrun.py here, as
     if reading the killed attempt's keys; with the keys kept apart per attempt, 0 of 5."""
     from torch.distributed.constants import default_pg_timeout  # what torchrun's own rendezvous waits
 
@@ -423,7 +423,7 @@ def _growing_on_usr1():
     """Within the block, SIGUSR1 (from a launcher of several runs, pipeline.training.concurrent_training: the others have
     finished) makes this run take every core; after it the signal is ignored. The launcher resends it until the
     run confirms, and at shutdown Python gives SIGUSR1 its default action back (death), so a late one would kill
-    a finished run (tests/student/test_at_once.py)."""
+    a finished run (tests/pipeline/training/test_concurrent_training.py)."""
     if not hasattr(signal, "SIGUSR1"):
         yield
         return
