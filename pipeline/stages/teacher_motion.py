@@ -18,6 +18,7 @@ fields that decide the result, the init weights' hash and the manifests' fingerp
 
     config.json, loss.csv, loss.png, checkpoints/, teacher.safetensors   as train-teacher's
     val.csv            step, the val pairs' step-length correlation at k = 1 and 3, their step error (m)
+    progress.png       loss.csv beside val.csv's correlations, redrawn at every checkpoint
 
 The batches are drawn from a generator seeded by (seed, step), so a resumed run sees what an uninterrupted one
 would; the loop is ``pipeline.training.training_run``'s.
@@ -53,7 +54,8 @@ from pipeline.data.frames import load_sequences, prepare_for_teacher
 from pipeline.data.manifests import dataset_root_of, load_manifest, manifest_fingerprint
 from pipeline.data.stores import teacher_identity
 from pipeline.infra.locks import hold_lock
-from pipeline.training.training_run import MetricsLog, MetricsSpec, TrainingLoop, configure_torch, resume_checkpoint, seed_rngs
+from pipeline.training.training_run import (MetricsLog, MetricsSpec, TrainingLoop, configure_torch, plot_loss,
+                                          resume_checkpoint, seed_rngs)
 
 # Bumped when the bank's layout or the way its tokens are computed changes (it is part of the bank's key).
 BANK_VERSION = "1"
@@ -351,6 +353,8 @@ def _train_on_tokens(cfg, label: str, build, prefixes: tuple[str, ...], make_bat
             model.train(was)
             val_log.append({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in last.items()})
             log(f"val at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in last.items() if k != "step"))
+            plot_loss(run / "loss.csv", run / "progress.png", metrics.plot, metrics.title, val_csv=run / "val.csv",
+                      val_keys=[k for k in val_fields[1:] if not k.startswith("step_err")])  # the unitless ones
 
         start = int(state.get("step", 0))
         if not any(int(r["step"]) == start for r in MetricsLog.read(run / "val.csv")):

@@ -223,8 +223,14 @@ class MetricsLog:
         return total + last if rows else float("nan")
 
 
-def plot_loss(csv_path: Path, png_path: Path, keys: Sequence[str], title: str, log_y: bool = True) -> None:
-    """Loss curves of the given CSV columns against step, as a PNG."""
+def _column(rows: Sequence[dict], key: str) -> list[float]:
+    return [float(r[key]) if r.get(key) not in (None, "", "nan") else float("nan") for r in rows]
+
+
+def plot_loss(csv_path: Path, png_path: Path, keys: Sequence[str], title: str, log_y: bool = True,
+              val_csv: Path | None = None, val_keys: Sequence[str] = ()) -> None:
+    """Loss curves of the given CSV columns against step, as a PNG; with ``val_csv``, a second panel of its
+    ``val_keys`` (held-out scores) against the same steps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -233,16 +239,25 @@ def plot_loss(csv_path: Path, png_path: Path, keys: Sequence[str], title: str, l
     rows = MetricsLog.read(csv_path)
     if not rows:
         return
-    steps = [int(r["step"]) for r in rows]
-    fig, ax = plt.subplots(figsize=(7, 4))
+    val = MetricsLog.read(val_csv) if val_csv is not None else []
+    fig, axes = plt.subplots(1, 2 if val else 1, figsize=(12 if val else 7, 4), squeeze=False)
+    ax = axes[0, 0]
     for key in keys:
-        vals = [float(r[key]) if r.get(key) not in (None, "", "nan") else float("nan") for r in rows]
-        ax.plot(steps, vals, label=key, lw=1)
+        ax.plot([int(r["step"]) for r in rows], _column(rows, key), label=key, lw=1)
     if log_y:
         ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_title(title)
     ax.legend(fontsize=8)
+    if val:
+        right = axes[0, 1]
+        for key in val_keys:
+            right.plot([int(r["step"]) for r in val], _column(val, key), marker="o", ms=3, label=key)
+        right.set_xlim(ax.get_xlim())
+        right.set_xlabel("step")
+        right.set_title(f"held out ({val_csv.name})")
+        right.grid(alpha=0.3)
+        right.legend(fontsize=8)
     fig.tight_layout()
     with atomic_path(png_path) as tmp:
         fig.savefig(tmp, dpi=100, format="png")

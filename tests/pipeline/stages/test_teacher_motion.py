@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -146,6 +147,8 @@ def test_a_stopped_pair_stage_resumes_exactly_and_scores_each_checkpoint(ingeste
     val = MetricsLog.read(Path(full["run"]) / "val.csv")
     assert [r["step"] for r in val] == ["0", "2", "4"] and all(r["corr_k1"] for r in val)
     assert [r["step"] for r in MetricsLog.read(Path(resumed["run"]) / "val.csv")] == ["0", "2", "3", "4"]
+    picture = Path(full["run"]) / "progress.png"  # the loss beside the val scores, redrawn at each checkpoint
+    assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and cv2.imread(str(picture)).shape[1] > 1000
     # the encoder never moves: every token a store holds stays the init's
     a, b = load_teacher(ingested).state_dict(), load_teacher(full["weights"]).state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith(PAIR_PATH))
