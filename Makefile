@@ -85,7 +85,8 @@ eval-zeroshot: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest -q tests
 
-# About a minute: every module imports, every command's help renders, a one-sequence pipeline runs (flows/smoke.py).
+# About 20 s (2 min beside a training run): every module imports, every command's help renders, a one-sequence
+# pipeline runs (flows/smoke.py).
 smoke: $(STAMP)
 	$(BIN)/python -m flows.smoke
 

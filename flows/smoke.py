@@ -1,4 +1,4 @@
-"""``make smoke``: that an install works, in about a minute: every module imports, every command's help renders,
+"""``make smoke``: that an install works, in about 20 s on 2 cores: every module imports, every command's help renders,
 and a one-sequence pipeline (render -> ingest -> extract -> train -> evaluate) runs through the ``fr3d`` command
 in a scratch folder. For the whole suite, ``make test``."""
 
