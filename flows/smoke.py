@@ -1,5 +1,5 @@
-"""``make smoke``: that an install works, in about 20 s on 2 cores: every module imports, every command's help renders,
-and a one-sequence pipeline (render -> ingest -> extract -> train -> evaluate) runs through the ``fr3d`` command
+"""``make smoke``: that an install works, in about 20 s on 2 cores: every module imports, every command's help
+renders, and a one-sequence pipeline (render -> ingest -> extract -> train -> evaluate) runs through the ``fr3d`` command
 in a scratch folder. For the whole suite, ``make test``."""
 
 from __future__ import annotations
@@ -60,7 +60,8 @@ def pipeline_steps(scratch: Path) -> list[tuple[str, list[str]]]:
         ("train", ["train-student", "--variants", "A6", "--train", "synthetic/val", "--steps", "4", "--batch", "2",
                    "--max-horizon", "2", "--out", str(students), "--no-progress"]),
         ("evaluate", ["evaluate", "--splits", "val", "--students", "A6={student}", "--no-shipped", "--horizons",
-                      "frames:1,3", "--baselines", "oracle", "copy-last", "--no-runtime", "--tag", "smoke", "--no-progress"]),
+                      "frames:1,3", "--baselines", "oracle", "copy-last", "--no-runtime", "--tag", "smoke",
+                      "--no-progress"]),
     ]
 
 
