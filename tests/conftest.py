@@ -3,6 +3,7 @@ student, the official-format parity checkpoints."""
 
 from __future__ import annotations
 
+import hashlib
 import lzma
 import os
 import shutil
@@ -61,13 +62,21 @@ class TinyTokenCache:
     cache: Path  # $FR3D_CACHE: the manifests and the micro teacher's token stores of train and val
     teacher: Path  # the micro teacher's weights
     student: Path  # the 3-step student's weights (its run folder beside them)
+    digest: dict[str, str]  # sha256 of the frames, the teacher and the student's run folder, as built
 
 
 def _read_only(*paths: Path) -> None:
-    """Take the write bits off every file and folder under ``paths``: a test that writes there fails loudly."""
+    """Take the write bits off every file and folder under ``paths``: a test that writes there fails loudly
+    (for a user without root's override; ``_digest`` catches it for root too)."""
     for top in paths:
         for p in [top, *top.rglob("*")] if top.is_dir() else [top]:
             p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+
+
+def _digest(*paths: Path) -> dict[str, str]:
+    """sha256 of every file under ``paths`` (the names included, so an added or removed file counts)."""
+    files = [f for top in paths for f in ([top, *sorted(top.rglob("*"))] if top.is_dir() else [top]) if f.is_file()]
+    return {str(f): hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
 
 
 @pytest.fixture(scope="session")
@@ -86,16 +95,20 @@ def tiny_token_cache_dir(tiny_world_dir, tmp_path_factory) -> TinyTokenCache:
         mp.setenv("FR3D_CACHE", str(cache))
         teacher, student = tiny_token_cache(root)
     _read_only(data, teacher, student.parent)
-    return TinyTokenCache(data, cache, teacher, student)
+    return TinyTokenCache(data, cache, teacher, student, _digest(data, teacher, student.parent))
 
 
 @pytest.fixture
-def tiny_trained(tiny_token_cache_dir, roots) -> tuple[Path, Path]:
+def tiny_trained(tiny_token_cache_dir, roots):
     """(teacher weights, student weights) of the run-wide tiny token cache, with this test's $FR3D_CACHE a copy
     of its cache (manifests, stores: the test may add to it). Frames, teacher and student stay shared and
     read-only: a test that changes them builds its own with ``tests.rollout_cache.tiny_token_cache``."""
-    shutil.copytree(tiny_token_cache_dir.cache, roots[1], dirs_exist_ok=True)
-    return tiny_token_cache_dir.teacher, tiny_token_cache_dir.student
+    shared = tiny_token_cache_dir
+    shutil.copytree(shared.cache, roots[1], dirs_exist_ok=True)
+    yield shared.teacher, shared.student
+    # root writes through the read-only bits (CI runs as root): the files themselves say whether a test changed them
+    assert _digest(shared.data, shared.teacher, shared.student.parent) == shared.digest, \
+        "a test changed the shared tiny token cache's frames, teacher or student; give it its own build"
 
 
 # The official-format parity fixtures (tests/fixtures/cut3r_parity, see its README), read by the teacher tests
