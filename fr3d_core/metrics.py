@@ -188,6 +188,16 @@ def length_ratio(pred: np.ndarray, gt: np.ndarray, min_step: float = 1e-3) -> np
     return np.where(gt >= min_step, pred / np.maximum(gt, min_step), np.nan)
 
 
+def step_correlation(pred: np.ndarray, true: np.ndarray) -> float:
+    """Pearson correlation of predicted and true step lengths: whether a model tells fast from slow (one
+    average path for every sequence scores about 0 whatever its length). NaN where either side is constant
+    or there are fewer than two steps."""
+    pred, true = np.asarray(pred, dtype=np.float64), np.asarray(true, dtype=np.float64)
+    if len(pred) < 2 or pred.std() == 0 or true.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(pred, true)[0, 1])
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Forecast consistency: depth scale drift and depth change between horizons.
 

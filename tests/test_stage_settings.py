@@ -108,6 +108,7 @@ STAGES = [
           argv=("teacher.safetensors",), argv_fields={"weights": "teacher.safetensors"}),
     # No flow of its own: shipping writes into the checkout's weights/ (make reproduce), not a pipeline stage.
     Stage("ship-students", "pipeline.studies.ship:ShipConfig", "ship-students", None),
+    Stage("ship-teacher", "pipeline.studies.ship_teacher:ShipTeacherConfig", "ship-teacher", None),
     # No flow of its own: a study is read at a terminal. student_fields: the tests' model sizes, no flag.
     Stage("cache-study", "pipeline.studies.cache_study:CacheStudyConfig", "cache study", None, argv=("val.zarr",),
           argv_fields={"store": "val.zarr"}, cli_sets=frozenset({"student_fields"}),

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from fr3d_core.geometry import relative_to_first
-from fr3d_core.metrics import depth_errors, length_ratio, pose_errors, step_lengths
+from fr3d_core.metrics import depth_errors, length_ratio, pose_errors, step_correlation, step_lengths
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline.data import images
 from pipeline.infra import paths
@@ -82,16 +82,12 @@ class _Scores:
         return {"depth": {a: {k: float(np.mean(v)) for k, v in m.items()} for a, m in self.depth.items()},
                 "pose": {k: float(np.mean(v)) for k, v in self.pose.items()},
                 "motion_ratio": {k: median(v) for k, v in self.motion.items()},
-                "motion_corr": _correlation(*(np.concatenate(x) for x in zip(*self.steps))),
+                "motion_corr": _or_none(step_correlation(*(np.concatenate(x) for x in zip(*self.steps)))),
                 "frames": self.frames}
 
 
-def _correlation(a: np.ndarray, b: np.ndarray) -> float | None:
-    """Pearson correlation of the predicted and true step lengths over a split's steps: whether the teacher
-    tells fast from slow (an average path for every sequence scores about 0 whatever its length)."""
-    if len(a) < 2 or a.std() == 0 or b.std() == 0:
-        return None
-    return float(np.corrcoef(a, b)[0, 1])
+def _or_none(v: float) -> float | None:
+    return None if np.isnan(v) else v  # JSON has no NaN
 
 
 def _panel(s: dict, depth: np.ndarray) -> list[list[np.ndarray]]:
@@ -102,9 +98,10 @@ def _panel(s: dict, depth: np.ndarray) -> list[list[np.ndarray]]:
             [images.colourise_depth(depth[t]) for t in ts]]
 
 
-def _score_split(model, cfg: EvalTeacherConfig, split: str, device: torch.device) -> tuple[dict, list]:
+def _score_split(model, cfg: EvalTeacherConfig, split: str, device: torch.device,
+                 cache: Path | None = None) -> tuple[dict, list]:
     """One split's scores (the teacher run over each whole sequence, state carried) and its picture."""
-    table = load_manifest(cfg.dataset, split)
+    table = load_manifest(cfg.dataset, split, cache)
     ids = sequence_ids(table)[: cfg.max_sequences or None]
     scores, panel = _Scores(), None
     for seq in load_sequences(table, dataset_root_of(table), sequences=ids):
@@ -120,11 +117,12 @@ def _score_split(model, cfg: EvalTeacherConfig, split: str, device: torch.device
 
 
 @torch.no_grad()
-def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, **settings) -> dict:
+def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, *, cache: Path | None = None, **settings) -> dict:
     """Run the teacher over whole sequences (state carried) and score depth and poses.
 
     ``cfg`` is an :class:`EvalTeacherConfig`, or the weights with the other fields as keywords
-    (``evaluate_teacher(weights, splits=("val",))``).
+    (``evaluate_teacher(weights, splits=("val",))``). ``cache``: the cache root holding the manifests (default
+    ``$FR3D_CACHE``; a world rendered and ingested apart, as ``fr3d ship-teacher``'s other world seed).
 
     Returns ``{split: {"depth": {align: {abs_rel, delta1}}, "pose": {ate, rpe_t, rpe_r}, "motion_ratio":
     {early, late}, "motion_corr", "frames", ...}}`` (means over frames for depth, over sequences for pose; the
@@ -142,7 +140,7 @@ def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, **settings)
     results = {}
     for split in cfg.splits:
         t0 = time.perf_counter()
-        results[split], panel = _score_split(model, cfg, split, device)
+        results[split], panel = _score_split(model, cfg, split, device, cache)
         images.write_panel(target.parent / f"{target.stem}_{split}.png", panel)
         r = results[split]
         log(f"teacher on {cfg.dataset}/{split}: AbsRel {r['depth']['scale_shift']['abs_rel']:.3f} / "
@@ -159,18 +157,25 @@ def _fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
-def results_markdown(results: dict) -> str:
-    """A Markdown table of :func:`evaluate_teacher`'s output."""
-    lines = ["| split | AbsRel (s+s) | d1 (s+s) | AbsRel (median) | d1 (median) | AbsRel (metric) | d1 (metric) "
+def results_markdown(results: dict, *others: tuple[str, dict], label: str | None = None) -> str:
+    """A Markdown table of :func:`evaluate_teacher`'s output; with ``others`` ((label, results) pairs) and
+    ``label``, a weights column and each split's rows side by side (old and new teacher)."""
+    sets = [(label, results), *others]
+    lead = "| split | weights " if others or label else "| split "
+    lines = [lead + "| AbsRel (s+s) | d1 (s+s) | AbsRel (median) | d1 (median) | AbsRel (metric) | d1 (metric) "
              "| ATE m | RPE_t m | RPE_R deg | motion ratio (early / late) | motion corr. | frames |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for split, r in results.items():
-        d = r["depth"]
-        ratio = " / ".join(_fmt(v) for v in r.get("motion_ratio", {}).values()) or "-"
-        lines.append(
-            f"| {split} | {d['scale_shift']['abs_rel']:.3f} | {d['scale_shift']['delta1']:.3f} | "
-            f"{d['median']['abs_rel']:.3f} | {d['median']['delta1']:.3f} | {d['none']['abs_rel']:.3f} | "
-            f"{d['none']['delta1']:.3f} | {r['pose']['ate']:.3f} | {r['pose']['rpe_t']:.3f} | "
-            f"{r['pose']['rpe_r']:.2f} | {ratio} | {_fmt(r.get('motion_corr'))} | {r['frames']} |"
-        )
+             "|---" * (lead.count("|") + 12) + "|"]
+    for split in results:
+        for name, res in sets:
+            if split not in res:
+                continue
+            r, d = res[split], res[split]["depth"]
+            ratio = " / ".join(_fmt(v) for v in r.get("motion_ratio", {}).values()) or "-"
+            lines.append(
+                f"| {split} | " + (f"{name} | " if others or label else "")
+                + f"{d['scale_shift']['abs_rel']:.3f} | {d['scale_shift']['delta1']:.3f} | "
+                f"{d['median']['abs_rel']:.3f} | {d['median']['delta1']:.3f} | {d['none']['abs_rel']:.3f} | "
+                f"{d['none']['delta1']:.3f} | {r['pose']['ate']:.3f} | {r['pose']['rpe_t']:.3f} | "
+                f"{r['pose']['rpe_r']:.2f} | {ratio} | {_fmt(r.get('motion_corr'))} | {r['frames']} |"
+            )
     return "\n".join(lines)

@@ -39,7 +39,7 @@ import torch
 from cache_schema.errors import ValidationError
 from fr3d_core import rigid
 from fr3d_core.losses.teacher import pair_pose_loss, relative_motion_errors
-from fr3d_core.metrics import length_ratio, step_lengths
+from fr3d_core.metrics import length_ratio, step_correlation, step_lengths
 from fr3d_core.teacher.checkpoint import load_teacher, save_teacher, weights_sha256
 from fr3d_core.teacher.encoder import grid_positions
 from fr3d_core.teacher.heads import pose_to_matrix
@@ -262,7 +262,7 @@ def score_pairs(model: Teacher, pairs: dict, device: torch.device, chunk: int = 
     model.train(was)
     pred = torch.cat(pred).double().numpy()
     true = pairs["rel_c2w"][:, :3, 3].norm(dim=-1).double().numpy()
-    corr = float(np.corrcoef(pred, true)[0, 1]) if pred.std() > 0 and true.std() > 0 else float("nan")
+    corr = step_correlation(pred, true)
     return {"corr": corr, "step_err": float(np.abs(pred - true).mean())}
 
 
@@ -497,7 +497,7 @@ def score_sequences(model: Teacher, group: TokenGroup, device: torch.device, lat
         v = np.concatenate(v)
         return float(np.nanmedian(v)) if np.isfinite(v).any() else float("nan")
 
-    corr = float(np.corrcoef(pred, true)[0, 1]) if pred.std() > 0 and true.std() > 0 else float("nan")
+    corr = step_correlation(pred, true)
     return {"corr": corr, "ratio_early": median(early), "ratio_late": median(late)}
 
 
@@ -524,7 +524,7 @@ def recurrent_teacher(cfg: RecurrentStageConfig) -> Teacher:
 
 
 def _recurrent_scores(model: Teacher, val_group: TokenGroup, device: torch.device) -> dict[str, float]:
-    fresh = {k: float(np.corrcoef(*fresh_pair_steps(model, val_group, k))[0, 1]) for k in (1, 3)}
+    fresh = {k: step_correlation(*fresh_pair_steps(model, val_group, k)) for k in (1, 3)}
     seq = score_sequences(model, val_group, device)
     return {"fresh_k1": fresh[1], "fresh_k3": fresh[3], "seq_corr": seq["corr"], "ratio_early": seq["ratio_early"],
             "ratio_late": seq["ratio_late"]}

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from fr3d_core.metrics import step_correlation
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline.infra import paths
 from pipeline.infra.atomic import write_json
@@ -47,12 +48,6 @@ class MotionDiagnosisConfig:
     def out_path(self) -> Path:
         default = paths.artefact("teacher-scores") / f"{Path(self.weights).stem}-motion.json"
         return Path(self.out) if self.out else default
-
-
-def _correlation(pred: np.ndarray, true: np.ndarray) -> float:
-    if len(pred) < 2 or pred.std() == 0 or true.std() == 0:
-        return float("nan")
-    return float(np.corrcoef(pred, true)[0, 1])
 
 
 class ConvProbe(nn.Module):
@@ -119,7 +114,7 @@ def diagnose_motion(cfg: MotionDiagnosisConfig, log=print) -> dict:
     out: dict = {"weights": str(cfg.weights), "split": cfg.split, "fresh": {}, "pair": {}}
     for k in cfg.offsets:
         pred, true = fresh_pair_steps(model, group, k)
-        out["fresh"][f"k{k}"] = {"corr": _correlation(pred, true), "pred_range": [float(pred.min()), float(pred.max())],
+        out["fresh"][f"k{k}"] = {"corr": step_correlation(pred, true), "pred_range": [float(pred.min()), float(pred.max())],
                                  "true_range": [float(true.min()), float(true.max())], "pairs": len(true)}
         out["pair"][f"k{k}"] = score_pairs(model, val_pairs(group, k), torch.device("cpu"))
         log(f"k = {k}: fresh-pair corr {out['fresh'][f'k{k}']['corr']:.3f} (decoded {pred.min():.2f}-{pred.max():.2f} m "
@@ -141,21 +136,23 @@ def diagnose_motion(cfg: MotionDiagnosisConfig, log=print) -> dict:
     return out
 
 
-def motion_markdown(results: dict) -> str:
-    """One row of the motion diagnosis' figures (for cards and docs)."""
-    f, p = results["fresh"], results["pair"]
-    probe = results.get("probe", {}).get("r2")
-    seq = results.get("sequences", {})
-    ratio = seq.get("motion_ratio", {})
+def motion_markdown(results: dict, *others: tuple[str, dict], label: str | None = None) -> str:
+    """The motion diagnosis' figures as a Markdown table row (for cards and docs); with ``others`` ((label,
+    results) pairs), a row each below (old and new teacher). A row is named ``label``, else its weights' file."""
 
     def fmt(v, d=2):
         return "-" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.{d}f}"
 
-    ks = " / ".join(f"k={k[1:]}" for k in f)
+    def row(name: str | None, r: dict) -> str:
+        f, p, seq = r["fresh"], r["pair"], r.get("sequences", {})
+        ratio = seq.get("motion_ratio", {})
+        return (f"| {name or Path(r['weights']).name} | {fmt(r.get('probe', {}).get('r2'))} | "
+                f"{' / '.join(fmt(v['corr']) for v in f.values())} | {' / '.join(fmt(v['corr']) for v in p.values())} | "
+                f"{fmt(seq.get('motion_corr'))} | {fmt(ratio.get('early'))} / {fmt(ratio.get('late'))} | "
+                f"{fmt(seq.get('pose', {}).get('ate'))} | "
+                f"{fmt(seq.get('depth', {}).get('scale_shift', {}).get('abs_rel'), 3)} |")
+
+    ks = " / ".join(f"k={k[1:]}" for k in results["fresh"])
     head = (f"| weights | encoder probe R^2 | fresh-pair corr {ks} | pair-readout corr {ks} | "
             "sequence step corr | motion ratio early / late | ATE m | AbsRel s+s |\n|---|---|---|---|---|---|---|---|")
-    row = (f"| {Path(results['weights']).name} | {fmt(probe)} | {' / '.join(fmt(v['corr']) for v in f.values())} | "
-           f"{' / '.join(fmt(v['corr']) for v in p.values())} | {fmt(seq.get('motion_corr'))} | "
-           f"{fmt(ratio.get('early'))} / {fmt(ratio.get('late'))} | {fmt(seq.get('pose', {}).get('ate'))} | "
-           f"{fmt(seq.get('depth', {}).get('scale_shift', {}).get('abs_rel'), 3)} |")
-    return head + "\n" + row
+    return "\n".join([head, row(label, results), *(row(name, r) for name, r in others)])

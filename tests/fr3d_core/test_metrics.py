@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fr3d_core.metrics import depth_errors, pose_errors, step_lengths, step_motion_ratio, umeyama
+from fr3d_core.metrics import depth_errors, pose_errors, step_correlation, step_lengths, step_motion_ratio, umeyama
 
 
 def test_depth_known_scale_and_shift_is_removed():
@@ -116,3 +116,11 @@ def test_step_motion_ratio_sees_a_trajectory_that_stalls():
     assert np.isnan(step_motion_ratio(still, still)).all()  # no true motion: no ratio
     with pytest.raises(ValueError):
         step_motion_ratio(pred[:3], gt)
+
+
+def test_step_correlation_tells_an_average_path_from_one_that_follows_the_camera():
+    true = np.array([0.2, 1.0, 0.5, 1.5, 0.0])
+    assert step_correlation(0.5 * true + 0.1, true) == pytest.approx(1.0)  # right up to scale: 1
+    assert np.isnan(step_correlation(np.full(5, 0.8), true))  # one length for every step: no correlation to speak of
+    assert step_correlation(2.0 - true, true) == pytest.approx(-1.0)  # fast where the camera is slow
+    assert np.isnan(step_correlation(np.array([1.0]), np.array([2.0])))  # one step

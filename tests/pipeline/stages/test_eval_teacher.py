@@ -5,9 +5,6 @@ from __future__ import annotations
 import json
 import math
 
-import numpy as np
-import pytest
-
 from pipeline.stages.eval_teacher import evaluate_teacher, results_markdown
 from pipeline.stages.ingest import ingest_frames
 from tests.factories import micro_teacher_file
@@ -30,17 +27,11 @@ def test_scores_table_and_figures(tiny_world_copy, roots, tmp_path):
     assert json.loads(out.read_text())["splits"]["val"]["frames"] == 12
     assert (out.parent / "micro_val.png").stat().st_size > 1000
     assert "| val |" in results_markdown(res)
+    both = results_markdown(res, ("new", res), label="old").splitlines()  # two teachers, a split's rows together
+    assert [r.split("|")[1:3] for r in both[2:4]] == [[" val ", " old "], [" val ", " new "]]
+    assert len({r.count("|") for r in both}) == 1
     assert res["val"]["motion_ratio"]["late"] is None  # short sequences: no step from frame 16 on
     split = evaluate_teacher(weights, splits=("val",), out=out, late_from=3, log=lambda *_: None)["val"]
     ratio = split["motion_ratio"]
     assert ratio["early"] >= 0 and ratio["late"] >= 0 and split["late_from"] == 3
     assert split["motion_corr"] is None or -1 <= split["motion_corr"] <= 1
-
-
-def test_motion_correlation_tells_an_average_path_from_one_that_follows_the_camera():
-    from pipeline.stages.eval_teacher import _correlation
-
-    true = np.array([0.2, 1.0, 0.5, 1.5, 0.0])
-    assert _correlation(0.5 * true + 0.1, true) == pytest.approx(1.0)  # right up to scale: 1
-    assert _correlation(np.full(5, 0.8), true) is None  # one length for every step: no correlation to speak of
-    assert _correlation(2.0 - true, true) == pytest.approx(-1.0)  # fast where the camera is slow

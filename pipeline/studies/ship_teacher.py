@@ -1,0 +1,247 @@
+"""The motion curriculum's teacher becomes the default: ``fr3d ship-teacher``.
+
+1. It finds the curriculum's three run folders as ``fr3d train-teacher-curriculum`` keyed them (its settings
+   are this command's: :class:`ShipTeacherConfig` extends :class:`pipeline.teacher_curriculum.CurriculumConfig`)
+   and refuses unless each stage is finished.
+2. It scores the previous default teacher and the new one alike: ``fr3d eval-teacher`` on ``splits`` and on
+   ``val`` rendered with world seed ``other_seed`` (towns nobody tuned on, rendered and ingested into a folder of
+   its own), and ``fr3d diagnose motion`` on ``val``. The previous weights are copied into the work folder first,
+   so a rerun after the swap still compares against them; each score is a file of its own there, kept.
+3. It writes the joint stage's weights to ``weights/<name>.safetensors``, each stage's curves (``loss.csv``,
+   ``val.csv``, ``progress.png`` / ``loss.png``) to ``weights/<name>-curves/`` and the card
+   ``weights/<name>.md``: commands, stages, steps, data, wall time, and the old and new scores side by side.
+
+Stores and students keyed by the old teacher's hash are stale from then on and rebuild on their next run (the
+teacher's hash is in their keys); ``make reproduce`` re-ships the students on the new teacher's tokens.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from cache_schema.errors import ValidationError
+from pipeline.infra import paths
+from pipeline.infra.atomic import atomic_path, read_json, write_json
+from pipeline.teacher_curriculum import CurriculumConfig
+
+CURVE_FILES = ("loss.csv", "val.csv", "progress.png", "loss.png")
+
+
+@dataclass
+class ShipTeacherConfig(CurriculumConfig):
+    """Settings of ``fr3d ship-teacher``: the curriculum's (to find its runs) and the scoring's."""
+
+    previous: str | None = None  # weights scored beside the new ones (None: the default teacher before the swap)
+    splits: tuple[str, ...] = ("val", "zs-wide", "zs-12hz")  # synthetic splits of $FR3D_CACHE scored
+    other_world: str = "default"  # world preset whose val split is rendered with other_seed
+    other_seed: int = 7  # its world seed (the default world's is 0)
+    probe_pairs: int = 48_000  # pairs the motion diagnosis' encoder probe is fitted on
+    name: str = "cut3r-tiny-synthetic"  # file stem in the weights folder
+    weights_dir: str | None = None  # where the weights, curves and card go (None: the checkout's weights/)
+    work: str | None = None  # previous weights and scores (None: $FR3D_CACHE/ship-teacher/<new sha256[:12]>)
+
+
+def stage_runs(cfg: CurriculumConfig) -> dict[str, Path]:
+    """Each finished stage's run folder, in order; a stage not yet finished is a :class:`ValidationError`."""
+    runs: dict[str, Path] = {}
+    weights = None
+    for stage in ("pairs", "recurrent", "joint"):
+        scfg = cfg.pair() if stage == "pairs" else cfg.recurrent(weights) if stage == "recurrent" else cfg.joint(weights)
+        run = scfg.run_dir()
+        if not (run / "teacher.safetensors").is_file():
+            raise ValidationError(str(run), f"curriculum stage {stage!r} is not finished (no teacher.safetensors); "
+                                            "run `make teacher-curriculum` until it is")
+        runs[stage], weights = run, str(run / "teacher.safetensors")
+    return runs
+
+
+def _find_runs(cfg: ShipTeacherConfig) -> tuple[dict[str, Path], ShipTeacherConfig]:
+    """The stage runs, and the config that finds them. After the swap the curriculum's default init (the
+    default teacher's file) is the new teacher, so its runs are found through the previous teacher kept in a
+    work folder instead."""
+    try:
+        return stage_runs(cfg), cfg
+    except ValidationError as missing:
+        kept = ([Path(cfg.work) / "previous.safetensors"] if cfg.work
+                else sorted(paths.artefact("teacher-ship").glob("*/previous.safetensors")))
+        for previous in (p for p in kept if p.is_file()):
+            alt = dataclasses.replace(cfg, init=str(previous))
+            try:
+                return stage_runs(alt), alt
+            except ValidationError:
+                continue
+        raise missing
+
+
+def _scores_key(cfg: ShipTeacherConfig) -> str:
+    d = {k: getattr(cfg, k) for k in ("splits", "other_world", "other_seed", "probe_pairs", "seed")}
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:8]
+
+
+def _kept(path: Path, compute) -> dict:
+    """The JSON that ``compute()`` writes (atomically) to ``path``, computed only if it is not there yet."""
+    if not path.is_file():
+        compute(path)
+    return read_json(path)
+
+
+def _other_world_cache(cfg: ShipTeacherConfig, work: Path, log) -> Path:
+    """Render and ingest ``other_world``'s val with ``other_seed`` into ``work``; the cache root of its manifest."""
+    from pipeline.stages.ingest import IngestConfig, ingest_frames
+    from pipeline.stages.render import RenderConfig, render_world
+
+    root = work / f"{cfg.other_world}-seed{cfg.other_seed}"
+    render_world(RenderConfig(world=cfg.other_world, seed=cfg.other_seed, splits=("val",),
+                              out=str(root / "synthetic")), progress=False, log=log)
+    ingest_frames(IngestConfig(dataset="synthetic", root=str(root / "synthetic"), splits=("val",)),
+                  cache=root / "cache", log=log)
+    return root / "cache"
+
+
+def score_teacher(weights: Path, cfg: ShipTeacherConfig, work: Path, role: str, log=print) -> dict:
+    """``eval-teacher`` on the splits and the other seed's val, ``diagnose motion`` on val (its whole-sequence
+    figures are eval-teacher's on val); each kept in ``work`` as ``<role>-*.json``."""
+    from pipeline.stages.eval_teacher import EvalTeacherConfig, evaluate_teacher
+    from pipeline.studies.motion_diagnosis import MotionDiagnosisConfig, diagnose_motion
+
+    out = work / f"{role}-{_scores_key(cfg)}"
+
+    def splits(path: Path):
+        evaluate_teacher(EvalTeacherConfig(weights=str(weights), splits=tuple(cfg.splits), out=str(path)), log=log)
+
+    def other(path: Path):
+        cache = _other_world_cache(cfg, work, log)
+        evaluate_teacher(EvalTeacherConfig(weights=str(weights), splits=("val",), out=str(path)), log=log, cache=cache)
+
+    def motion(path: Path):
+        diagnose_motion(MotionDiagnosisConfig(weights=str(weights), probe_pairs=cfg.probe_pairs, sequences=False,
+                                              seed=cfg.seed, out=str(path)), log=log)
+
+    scores = {"splits": _kept(out / "eval-teacher.json", splits)["splits"],
+              "other_seed": _kept(out / "eval-teacher-other-seed.json", other)["splits"],
+              "motion": _kept(out / "motion-diagnosis.json", motion)}
+    if "val" in scores["splits"]:
+        scores["motion"]["sequences"] = scores["splits"]["val"]
+    return scores
+
+
+def _stage_rows(runs: dict[str, Path]) -> list[dict]:
+    """Per stage: steps, batch, wall time over its sessions, data and last val scores."""
+    from pipeline.training.training_run import MetricsLog
+
+    rows = []
+    for stage, run in runs.items():
+        c = read_json(run / "config.json")
+        c = c.get("config", c)
+        loss = MetricsLog.read(run / "loss.csv")
+        val = MetricsLog.read(run / "val.csv")
+        batch = (f"{c['pairs_per_step']} pairs" if stage == "pairs" else f"{c['frames_per_step']} frames")
+        rows.append({"stage": stage, "run": run.name, "steps": c["steps"], "batch": batch, "lr": c["lr"],
+                     "data": ", ".join(c["data"]), "seconds": MetricsLog.wall_seconds(loss),
+                     "val": {k: v for k, v in (val[-1] if val else {}).items() if k != "step"},
+                     "windows": c.get("window_lengths")})
+    return rows
+
+
+def _copy_curves(runs: dict[str, Path], dest: Path) -> list[str]:
+    """Each stage's curve files into ``dest`` as ``<stage>-<file>``; the names written."""
+    dest.mkdir(parents=True, exist_ok=True)
+    written = []
+    for stage, run in runs.items():
+        for f in CURVE_FILES:
+            if (run / f).is_file():
+                with atomic_path(dest / f"{stage}-{f}") as tmp:
+                    shutil.copyfile(run / f, tmp)
+                written.append(f"{stage}-{f}")
+    return written
+
+
+def card_text(cfg: ShipTeacherConfig, target: Path, runs: dict[str, Path], old: dict, new: dict,
+              previous: Path, curves: list[str], init_sha: str) -> str:
+    """The new default teacher's card (``init_sha``: the curriculum's init, hashed before the swap)."""
+    from fr3d_core.teacher.checkpoint import load_teacher
+    from pipeline.data.stores import teacher_identity
+    from pipeline.infra.machine import machine_description
+    from pipeline.stages.eval_teacher import results_markdown
+    from pipeline.studies.motion_diagnosis import motion_markdown
+
+    model = load_teacher(target)
+    mc = model.config
+    n_params = sum(t.numel() for t in model.state_dict().values())
+    stages = _stage_rows(runs)
+    total = sum(r["seconds"] for r in stages)
+    other = f"val of the `{cfg.other_world}` world rendered with world seed {cfg.other_seed}"
+    start = (f"the previous default teacher (sha256 `{init_sha[:12]}`)" if init_sha == teacher_identity(previous).sha256
+             else f"`{Path(cfg.init).name}` (sha256 `{init_sha[:12]}`)")
+    lines = [
+        f"# {cfg.name}: the small teacher shipped with fr3d", "",
+        f"`{target.name}` holds a `{mc.name}` teacher (the official CUT3R structure at small widths: encoder "
+        f"{mc.enc_dim} x {mc.enc_depth} blocks, decoders {mc.dec_dim} x {mc.dec_depth}, {mc.state_size} state tokens; "
+        f"{n_params:,} parameters; sha256 `{teacher_identity(target).sha256[:12]}`), trained by the project's motion curriculum "
+        "(CroCo -> DUSt3R -> CUT3R's lineage: a pair stage, a recurrent stage, a joint stage; docs/teacher-curriculum.md). "
+        "The model config is in the file's safetensors metadata (`fr3d teacher inspect`).", "",
+        "## How it was made", "", "```bash",
+        "FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache make teacher-curriculum   # resumable: rerun after a stop",
+        "FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache .venv/bin/fr3d ship-teacher   # this card", "```", "",
+        f"From {start} (its encoder, frozen throughout), seed {cfg.seed}, on {machine_description()['summary']}:", "",
+        "| stage | run folder | steps x batch | windows | lr | data | wall time | last val scores |",
+        "|---|---|---|---|---|---|---|---|"]
+    for r in stages:
+        val = ", ".join(f"{k} {float(v):.2f}" for k, v in r["val"].items() if v not in ("", None)) or "-"
+        # the recurrent stage's windows grow in turn; the joint stage draws one of its lengths per window
+        windows = (" -> " if r["stage"] == "recurrent" else ", ").join(map(str, r["windows"])) if r["windows"] else "pairs"
+        lines.append(f"| {r['stage']} | `{r['run']}` | {r['steps']:,} x {r['batch']} | {windows} | {r['lr']:g} | "
+                     f"{r['data']} | {r['seconds']:,.0f} s ({r['seconds'] / 3600:.1f} h) | {val} |")
+    lines += [f"| all | | | | | | {total:,.0f} s ({total / 3600:.1f} h) | |", "",
+              f"Curves (each stage's `loss.csv`, `val.csv` and picture): `{target.stem}-curves/` "
+              f"({', '.join(curves)}).", "",
+              "## Scores, the previous teacher and this one", "",
+              f"Previous: `{previous.name}` (sha256 `{teacher_identity(previous).sha256[:12]}`). `fr3d eval-teacher` "
+              f"(whole sequences, state carried; depth beyond 80 m not scored):", "",
+              results_markdown(old["splits"], ("new", new["splits"]), label="previous"), "",
+              f"The same on {other}:", "",
+              results_markdown(old["other_seed"], ("new", new["other_seed"]), label="previous"), "",
+              f"`fr3d diagnose motion` on val (probe fitted on {cfg.probe_pairs:,} pairs of `synthetic/train`; the "
+              "sequence columns are eval-teacher's on val):", "",
+              motion_markdown(old["motion"], ("new", new["motion"]), label="previous")]
+    return "\n".join(lines) + "\n"
+
+
+def ship_teacher(cfg: ShipTeacherConfig, log=print) -> dict:
+    """Score the previous and the new teacher, then put the new one in place with its curves and card."""
+    from pipeline.data.stores import teacher_identity
+
+    runs, cfg = _find_runs(cfg)
+    final = runs["joint"] / "teacher.safetensors"
+    sha = teacher_identity(final).sha256
+    out_dir = Path(cfg.weights_dir) if cfg.weights_dir else paths.WEIGHTS_DIR
+    target = out_dir / f"{cfg.name}.safetensors"
+    work = Path(cfg.work) if cfg.work else paths.artefact("teacher-ship") / sha[:12]
+    work.mkdir(parents=True, exist_ok=True)
+    previous = work / "previous.safetensors"
+    if not previous.is_file():  # before the swap: the default as it stands, unless told
+        source = Path(cfg.previous) if cfg.previous else target
+        if not source.is_file():
+            raise ValidationError(str(source), "no previous teacher to score beside the new one (--previous)")
+        if teacher_identity(source).sha256 == sha:
+            raise ValidationError(str(source), "is already the new teacher; name the old one with --previous")
+        with atomic_path(previous) as tmp:
+            shutil.copyfile(source, tmp)
+    init_sha = teacher_identity(cfg.init).sha256
+    old = score_teacher(previous, cfg, work, "previous", log)
+    new = score_teacher(final, cfg, work, "new", log)
+    with atomic_path(target) as tmp:
+        shutil.copyfile(final, tmp)
+    curves = _copy_curves(runs, out_dir / f"{cfg.name}-curves")
+    card = target.with_suffix(".md")
+    with atomic_path(card) as tmp:
+        tmp.write_text(card_text(cfg, target, runs, old, new, previous, curves, init_sha))
+    write_json(work / "config.json", asdict(cfg))
+    log(f"shipped {target} (card {card})")
+    return {"weights": str(target), "card": str(card), "work": str(work), "previous": old, "new": new,
+            "runs": {k: str(v) for k, v in runs.items()}}

@@ -1,0 +1,92 @@
+"""``fr3d ship-teacher``: it refuses an unfinished curriculum; it puts the joint stage's weights in place with the
+curves and a card that scores the previous teacher beside the new one; a rerun after the swap still compares
+against the previous teacher and scores nothing again."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from cache_schema.errors import ValidationError
+from fr3d_core.teacher.checkpoint import load_teacher
+from pipeline.stages.ingest import ingest_frames
+from pipeline.studies.ship_teacher import ShipTeacherConfig, ship_teacher, stage_runs
+from pipeline.teacher_curriculum import run_curriculum
+from tests.factories import micro_teacher_file
+
+quiet = {"log": lambda *_: None}
+
+
+def _tables(markdown: str) -> list[list[str]]:
+    tables, run = [], []
+    for line in markdown.splitlines() + [""]:
+        if line.startswith("|"):
+            run.append(line)
+        elif run:
+            tables.append(run)
+            run = []
+    return tables
+
+
+@pytest.fixture
+def shipping(tiny_world_copy, roots, tmp_path):
+    ingest_frames("synthetic", splits=["train", "val"], log=lambda *_: None)
+    # as by default, the curriculum starts from the default teacher's file, which the shipping replaces
+    (tmp_path / "weights").mkdir()
+    init = micro_teacher_file(tmp_path / "weights" / "teacher.safetensors")
+    return ShipTeacherConfig(init=str(init), data=("synthetic/train",), pair_steps=2, recurrent_steps=2,
+                             joint_steps=2, joint_data=("synthetic/train",), out=str(tmp_path / "runs"),
+                             splits=("val",), other_world="tiny", other_seed=5, probe_pairs=64,
+                             name="teacher", weights_dir=str(tmp_path / "weights"), work=str(tmp_path / "work"))
+
+
+@pytest.mark.slow
+def test_ship_teacher_puts_the_curriculums_teacher_in_place_scored_beside_the_previous(shipping, roots, tmp_path):
+    with pytest.raises(ValidationError, match="stage 'pairs' is not finished"):
+        ship_teacher(shipping, **quiet)
+    run_curriculum(shipping, progress=False, **quiet)
+    runs = stage_runs(shipping)
+    assert list(runs) == ["pairs", "recurrent", "joint"]
+
+    r = ship_teacher(shipping, **quiet)
+    target = tmp_path / "weights" / "teacher.safetensors"
+    assert r["weights"] == str(target)
+    shipped, final = load_teacher(target).state_dict(), load_teacher(runs["joint"] / "teacher.safetensors").state_dict()
+    assert shipped.keys() == final.keys() and all(torch.equal(shipped[k], final[k]) for k in final)
+    curves = sorted(p.name for p in (tmp_path / "weights" / "teacher-curves").iterdir())
+    assert {"pairs-loss.csv", "pairs-val.csv", "recurrent-val.csv", "joint-loss.csv"} <= set(curves)
+
+    card = (tmp_path / "weights" / "teacher.md").read_text()
+    for stage in ("| pairs |", "| recurrent |", "| joint |"):
+        assert stage in card
+    assert "| val | previous |" in card and "| val | new |" in card  # eval-teacher, side by side
+    assert "| previous |" in card and "| new |" in card  # the motion diagnosis' rows
+    assert "world seed 5" in card
+    for table in _tables(card):  # every row as wide as its header, the separator included
+        assert len({row.count("|") for row in table}) == 1, table
+    # the other seed's val is a world of its own, not the ingested val
+    other = json.loads((tmp_path / "work" / "tiny-seed5" / "synthetic" / "val" / "_split.json").read_text())
+    ours = json.loads((roots[0] / "synthetic" / "val" / "_split.json").read_text())
+    assert other["split_hash"] != ours["split_hash"] and other["seed"] == 5
+    new_scores = json.loads(next((tmp_path / "work").glob("new-*/eval-teacher.json")).read_text())
+    assert new_scores["splits"]["val"]["frames"] > 0
+
+    assert "From the previous default teacher" in card
+    # after the swap the target (and the curriculum's init) is the new teacher; a rerun still finds the runs and
+    # scores the previous one, from its files
+    score_files = sorted((tmp_path / "work").glob("*-*/*.json"))
+    stamps = [p.stat().st_mtime_ns for p in score_files]
+    assert len(score_files) == 6  # eval-teacher, its other seed and the motion diagnosis, per teacher
+    again = ship_teacher(shipping, **quiet)
+    assert again["previous"]["splits"] == r["previous"]["splits"]
+    assert [p.stat().st_mtime_ns for p in sorted((tmp_path / "work").glob("*-*/*.json"))] == stamps
+    assert (tmp_path / "weights" / "teacher.md").read_text() == card
+
+
+def test_ship_teacher_will_not_score_the_new_teacher_as_its_own_previous(shipping, tmp_path):
+    run_curriculum(shipping, progress=False, **quiet)
+    final = stage_runs(shipping)["joint"] / "teacher.safetensors"
+    with pytest.raises(ValidationError, match="already the new teacher"):
+        ship_teacher(ShipTeacherConfig(**{**shipping.__dict__, "previous": str(final)}), **quiet)
