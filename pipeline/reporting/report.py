@@ -10,7 +10,7 @@ import itertools
 import math
 from types import MappingProxyType
 
-from fr3d_core.rollout.methods import BASELINE_IDS, CONST_VEL, COPY_LAST, FORESIGHT, FR3D, ORACLE, PRIVILEGED
+from fr3d_core.rollout.methods import BASELINE_IDS, CONST_VEL, COPY_LAST, FORESIGHT, FR3D, ORACLE, PRIVILEGED, PROMPT
 from fr3d_core.stats import paired_difference
 
 # Display labels of the students trained by variant (their ids are the variant names).
@@ -120,12 +120,16 @@ def gap_closed(df, metric: str = "abs_rel_ss", method: str | None = None) -> dic
 
 
 PAIRED_COLUMNS = ["dataset", "split", "method", "baseline", "horizon", "metric", "mean", "lo", "hi", "n", "sequences"]
-CLAIM_COLUMNS = ["dataset", "split", "method", "claim", "horizon", "mean", "lo", "hi", "n", "sequences", "holds", "resolved"]
+CLAIM_COLUMNS = ["dataset", "split", "about", "method", "claim", "horizon", "mean", "lo", "hi", "n", "sequences", "holds",
+                 "resolved"]
+# How far above the Oracle's (the teacher on the true future frames) the FR3D under test's pose ATE may lie for its
+# pose stream to count as carrying the teacher's motion (a check on the teacher, beside the paper's claims).
+ORACLE_ATE_FACTOR = 1.5
 
 
-def _compare(windows, a: dict, b: dict, level: float = 0.95) -> dict | None:
-    """:func:`fr3d_core.stats.paired_difference` of the rows selected by ``a`` minus those selected by ``b``
-    (column == value filters), paired by window (sequence, start); None where no window has both."""
+def _compare(windows, a: dict, b: dict, level: float = 0.95, scale: float = 1.0) -> dict | None:
+    """:func:`fr3d_core.stats.paired_difference` of the rows selected by ``a`` minus ``scale`` x those selected by
+    ``b`` (column == value filters), paired by window (sequence, start); None where no window has both."""
     import pandas as pd
 
     def series(sel):
@@ -134,8 +138,8 @@ def _compare(windows, a: dict, b: dict, level: float = 0.95) -> dict | None:
     j = pd.concat([series(a).rename("a"), series(b).rename("b")], axis=1, join="inner").dropna()
     if j.empty:
         return None
-    return paired_difference(j["a"].to_numpy(), j["b"].to_numpy(), j.index.get_level_values("sequence").to_numpy(),
-                             level=level)
+    return paired_difference(j["a"].to_numpy(), scale * j["b"].to_numpy(),
+                             j.index.get_level_values("sequence").to_numpy(), level=level)
 
 
 def paired_differences(windows, method: str | None = None, metric: str = "abs_rel_ss", region: str = "all",
@@ -164,11 +168,15 @@ def paired_differences(windows, method: str | None = None, metric: str = "abs_re
 
 
 def claim_checks(windows, level: float = 0.95):
-    """The paper's claims about the FR3D under test (role ``fr3d``) checked per split on the same windows, each with the interval over
-    sequences: it beats Copy Last and CUT3R-Foresight at the two longest horizons (AbsRel, scale & shift), its
-    error grows from each horizon to the next, dynamic pixels are harder than static ones (under the frame's
-    alignment), and its pose ATE beats constant-velocity extrapolation. ``holds``: the point estimate has the
-    claimed sign; ``resolved``: the interval excludes 0. Returns a DataFrame of :data:`CLAIM_COLUMNS`."""
+    """The paper's claims about the FR3D under test (role ``fr3d``) checked per split on the same windows, each with
+    the interval over sequences (``about`` "paper"): it beats Copy Last and CUT3R-Foresight at the two longest
+    horizons (AbsRel, scale & shift), its error grows from each horizon to the next, dynamic pixels are harder
+    than static ones (under the frame's alignment), and its pose ATE beats constant-velocity extrapolation. Beside
+    them what the method needs of its teacher (``about`` "teacher"), at the same horizons: the Oracle's pose ATE
+    beats constant velocity (the teacher's future poses say more than a straight line through its context),
+    CUT3R-Prompt beats Copy Last (the ray-map path forecasts), and the FR3D's ATE lies below
+    :data:`ORACLE_ATE_FACTOR` x the Oracle's. ``holds``: the point estimate has the claimed sign; ``resolved``:
+    the interval excludes 0. Returns a DataFrame of :data:`CLAIM_COLUMNS`."""
     import pandas as pd
 
     if windows.empty:
@@ -177,27 +185,35 @@ def claim_checks(windows, level: float = 0.95):
     depth = {"metric": "abs_rel_ss", "region": "all"}
     rows = []
     for (dataset, split), w in windows.groupby(["dataset", "split"], sort=False):
-        if method not in set(w["method"]):
-            continue
-        hs = _horizons(w)
-        checks = []  # (claim, horizon label, a, b, sign of the difference a - b that the claim predicts)
-        for base, name in ((COPY_LAST, "Copy Last"), (foresight, ROLE_NAMES[FORESIGHT])):
-            checks += [(f"beats {name} (AbsRel)", h, {"method": method, "horizon": h, **depth},
-                        {"method": base, "horizon": h, **depth}, -1) for h in hs[-2:] if base is not None]
-        checks += [("error grows with the horizon (AbsRel)", f"{h0} -> {h1}", {"method": method, "horizon": h1, **depth},
-                    {"method": method, "horizon": h0, **depth}, 1) for h0, h1 in itertools.pairwise(hs)]
-        checks += [("dynamic regions harder than static (AbsRel)", h, {"method": method, "horizon": h, **depth,
-                    "region": "dynamic"}, {"method": method, "horizon": h, **depth, "region": "static"}, 1)
-                   for h in hs[-2:]]
-        checks += [("pose ATE beats Const. velocity", h, {"method": method, "horizon": h, "metric": "ate"},
-                    {"method": CONST_VEL, "horizon": h, "metric": "ate"}, -1) for h in hs[-2:]]
-        for claim, h, a, b, sign in checks:
-            r = _compare(w, a, b, level)
+        hs, present = _horizons(w), set(w["method"])
+        checks = []  # (about, claim, horizon label, a, b, scale of b, sign of a - scale b that the claim predicts)
+        if method in present:
+            for base, name in ((COPY_LAST, "Copy Last"), (foresight, ROLE_NAMES[FORESIGHT])):
+                checks += [("paper", f"FR3D beats {name} (AbsRel)", h, {"method": method, "horizon": h, **depth},
+                            {"method": base, "horizon": h, **depth}, 1.0, -1) for h in hs[-2:] if base is not None]
+            checks += [("paper", "FR3D error grows with the horizon (AbsRel)", f"{h0} -> {h1}",
+                        {"method": method, "horizon": h1, **depth}, {"method": method, "horizon": h0, **depth}, 1.0, 1)
+                       for h0, h1 in itertools.pairwise(hs)]
+            checks += [("paper", "FR3D dynamic regions harder than static (AbsRel)", h,
+                        {"method": method, "horizon": h, **depth, "region": "dynamic"},
+                        {"method": method, "horizon": h, **depth, "region": "static"}, 1.0, 1) for h in hs[-2:]]
+            checks += [("paper", "FR3D pose ATE beats Const. velocity", h, {"method": method, "horizon": h, "metric": "ate"},
+                        {"method": CONST_VEL, "horizon": h, "metric": "ate"}, 1.0, -1) for h in hs[-2:]]
+            checks += [("teacher", f"FR3D pose ATE below {ORACLE_ATE_FACTOR:g}x the Oracle's", h,
+                        {"method": method, "horizon": h, "metric": "ate"}, {"method": ORACLE, "horizon": h, "metric": "ate"},
+                        ORACLE_ATE_FACTOR, -1) for h in hs[-2:]]
+        checks += [("teacher", "Oracle pose ATE beats Const. velocity", h, {"method": ORACLE, "horizon": h, "metric": "ate"},
+                    {"method": CONST_VEL, "horizon": h, "metric": "ate"}, 1.0, -1) for h in hs[-2:]]
+        checks += [("teacher", "CUT3R-Prompt beats Copy Last (AbsRel)", h, {"method": PROMPT, "horizon": h, **depth},
+                    {"method": COPY_LAST, "horizon": h, **depth}, 1.0, -1) for h in hs[-2:]]
+        for about, claim, h, a, b, scale, sign in checks:
+            r = _compare(w, a, b, level, scale)
             if r is None:
                 continue
-            rows.append({"dataset": dataset, "split": split, "method": method, "claim": f"FR3D {claim}", "horizon": h,
-                         "mean": r["mean"], "lo": r["lo"], "hi": r["hi"], "n": r["n"], "sequences": r["groups"],
-                         "holds": bool(sign * r["mean"] > 0), "resolved": bool(r["lo"] > 0 or r["hi"] < 0)})
+            rows.append({"dataset": dataset, "split": split, "about": about, "method": a["method"], "claim": claim,
+                         "horizon": h, "mean": r["mean"], "lo": r["lo"], "hi": r["hi"], "n": r["n"],
+                         "sequences": r["groups"], "holds": bool(sign * r["mean"] > 0),
+                         "resolved": bool(r["lo"] > 0 or r["hi"] < 0)})
     return pd.DataFrame(rows, columns=CLAIM_COLUMNS)
 
 
@@ -339,13 +355,21 @@ def _comparisons(d, paired, claims) -> list[str]:
                   ("Negative = lower error than that method. The interval comes from resampling whole sequences "
                   "(their windows are correlated); **bold** where it lies entirely below 0, i.e. where this split "
                   "resolves the win."), "", paired_table(paired, hs, labels), ""]
-    if claims is not None and not claims.empty:
-        method = claims["method"].iloc[0]
+    paper = claims[claims["about"] == "paper"] if claims is not None and not claims.empty else None
+    teacher = claims[claims["about"] == "teacher"] if claims is not None and not claims.empty else None
+    if paper is not None and not paper.empty:
+        method = paper["method"].iloc[0]
         lines += [f"### The paper's claims checked on this split (FR3D = {labels.get(method, method)})", "",
                   ("Difference = the claim's left side minus its right side on the same windows (e.g. FR3D minus "
                   "Copy Last, the error at the later minus the earlier horizon, dynamic minus static), with the "
                   "95 % interval from resampling whole sequences. Holds: the difference has the claimed sign; "
-                  "resolved: the interval excludes 0."), "", claims_table(claims), ""]
+                  "resolved: the interval excludes 0."), "", claims_table(paper), ""]
+    if teacher is not None and not teacher.empty:
+        lines += ["### What the method needs of its teacher, checked on this split", "",
+                  ("The Oracle is the teacher run on the true future frames: its future poses should beat a straight "
+                  "line through the context; CUT3R-Prompt queries the teacher's state with the future ray maps; the "
+                  f"FR3D under test should carry the teacher's motion (ATE minus {ORACLE_ATE_FACTOR:g} x the "
+                  "Oracle's). Same differences and intervals as above."), "", claims_table(teacher), ""]
     return lines
 
 

@@ -23,7 +23,8 @@ Outputs under ``<out>`` (default ``$FR3D_CACHE/results/rollouts/<tag>``): ``resu
 ``results.csv`` (dataset, split, method, label, role, horizon, seconds, steps, region, metric, value, n),
 ``windows.parquet`` (per-window values), ``paired.csv`` (the FR3D under test minus every other method on the
 same windows, with a 95 % interval over sequences: :func:`pipeline.reporting.report.paired_differences`),
-``claims.csv`` (the paper's claims checked with the same intervals: :func:`pipeline.reporting.report.claim_checks`),
+``claims.csv`` (the paper's claims, and what the method needs of its teacher, checked with the same intervals:
+:func:`pipeline.reporting.report.claim_checks`),
 ``report.md`` and PNG pictures.
 """
 

@@ -80,7 +80,9 @@ def test_report_tables_and_pictures_on_a_tiny_run(trained, tmp_path):
         assert heading in text
     assert "| FR3D (A6) |" in text and "FR3D (A6) minus each method" in text and "claims checked" in text
     claims = pd.read_csv(r["claims"])
-    assert "FR3D error grows with the horizon (AbsRel)" in set(claims["claim"]) and set(claims["method"]) == {"A6"}
+    assert "FR3D error grows with the horizon (AbsRel)" in set(claims["claim"])
+    assert set(claims.loc[claims["about"] == "paper", "method"]) == {"A6"}
+    assert "What the method needs of its teacher" in text and "| Oracle pose ATE beats Const. velocity |" in text
     # paired.csv: FR3D minus each method on the same windows = the difference of the two rows of results
     paired = pd.read_csv(r["paired"])
     assert set(paired["baseline"]) == {"oracle", "copy-last", "cut3r-prompt", "ego-warp-gt", "ego-warp-cv"}
@@ -144,8 +146,11 @@ def test_claim_checks_by_hand():
                 add(seq, start, "A6", h, "abs_rel_ss", 0.4 + off, region="dynamic")
                 add(seq, start, "A6", h, "ate", 2.0)
                 add(seq, start, "const-velocity", h, "ate", 1.0)  # constant velocity is 1 m better
-    c = claim_checks(pd.DataFrame(rows)).set_index(["claim", "horizon"])
-    assert len(c) == 2 + 2 + 1 + 2 + 2
+                add(seq, start, "oracle", h, "ate", 1.6)  # ... than the teacher too; FR3D within 1.5x the Oracle's
+                add(seq, start, "cut3r-prompt", h, "abs_rel_ss", 0.35 + off + grow)  # 0.05 worse than Copy Last
+    checks = claim_checks(pd.DataFrame(rows))
+    assert checks.groupby("about").size().to_dict() == {"paper": 2 + 2 + 1 + 2 + 2, "teacher": 2 + 2 + 2}
+    c = checks.set_index(["claim", "horizon"])
     cl = c.loc[("FR3D beats Copy Last (AbsRel)", "2s")]
     assert cl["mean"] == pytest.approx(-0.1) and cl["holds"] and cl["resolved"] and cl["sequences"] == 2
     tie = c.loc[("FR3D beats CUT3R-Foresight (AbsRel)", "1s")]
@@ -159,6 +164,15 @@ def test_claim_checks_by_hand():
     assert ate["mean"] == pytest.approx(1.0) and not ate["holds"] and ate["resolved"]
     text = claims_table(claim_checks(pd.DataFrame(rows)))
     assert "| FR3D pose ATE beats Const. velocity | 2s | +1.000 [+1.000, +1.000] | **no** | yes |" in text
+    within = c.loc[("FR3D pose ATE below 1.5x the Oracle's", "2s")]  # 2.0 - 1.5 x 1.6
+    assert within["mean"] == pytest.approx(-0.4) and within["holds"] and within["resolved"] and within["method"] == "A6"
+    oracle = c.loc[("Oracle pose ATE beats Const. velocity", "1s")]
+    assert oracle["mean"] == pytest.approx(0.6) and not oracle["holds"] and oracle["method"] == "oracle"
+    prompt = c.loc[("CUT3R-Prompt beats Copy Last (AbsRel)", "2s")]
+    assert prompt["mean"] == pytest.approx(0.05) and not prompt["holds"] and prompt["resolved"]
+    # without the FR3D under test, only the teacher's checks
+    bare = claim_checks(pd.DataFrame([r for r in rows if r["method"] not in ("A6", "A2")]))
+    assert set(bare["about"]) == {"teacher"} and len(bare) == 4
 
 
 def test_corrupting_future_images_leaves_forecasts_unchanged(trained_own, tmp_path):
@@ -248,7 +262,9 @@ def test_any_student_name_gets_the_same_paired_and_claims_tables(trained, tmp_pa
         r = evaluate_rollouts(_cfg(weights, student, tmp_path / name, name=name, pictures=False, runtime=False),
                               log=lambda *_: None)
         paired, claims = pd.read_csv(r["paired"]), pd.read_csv(r["claims"])
-        assert not paired.empty and not claims.empty and set(paired["method"]) == set(claims["method"]) == {name}
+        paper = claims[claims["about"] == "paper"]
+        assert not paired.empty and not paper.empty and set(paired["method"]) == set(paper["method"]) == {name}
+        assert set(claims["method"]) == {name, "oracle", "cut3r-prompt"}  # the teacher's checks are about those too
         assert f"| {name} |" in open(r["report"]).read()
         tables[name] = (paired.drop(columns="method"), claims.drop(columns="method"))
     for a, b in zip(tables["FR3D"], tables["mine"]):
