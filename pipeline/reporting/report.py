@@ -127,7 +127,7 @@ CLAIM_COLUMNS = ["dataset", "split", "about", "method", "claim", "horizon", "mea
 ORACLE_ATE_FACTOR = 1.5
 
 
-def _compare(windows, a: dict, b: dict, level: float = 0.95, scale: float = 1.0) -> dict | None:
+def compare_windows(windows, a: dict, b: dict, level: float = 0.95, scale: float = 1.0) -> dict | None:
     """:func:`fr3d_core.stats.paired_difference` of the rows selected by ``a`` minus ``scale`` x those selected by
     ``b`` (column == value filters), paired by window (sequence, start); None where no window has both."""
     import pandas as pd
@@ -159,7 +159,7 @@ def paired_differences(windows, method: str | None = None, metric: str = "abs_re
         if method not in set(d["method"]):
             continue
         for base in method_order(d["method"].unique()):
-            r = None if base == method else _compare(d, {"method": method}, {"method": base}, level)
+            r = None if base == method else compare_windows(d, {"method": method}, {"method": base}, level)
             if r is not None:
                 rows.append({"dataset": dataset, "split": split, "method": method, "baseline": base,
                              "horizon": horizon, "metric": metric, "mean": r["mean"], "lo": r["lo"], "hi": r["hi"],
@@ -207,7 +207,7 @@ def claim_checks(windows, level: float = 0.95):
         checks += [("teacher", "CUT3R-Prompt beats Copy Last (AbsRel)", h, {"method": PROMPT, "horizon": h, **depth},
                     {"method": COPY_LAST, "horizon": h, **depth}, 1.0, -1) for h in hs[-2:]]
         for about, claim, h, a, b, scale, sign in checks:
-            r = _compare(w, a, b, level, scale)
+            r = compare_windows(w, a, b, level, scale)
             if r is None:
                 continue
             rows.append({"dataset": dataset, "split": split, "about": about, "method": a["method"], "claim": claim,
@@ -536,8 +536,8 @@ def render_zeroshot_report(cells, paired, skipped: list[str], reports: dict, com
     return "\n".join(lines)
 
 
-__all__ = ["CLAIM_COLUMNS", "PAIRED_COLUMNS", "STUDENT_LABELS", "claim_checks", "claims_table", "gap_closed",
-           "headline", "labels_of", "method_order", "paired_differences", "paired_table", "render_report",
+__all__ = ["CLAIM_COLUMNS", "PAIRED_COLUMNS", "STUDENT_LABELS", "claim_checks", "claims_table", "compare_windows",
+           "gap_closed", "headline", "labels_of", "method_order", "paired_differences", "paired_table", "render_report",
            "render_zeroshot_report", "role_id", "student_label", "table", "zeroshot_cells", "zeroshot_table"]
 
 

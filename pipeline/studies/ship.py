@@ -6,6 +6,9 @@ stores): A2 and A6 with the ``ship`` schedule on the full world's training seque
 in its header) is copied to ``weights/fr3d-tiny-<variant>-full.safetensors``; then the evaluation scores them
 next to the demo's students, and each card gets the command, data, schedule, seed, wall time on this
 machine and the scores (AbsRel scale & shift, and the share of the Copy-Last-to-Oracle gap it closes).
+The same recipe is trained with ``replicate_seeds`` too (not shipped; ids ``A2-seed1``, ``A6-seed1``) and scored
+in the same evaluation, so the A6 card reports FR3D minus CUT3R-Foresight per training seed with its interval over
+sequences (``seeds.csv`` in the evaluation's folder), beside the gap each closes and the paper's.
 Training runs are resumable and finished ones are skipped, so a rerun only redoes what is missing.
 """
 
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +43,9 @@ class ShipConfig:
     extra_strides: tuple[int, ...] = ()
     # students trained at the same time, one process each (pipeline.training.concurrent_training); 1: one after another
     at_once: int = 2
+    # the same recipe trained with these seeds too (not shipped; ids <variant>-seed<S>), scored beside the shipped
+    # pair: FR3D minus CUT3R-Foresight per seed, in the A6 card
+    replicate_seeds: tuple[int, ...] = (1,)
 
 
 def _training_fields(variant: str, rollout_loss: str, extra_strides: tuple[int, ...]) -> dict:
@@ -83,6 +90,91 @@ def gap_rows(results, method: str) -> list[dict]:
     return out
 
 
+# The paper's Waymo ablation at 224 px (Table "ablation_waymo": A0 Oracle, A1 Copy Last, A2 CUT3R-Foresight, A6 FR3D),
+# AbsRel at 1.0 and 2.0 s: the gap its FR3D and its CUT3R-Foresight close, beside ours.
+PAPER_ABSREL = {"1s": {"oracle": 0.136, "copy-last": 0.189, "foresight": 0.158, "fr3d": 0.142},
+                "2s": {"oracle": 0.132, "copy-last": 0.210, "foresight": 0.183, "fr3d": 0.158}}
+
+
+def _gap(v: dict) -> tuple[float, float]:
+    """The share of the Copy-Last-to-Oracle gap FR3D and CUT3R-Foresight close, from their AbsRel."""
+    span = v["copy-last"] - v["oracle"]
+    return tuple((v["copy-last"] - v[m]) / span if span else np.nan for m in ("fr3d", "foresight"))
+
+
+def replicate_id(variant: str, seed: int) -> str:
+    return f"{variant}-seed{seed}"
+
+
+def seed_rows(windows, pairs: dict[int, tuple[str, str]], level: float = 0.95) -> list[dict]:
+    """Per seed (``pairs``: seed -> (FR3D id, CUT3R-Foresight id)), split and the two longest horizons: FR3D minus
+    CUT3R-Foresight in AbsRel (scale & shift, whole frame) on the same windows with its interval over sequences, and
+    the gap each closes (means over the windows), beside the paper's where the horizon is one of its two."""
+    from pipeline.reporting.report import _horizons, compare_windows
+
+    depth = {"metric": "abs_rel_ss", "region": "all"}
+    out = []
+    for (_, split), w in windows.groupby(["dataset", "split"], sort=False):
+        for h in _horizons(w)[-2:]:
+            for seed, (fr3d, foresight) in pairs.items():
+                r = compare_windows(w, {"method": fr3d, "horizon": h, **depth}, {"method": foresight, "horizon": h, **depth},
+                                    level)
+                if r is None:
+                    continue
+                d = w[(w["horizon"] == h) & (w["metric"] == depth["metric"]) & (w["region"] == "all")]
+                v = d.groupby("method")["value"].mean()
+                closed = _gap({"oracle": v["oracle"], "copy-last": v["copy-last"], "fr3d": v[fr3d],
+                               "foresight": v[foresight]})
+                paper = PAPER_ABSREL.get(h)
+                out.append({"split": split, "horizon": h, "seed": seed, "mean": r["mean"], "lo": r["lo"], "hi": r["hi"],
+                            "sequences": r["groups"], "fr3d_closed": closed[0], "foresight_closed": closed[1],
+                            "paper_diff": paper["fr3d"] - paper["foresight"] if paper else np.nan,
+                            "paper_fr3d_closed": _gap(paper)[0] if paper else np.nan,
+                            "paper_foresight_closed": _gap(paper)[1] if paper else np.nan})
+    return out
+
+
+def seeds_section(rows: list[dict]) -> list[str]:
+    """The card's table of :func:`seed_rows`."""
+    from pipeline.reporting.report import _interval
+
+    if not rows:
+        return []
+    seeds = sorted({r["seed"] for r in rows})
+
+    def fmt(v):
+        return "-" if v is None or np.isnan(v) else f"{v:.2f}"
+
+    lines = ["FR3D minus CUT3R-Foresight, AbsRel (scale & shift) on the same windows, with the 95 % interval over "
+             "sequences, per training seed of the pair (seed "
+             f"{seeds[0]} is the shipped one); gap closed = (Copy Last - method) / (Copy Last - Oracle), FR3D / "
+             "CUT3R-Foresight; the paper's from its Waymo ablation at 224 px (A6 / A2):", "",
+             "| split | horizon | " + " | ".join(f"seed {s}: FR3D - Foresight | seed {s}: gap closed" for s in seeds)
+             + " | paper: FR3D - Foresight | paper: gap closed |",
+             "|---|---|" + "---|---|" * len(seeds) + "---|---|"]
+    for (split, h), group in _groups(rows):
+        by = {r["seed"]: r for r in group}
+        cells = []
+        for s in seeds:
+            r = by.get(s)
+            diff = _interval(r["mean"], r["lo"], r["hi"]) if r else "-"
+            bold = r is not None and (r["lo"] > 0 or r["hi"] < 0)
+            cells += [f"**{diff}**" if bold else diff,
+                      f"{fmt(r['fr3d_closed'])} / {fmt(r['foresight_closed'])}" if r else "-"]
+        p = group[0]
+        paper = ("-", "-") if np.isnan(p["paper_diff"]) else (
+            f"{p['paper_diff']:+.3f}", f"{fmt(p['paper_fr3d_closed'])} / {fmt(p['paper_foresight_closed'])}")
+        lines.append(f"| {split} | {h} | " + " | ".join(cells) + f" | {paper[0]} | {paper[1]} |")
+    return lines + ["", "**Bold**: the interval excludes 0 (this split resolves the difference)."]
+
+
+def _groups(rows: list[dict]):
+    seen: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        seen.setdefault((r["split"], r["horizon"]), []).append(r)
+    return seen.items()
+
+
 def token_fall(run: Path) -> str | None:
     """The training token loss on fixed windows at the first and last point of the run's learning curve."""
     import pandas as pd
@@ -102,8 +194,8 @@ def token_fall(run: Path) -> str | None:
             f"`{csv.with_suffix('.png').name}` in the run folder (`fr3d diagnose curve --run RUN`).")
 
 
-def card_text(sid: str, weights: Path, run: Path, seed: int, results) -> str:
-    """The card of one shipped student."""
+def card_text(sid: str, weights: Path, run: Path, seed: int, results, extra: Sequence[str] = ()) -> str:
+    """The card of one shipped student (``extra``: lines appended, e.g. :func:`seeds_section`)."""
     from fr3d_core.student.checkpoint import load_student
     from pipeline.infra.machine import machine_description
     from pipeline.reporting.report import student_label
@@ -140,39 +232,58 @@ def card_text(sid: str, weights: Path, run: Path, seed: int, results) -> str:
     fall = token_fall(run)
     if fall:
         lines += ["", fall]
+    if extra:
+        lines += ["", *extra]
     return "\n".join(lines) + "\n"
 
 
 def ship_students(cfg: ShipConfig, log=print) -> dict:
-    """Train (or find) the shipped students, copy them into ``weights/``, evaluate them beside the demo's
-    students and write their cards. Returns the weights and the evaluation's report."""
+    """Train (or find) the shipped students and their seed replicates, copy the shipped ones into ``weights/``,
+    evaluate them beside the demo's students and write their cards. Returns the weights and the evaluation's
+    report."""
     import pandas as pd
 
-    from pipeline.stages.evaluate import EvalConfig, run_evaluation
+    from pipeline.stages.evaluate import EvalConfig, run_evaluation, shipped_for
     from pipeline.studies.learning_curve import learning_curve
     from pipeline.studies.diagnose import DiagnoseConfig
     from pipeline.stages.train_student import train_configs
+    from pipeline.training.student_runs import trained_students
 
     for v in cfg.variants:
         if f"{v}-shipped" not in paths.SHIPPED_STUDENTS:
             raise ValueError(f"no shipped student of variant {v}; shipped: {', '.join(paths.SHIPPED_STUDENTS)}")
-    tcfgs = [ship_config(v, cfg.seed, cfg.rollout_loss, cfg.extra_strides) for v in cfg.variants]
+    replicates = [(v, s) for s in cfg.replicate_seeds if s != cfg.seed for v in cfg.variants]
+    tcfgs = [ship_config(v, s, cfg.rollout_loss, cfg.extra_strides)
+             for v, s in [(v, cfg.seed) for v in cfg.variants] + replicates]
+    done = [Path(r["weights"]) for r in train_configs(tcfgs, at_once=cfg.at_once, progress=False, log=log)]
     shipped = {}
-    for v, r in zip(cfg.variants, train_configs(tcfgs, at_once=cfg.at_once, progress=False, log=log)):
-        done = Path(r["weights"])
+    for v, weights in zip(cfg.variants, done):
         sid = f"{v}-shipped"
         target = paths.WEIGHTS_DIR / paths.SHIPPED_STUDENTS[sid]
         with atomic_path(target) as tmp:
-            shutil.copyfile(done, tmp)
-        shipped[sid] = (target, done.parent)
-        if not (done.parent / "curve-val.csv").exists():
-            curve = learning_curve(DiagnoseConfig(run=str(done.parent)), log)
-            with atomic_path(done.parent / "curve-val.csv") as tmp:
+            shutil.copyfile(weights, tmp)
+        shipped[sid] = (target, weights.parent)
+        if not (weights.parent / "curve-val.csv").exists():
+            curve = learning_curve(DiagnoseConfig(run=str(weights.parent)), log)
+            with atomic_path(weights.parent / "curve-val.csv") as tmp:
                 curve.to_csv(tmp, index=False)
         log(f"{sid}: {target}")
-    r = run_evaluation(EvalConfig(splits=tuple(cfg.splits), tag="shipped", runtime=False), log=log)
+    replicate = {replicate_id(v, s): str(w) for (v, s), w in zip(replicates, done[len(cfg.variants):])}
+    # the evaluation's own choice of students (the shipped pair first, then the demo's), and the replicates
+    students = {**shipped_for(None), **trained_students("demo"), **replicate}
+    roles = {"fr3d": "A6-shipped", "foresight": "A2-shipped"} if {"A2", "A6"} <= set(cfg.variants) else {}
+    r = run_evaluation(EvalConfig(splits=tuple(cfg.splits), tag="shipped", runtime=False, students=students, **roles),
+                       log=log)
     results = pd.read_parquet(r["results"])
+    seeds = []
+    if roles:
+        pairs = {cfg.seed: ("A6-shipped", "A2-shipped"),
+                 **{s: (replicate_id("A6", s), replicate_id("A2", s)) for s in cfg.replicate_seeds if s != cfg.seed}}
+        seeds = seed_rows(pd.read_parquet(Path(r["out"]) / "windows.parquet"), pairs)
+        with atomic_path(Path(r["out"]) / "seeds.csv") as tmp:
+            pd.DataFrame(seeds).to_csv(tmp, index=False)
     for sid, (target, run) in shipped.items():
+        extra = seeds_section(seeds) if sid == "A6-shipped" else []
         with atomic_path(target.with_suffix(".md")) as tmp:
-            tmp.write_text(card_text(sid, target, run, cfg.seed, results))
-    return {"weights": {k: str(t) for k, (t, _) in shipped.items()}, "report": r["report"]}
+            tmp.write_text(card_text(sid, target, run, cfg.seed, results, extra))
+    return {"weights": {k: str(t) for k, (t, _) in shipped.items()}, "report": r["report"], "seeds": seeds}
