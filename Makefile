@@ -14,7 +14,7 @@ export PREFECT_SERVER_UI_ENABLED := false
 export PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW := ignore
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 90
 
-.PHONY: venv demo test smoke lint bench lock render ingest train train-long teacher-data teacher-pairs teacher-curriculum eval eval-zeroshot reproduce clean-cache serve serve-stop
+.PHONY: venv demo test smoke lint bench lock render ingest train train-long teacher-data teacher-pairs teacher-curriculum ship-teacher eval eval-zeroshot reproduce clean-cache serve serve-stop
 
 # The torch that CI tests; pyproject.toml allows a range (a user's own CUDA build), the lock pins this one.
 TORCH     := 2.13.0
@@ -75,6 +75,10 @@ teacher-pairs: teacher-data
 
 teacher-curriculum: teacher-data
 	$(FR3D) train-teacher-curriculum --no-progress
+
+# After the curriculum: its teacher becomes weights/cut3r-tiny-synthetic.safetensors (card, curves, old and new scores).
+ship-teacher: $(STAMP)
+	$(FR3D) ship-teacher
 
 eval: $(STAMP)
 	$(FR3D) evaluate --splits val --tag val

@@ -187,7 +187,11 @@ def card_text(cfg: ShipTeacherConfig, target: Path, runs: dict[str, Path], old: 
         "The model config is in the file's safetensors metadata (`fr3d teacher inspect`).", "",
         "## How it was made", "", "```bash",
         "FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache make teacher-curriculum   # resumable: rerun after a stop",
-        "FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache .venv/bin/fr3d ship-teacher   # this card", "```", "",
+        "FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache make ship-teacher   # this card", "```", "",
+        "Once this file is in place, the curriculum's default init is this teacher itself; to make it again, start "
+        "from the previous one (the file as it was before the commit that brought this one: `git log -- "
+        f"weights/{target.name}`), e.g. `git show <that commit>^:weights/{target.name} > previous.safetensors` and "
+        "`fr3d train-teacher-curriculum --init previous.safetensors`.", "",
         f"From {start} (its encoder, frozen throughout), seed {cfg.seed}, on {machine_description()['summary']}:", "",
         "| stage | run folder | steps x batch | windows | lr | data | wall time | last val scores |",
         "|---|---|---|---|---|---|---|---|"]
