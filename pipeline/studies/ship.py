@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 
@@ -92,11 +93,12 @@ def gap_rows(results, method: str) -> list[dict]:
 
 # The paper's Waymo ablation at 224 px (Table "ablation_waymo": A0 Oracle, A1 Copy Last, A2 CUT3R-Foresight, A6 FR3D),
 # AbsRel at 1.0 and 2.0 s: the gap its FR3D and its CUT3R-Foresight close, beside ours.
-PAPER_ABSREL = {"1s": {"oracle": 0.136, "copy-last": 0.189, "foresight": 0.158, "fr3d": 0.142},
-                "2s": {"oracle": 0.132, "copy-last": 0.210, "foresight": 0.183, "fr3d": 0.158}}
+PAPER_ABSREL = MappingProxyType({
+    "1s": MappingProxyType({"oracle": 0.136, "copy-last": 0.189, "foresight": 0.158, "fr3d": 0.142}),
+    "2s": MappingProxyType({"oracle": 0.132, "copy-last": 0.210, "foresight": 0.183, "fr3d": 0.158})})
 
 
-def _gap(v: dict) -> tuple[float, float]:
+def _gap(v: Mapping[str, float]) -> tuple[float, float]:
     """The share of the Copy-Last-to-Oracle gap FR3D and CUT3R-Foresight close, from their AbsRel."""
     span = v["copy-last"] - v["oracle"]
     return tuple((v["copy-last"] - v[m]) / span if span else np.nan for m in ("fr3d", "foresight"))
