@@ -29,7 +29,7 @@ class CurriculumConfig:
 
     init: str = PairStageConfig.init  # teacher whose encoder is kept and whose decoders start stage 1
     data: tuple[str, ...] = MOTION_DATA  # stages 1 and 2's ingested dataset/split manifests
-    val: str = PairStageConfig.val  # stages 1 and 2's val split
+    val: str = PairStageConfig.val  # the split every stage scores at its checkpoints
     pair_steps: int = PairStageConfig.steps  # stage 1 steps (64 pairs each)
     recurrent_steps: int = 8000  # stage 2 steps (160 frames each)
     joint_steps: int = 1500  # stage 3 steps (40 frames each)
@@ -50,7 +50,7 @@ class CurriculumConfig:
     def joint(self, init: str) -> TeacherTrainConfig:
         return TeacherTrainConfig(
             init=init, data=self.joint_data, steps=self.joint_steps, frames_per_step=40, window_lengths=(8, 16, 40),
-            lr=2e-4, warmup_steps=50, freeze_encoder=True, prompt_views=2, seed=self.seed, checkpoint_every=50,
+            lr=2e-4, warmup_steps=50, freeze_encoder=True, prompt_views=2, seed=self.seed, checkpoint_every=50, val=self.val,
             threads=self.threads, device=self.device,
             out=str((Path(self.out) if self.out else paths.artefact("teacher-motion-runs")) / "joint"),
             # the frame-to-frame terms keep what stages 1-2 taught while the pointmap heads adapt to the decoders

@@ -48,7 +48,9 @@ from pipeline.infra.devices import autocast, resolve_device
 from pipeline.data.frames import load_sequences, prepare_for_teacher
 from pipeline.data.manifests import dataset_root_of, load_manifest, manifest_fingerprint
 from pipeline.infra.locks import hold_lock
-from pipeline.training.training_run import MetricsSpec, TrainingLoop, configure_torch, resume_checkpoint, seed_rngs
+from pipeline.reporting.teacher_quality import score_split
+from pipeline.training.training_run import MetricsLog, MetricsSpec, TrainingLoop, configure_torch, plot_loss, \
+    resume_checkpoint, seed_rngs
 
 
 @dataclass
@@ -92,6 +94,10 @@ class TeacherTrainConfig:
     # keep the image encoder's weights (as CUT3R trains, freeze='encoder'): the motion curriculum's earlier stages
     # trained on its cached tokens, and the stores' encoder channels stay the init's
     freeze_encoder: bool = False
+    # dataset/split scored at the start and at every checkpoint (val.csv, progress.png beside loss.csv): depth
+    # AbsRel and delta1 (scale & shift), step-length correlation, motion ratio before / from frame 16, ATE;
+    # None: not scored. It decides nothing of the weights, so it is not in the run's key.
+    val: str | None = None
 
     def __post_init__(self):
         if self.ray_path_only and not (self.init and self.prompt_views > 0):
@@ -107,7 +113,7 @@ class TeacherTrainConfig:
 
 
 # Where a run goes, how it is logged and where it runs: not what it computes, so not part of the key.
-UNKEYED = ("out", "log_every", "checkpoint_every", "keep_checkpoints", "threads", "device")
+UNKEYED = ("out", "log_every", "checkpoint_every", "keep_checkpoints", "threads", "device", "val")
 
 
 def run_key(cfg: TeacherTrainConfig) -> str:
@@ -292,10 +298,37 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
             seqs = []
         else:
             seqs = load_training_sequences(cfg.data, model.config.long_side, log)
+        score = _val_scorer(cfg, run, model, device, int(state.get("step", 0)), log) if cfg.val and seqs else None
         loop = TrainingLoop(cfg, run, model, opt, make_batch=lambda step: [make_batch(seqs, cfg, step)],
                             micro_loss=lambda batch: batch_loss(model, batch, cfg, device),
-                            write_model=lambda p: save_teacher(model, p), metrics=METRICS)
+                            write_model=lambda p: save_teacher(model, p), metrics=METRICS, on_checkpoint=score)
         return loop.train(state, run / "teacher.safetensors", progress, log)
+
+
+VAL_FIELDS = ("step", "abs_rel_ss", "delta1_ss", "step_corr", "ratio_early", "ratio_late", "ate")
+
+
+def _val_scorer(cfg: TeacherTrainConfig, run: Path, model: Teacher, device: torch.device, start: int, log):
+    """``score(step)``: ``cfg.val`` scored as ``fr3d eval-teacher`` scores it, a row of ``val.csv``, and the
+    picture of the loss beside it; the start is scored now unless val.csv has it (a resumed run)."""
+    dataset, split = cfg.val.split("/", 1)
+    val_log = MetricsLog(run / "val.csv", VAL_FIELDS, start)
+
+    def score(step: int) -> None:
+        r, _ = score_split(model, dataset, split, device)
+        ratio = r["motion_ratio"]
+        row = {"step": step, "abs_rel_ss": r["depth"]["scale_shift"]["abs_rel"],
+               "delta1_ss": r["depth"]["scale_shift"]["delta1"], "step_corr": r["motion_corr"],
+               "ratio_early": ratio["early"], "ratio_late": ratio["late"], "ate": r["pose"]["ate"]}
+        val_log.append({k: (f"{v:.4f}" if isinstance(v, float) else "" if v is None else v) for k, v in row.items()})
+        log(f"val at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()
+                                                if k != "step" and v is not None))
+        plot_loss(run / "loss.csv", run / "progress.png", METRICS.plot, METRICS.title, val_csv=run / "val.csv",
+                  val_keys=VAL_FIELDS[1:-1])
+
+    if not any(int(r["step"]) == start for r in MetricsLog.read(run / "val.csv")):
+        score(start)
+    return score
 
 
 def config_from_json(path: str | Path) -> TeacherTrainConfig:

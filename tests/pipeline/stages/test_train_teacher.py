@@ -328,3 +328,26 @@ def test_ray_path_settings_are_checked_and_keyed_only_when_used(ingested, tmp_pa
     base = _cfg(tmp_path)
     assert tt.run_key(_cfg(tmp_path, prompt_weight=3.0)) == tt.run_key(base)  # unused: the old key
     assert tt.run_key(_cfg(tmp_path, prompt_views=2)) != tt.run_key(base)
+
+
+def test_a_run_scores_its_val_split_at_the_start_and_every_checkpoint_without_changing_its_weights(
+        ingested, tmp_path, monkeypatch):
+    plain = tt.train_teacher(_cfg(tmp_path / "plain"), **quiet)
+    scored = tt.train_teacher(_cfg(tmp_path / "scored", val="synthetic/val"), **quiet)
+    assert Path(scored["run"]).name == Path(plain["run"]).name  # the split scored is not in the run's key
+    assert _same_weights(plain["weights"], scored["weights"]) and _losses(plain["run"]) == _losses(scored["run"])
+    rows = MetricsLog.read(Path(scored["run"]) / "val.csv")
+    assert [r["step"] for r in rows] == ["0", "2", "4"]
+    assert all(0 < float(r["abs_rel_ss"]) < 1 and 0 <= float(r["delta1_ss"]) <= 1 for r in rows)
+    assert float(rows[-1]["ate"]) >= 0 and rows[-1]["ratio_late"] == ""  # 12-frame sequences: no step from frame 16
+    assert Path(scored["run"], "progress.png").stat().st_size > 1000
+
+    # stopped at step 3 (a checkpoint, scored) and resumed: the rows of an uninterrupted run, plus step 3's
+    restore = _stop_at(monkeypatch, 3)
+    with pytest.raises(Interrupted):
+        tt.train_teacher(_cfg(tmp_path / "stopped", val="synthetic/val"), **quiet)
+    restore()
+    resumed = tt.train_teacher(_cfg(tmp_path / "stopped", val="synthetic/val"), **quiet)
+    again = MetricsLog.read(Path(resumed["run"]) / "val.csv")
+    assert [r["step"] for r in again] == ["0", "2", "3", "4"]
+    assert [again[i] for i in (0, 1, 3)] == rows and _same_weights(resumed["weights"], scored["weights"])
