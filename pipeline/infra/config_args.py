@@ -21,7 +21,15 @@ _MISSING = dataclasses.MISSING
 
 
 def field_help(cls) -> dict[str, str]:
-    """Field name -> the comment beside it (or the comment lines just above it) in ``cls``'s source."""
+    """Field name -> the comment beside it (or the comment lines just above it) in the source of ``cls`` or, for a
+    field it inherits, of the dataclass it comes from."""
+    out: dict[str, str] = {}
+    for base in reversed([b for b in cls.__mro__ if dataclasses.is_dataclass(b)]):
+        out.update(_own_field_help(base))
+    return out
+
+
+def _own_field_help(cls) -> dict[str, str]:
     try:
         source = inspect.getsource(cls)
     except (OSError, TypeError):
