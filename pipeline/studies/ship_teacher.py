@@ -137,7 +137,6 @@ def _stage_rows(runs: dict[str, Path]) -> list[dict]:
     rows = []
     for stage, run in runs.items():
         c = read_json(run / "config.json")
-        c = c.get("config", c)
         loss = MetricsLog.read(run / "loss.csv")
         val = MetricsLog.read(run / "val.csv")
         batch = (f"{c['pairs_per_step']} pairs" if stage == "pairs" else f"{c['frames_per_step']} frames")
