@@ -69,7 +69,7 @@ def _value(df, **sel):
     return float(q["value"].iloc[0]) if len(q) else float("nan")
 
 
-def _horizons(df) -> list[str]:
+def horizons_of(df) -> list[str]:
     h = df[df["steps"] > 0][["horizon", "steps"]].drop_duplicates().sort_values("steps")
     return h["horizon"].tolist()
 
@@ -78,7 +78,7 @@ def table(df, metrics: list[tuple[str, str]], region: str = "all", methods=None,
           bold_best: bool = True, keep=()) -> str:
     """Rows = methods, column groups = horizons, columns = (metric, label). Lower is better except delta.
     A method without any value is left out, but those in ``keep`` (diverged ones: shown, not hidden)."""
-    horizons = horizons or _horizons(df)
+    horizons = horizons or horizons_of(df)
     methods = methods or method_order(df["method"].unique())
     label = labels_of(df)
     head = "| Method | " + " | ".join(f"{label} @{h}" for h in horizons for _, label in metrics) + " |"
@@ -112,11 +112,13 @@ def gap_closed(df, metric: str = "abs_rel_ss", method: str | None = None) -> dic
     """Fraction of the Copy-Last-to-Oracle gap a method (default: the FR3D under test) closes per horizon:
     (CL - m) / (CL - Oracle)."""
     method = method or role_id(df, FR3D)
-    out = {}
-    for h in _horizons(df):
-        cl, orc, m = (_value(df, method=x, horizon=h, metric=metric, region="all") for x in (COPY_LAST, ORACLE, method))
-        out[h] = (cl - m) / (cl - orc) if abs(cl - orc) > 1e-9 else float("nan")
-    return out
+    return {h: gap_share(*(_value(df, method=x, horizon=h, metric=metric, region="all")
+                           for x in (COPY_LAST, ORACLE, method))) for h in horizons_of(df)}
+
+
+def gap_share(copy_last: float, oracle: float, value: float) -> float:
+    """(Copy Last - value) / (Copy Last - Oracle): the share of the gap a method closes; NaN where there is none."""
+    return (copy_last - value) / (copy_last - oracle) if abs(copy_last - oracle) > 1e-9 else float("nan")
 
 
 PAIRED_COLUMNS = ["dataset", "split", "method", "baseline", "horizon", "metric", "mean", "lo", "hi", "n", "sequences"]
@@ -185,7 +187,7 @@ def claim_checks(windows, level: float = 0.95):
     depth = {"metric": "abs_rel_ss", "region": "all"}
     rows = []
     for (dataset, split), w in windows.groupby(["dataset", "split"], sort=False):
-        hs, present = _horizons(w), set(w["method"])
+        hs, present = horizons_of(w), set(w["method"])
         checks = []  # (about, claim, horizon label, a, b, scale of b, sign of a - scale b that the claim predicts)
         if method in present:
             for base, name in ((COPY_LAST, "Copy Last"), (foresight, ROLE_NAMES[FORESIGHT])):
@@ -217,14 +219,14 @@ def claim_checks(windows, level: float = 0.95):
     return pd.DataFrame(rows, columns=CLAIM_COLUMNS)
 
 
-def _interval(m: float, lo: float, hi: float) -> str:
+def interval_text(m: float, lo: float, hi: float) -> str:
     return f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}]" if not math.isnan(lo) else f"{m:+.3f}"
 
 
 def claims_table(claims) -> str:
     lines = ["| Claim | Horizon | Difference [95 % interval] | Holds | Resolved by this split |", "|---|---|---|---|---|"]
     for r in claims.itertuples():
-        lines.append(f"| {r.claim} | {r.horizon} | {_interval(r.mean, r.lo, r.hi)} | {'yes' if r.holds else '**no**'} | "
+        lines.append(f"| {r.claim} | {r.horizon} | {interval_text(r.mean, r.lo, r.hi)} | {'yes' if r.holds else '**no**'} | "
                      f"{'yes' if r.resolved else 'no'} |")
     return "\n".join(lines)
 
@@ -240,7 +242,7 @@ def paired_table(paired, horizons, labels: dict[str, str]) -> str:
                 cells.append("-")
                 continue
             m, lo, hi = (float(r[k].iloc[0]) for k in ("mean", "lo", "hi"))
-            s = _interval(m, lo, hi)
+            s = interval_text(m, lo, hi)
             cells.append(f"**{s}**" if hi < 0 else s)
         lines.append(f"| {labels.get(base, base)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -286,7 +288,7 @@ def _split_heading(d, dataset: str, split: str, m: dict) -> list[str]:
     step = (f"; {'/'.join(map(str, m['frame_strides']))} frames per forecast step"
             + (f" (students trained at {m['step_s']:.2f} s per step)" if m.get("step_s") else "")
             if m.get("frame_strides") else "")
-    return [f"## {dataset} / {split} ({nwin} windows, horizons {', '.join(_horizons(d))}{step})", ""]
+    return [f"## {dataset} / {split} ({nwin} windows, horizons {', '.join(horizons_of(d))}{step})", ""]
 
 
 NONFINITE = "nonfinite_frac"  # the metric pipeline.stages.evaluate records per forecast: non-finite depth pixels
@@ -320,7 +322,7 @@ def _method_tables(d) -> list[str]:
     """Depth under both alignments, pose, the ablation layout, and depth per region (where there are motion
     masks: without them the static and dynamic tables are left out, not printed empty)."""
     keep = set(diverged_methods(d))
-    hs = _horizons(d)
+    hs = horizons_of(d)
     pose_hs = [h for h in hs if not d[(d["horizon"] == h) & (d["metric"] == "ate")].empty]
     abl = [m for m in method_order(d["method"].unique()) if m in (ORACLE, COPY_LAST) or m not in BASELINE_IDS]
     lines = ["### Depth, scale & shift", "", table(d, [("abs_rel_ss", "AbsRel"), ("delta1_ss", "δ1")], keep=keep), ""]
@@ -349,7 +351,7 @@ def _comparisons(d, paired, claims) -> list[str]:
     if paired is not None and not paired.empty:
         method = paired["method"].iloc[0]
         n_seq = int(paired["sequences"].max())
-        hs = [h for h in _horizons(d) if h in set(paired["horizon"])]
+        hs = [h for h in horizons_of(d) if h in set(paired["horizon"])]
         lines += [(f"### {labels.get(method, method)} minus each method: AbsRel (scale & shift) on the same windows, "
                   f"with the 95 % interval over the {n_seq} sequences"), "",
                   ("Negative = lower error than that method. The interval comes from resampling whole sequences "
@@ -375,7 +377,7 @@ def _comparisons(d, paired, claims) -> list[str]:
 
 def _stability_tables(d) -> list[str]:
     """Scale drift, fixed-camera disentanglement and the shape stability of moving instances."""
-    lines, hs = [], _horizons(d)
+    lines, hs = [], horizons_of(d)
     if not d[d["metric"] == "scale_vs_oracle"].empty:
         lines += ["### Scale drift: median depth ratio forecast / oracle", "",
                   table(d[d["method"] != ORACLE], [("scale_vs_oracle", "scale")], bold_best=False), ""]
@@ -414,7 +416,7 @@ def headline(df, split: str) -> dict:
     """A few numbers for logs and closing notes: AbsRel (ss) per method label at each horizon of a split."""
     d = df[(df["split"] == split) & (df["metric"] == "abs_rel_ss") & (df["region"] == "all")]
     labels = labels_of(d) if len(d) else {}
-    return {labels.get(m, m): {h: round(_value(d, method=m, horizon=h), 4) for h in _horizons(d)}
+    return {labels.get(m, m): {h: round(_value(d, method=m, horizon=h), 4) for h in horizons_of(d)}
             for m in method_order(d["method"].unique())}
 
 
@@ -450,7 +452,7 @@ def _zs_columns(df) -> list[tuple[str, str, str]]:
     """(dataset, split, horizon) in the order the splits were evaluated, horizons by steps."""
     cols = []
     for (dataset, split), d in df.groupby(["dataset", "split"], sort=False):
-        cols += [(dataset, split, h) for h in _horizons(d)]
+        cols += [(dataset, split, h) for h in horizons_of(d)]
     return cols
 
 
@@ -500,7 +502,7 @@ def zeroshot_paired_table(paired, labels: dict[str, str]) -> str:
             r = paired[(paired["baseline"] == base) & (paired["dataset"] == dataset) & (paired["split"] == split)
                        & (paired["horizon"] == h)]
             m, lo, hi = (float(r[k].iloc[0]) for k in ("mean", "lo", "hi")) if len(r) else (math.nan,) * 3
-            s = "-" if math.isnan(m) else _interval(m, lo, hi)
+            s = "-" if math.isnan(m) else interval_text(m, lo, hi)
             out.append(f"**{s}**" if hi < 0 else s)
         lines.append(f"| {labels.get(base, base)} | " + " | ".join(out) + " |")
     return "\n".join(lines)
@@ -537,8 +539,9 @@ def render_zeroshot_report(cells, paired, skipped: list[str], reports: dict, com
 
 
 __all__ = ["CLAIM_COLUMNS", "PAIRED_COLUMNS", "STUDENT_LABELS", "claim_checks", "claims_table", "compare_windows",
-           "gap_closed", "headline", "labels_of", "method_order", "paired_differences", "paired_table", "render_report",
-           "render_zeroshot_report", "role_id", "student_label", "table", "zeroshot_cells", "zeroshot_table"]
+           "gap_closed", "gap_share", "headline", "horizons_of", "interval_text", "labels_of", "method_order",
+           "paired_differences", "paired_table", "render_report", "render_zeroshot_report", "role_id",
+           "student_label", "table", "zeroshot_cells", "zeroshot_table"]
 
 
 def combine_reports(reports, out=None) -> str:

@@ -100,8 +100,9 @@ PAPER_ABSREL = MappingProxyType({
 
 def _gap(v: Mapping[str, float]) -> tuple[float, float]:
     """The share of the Copy-Last-to-Oracle gap FR3D and CUT3R-Foresight close, from their AbsRel."""
-    span = v["copy-last"] - v["oracle"]
-    return tuple((v["copy-last"] - v[m]) / span if span else np.nan for m in ("fr3d", "foresight"))
+    from pipeline.reporting.report import gap_share
+
+    return tuple(gap_share(v["copy-last"], v["oracle"], v[m]) for m in ("fr3d", "foresight"))
 
 
 def replicate_id(variant: str, seed: int) -> str:
@@ -112,12 +113,12 @@ def seed_rows(windows, pairs: dict[int, tuple[str, str]], level: float = 0.95) -
     """Per seed (``pairs``: seed -> (FR3D id, CUT3R-Foresight id)), split and the two longest horizons: FR3D minus
     CUT3R-Foresight in AbsRel (scale & shift, whole frame) on the same windows with its interval over sequences, and
     the gap each closes (means over the windows), beside the paper's where the horizon is one of its two."""
-    from pipeline.reporting.report import _horizons, compare_windows
+    from pipeline.reporting.report import compare_windows, horizons_of
 
     depth = {"metric": "abs_rel_ss", "region": "all"}
     out = []
     for (_, split), w in windows.groupby(["dataset", "split"], sort=False):
-        for h in _horizons(w)[-2:]:
+        for h in horizons_of(w)[-2:]:
             for seed, (fr3d, foresight) in pairs.items():
                 r = compare_windows(w, {"method": fr3d, "horizon": h, **depth}, {"method": foresight, "horizon": h, **depth},
                                     level)
@@ -138,7 +139,7 @@ def seed_rows(windows, pairs: dict[int, tuple[str, str]], level: float = 0.95) -
 
 def seeds_section(rows: list[dict]) -> list[str]:
     """The card's table of :func:`seed_rows`."""
-    from pipeline.reporting.report import _interval
+    from pipeline.reporting.report import interval_text
 
     if not rows:
         return []
@@ -159,7 +160,7 @@ def seeds_section(rows: list[dict]) -> list[str]:
         cells = []
         for s in seeds:
             r = by.get(s)
-            diff = _interval(r["mean"], r["lo"], r["hi"]) if r else "-"
+            diff = interval_text(r["mean"], r["lo"], r["hi"]) if r else "-"
             bold = r is not None and (r["lo"] > 0 or r["hi"] < 0)
             cells += [f"**{diff}**" if bold else diff,
                       f"{fmt(r['fr3d_closed'])} / {fmt(r['foresight_closed'])}" if r else "-"]

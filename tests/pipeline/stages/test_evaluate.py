@@ -175,6 +175,18 @@ def test_claim_checks_by_hand():
     assert set(bare["about"]) == {"teacher"} and len(bare) == 4
 
 
+
+def test_gap_closed_by_hand():
+    from pipeline.reporting.report import gap_closed
+
+    rows = [{"method": m, "role": r, "horizon": h, "steps": s, "metric": "abs_rel_ss", "region": "all", "value": v}
+            for h, s, values in (("1s", 5, (0.30, 0.20, 0.225)), ("2s", 10, (0.25, 0.25, 0.20)))
+            for (m, r), v in zip((("copy-last", ""), ("oracle", ""), ("A6", "fr3d")), values)]
+    got = gap_closed(pd.DataFrame(rows))
+    assert list(got) == ["1s", "2s"]
+    assert got["1s"] == pytest.approx(0.75)  # (0.30 - 0.225) / (0.30 - 0.20)
+    assert np.isnan(got["2s"])  # the Oracle no better than Copy Last: no gap to close
+
 def test_corrupting_future_images_leaves_forecasts_unchanged(trained_own, tmp_path):
     weights, student = trained_own
     cfg = _cfg(weights, student, tmp_path, max_windows=1, baselines=("oracle",), pictures=False, runtime=False)
