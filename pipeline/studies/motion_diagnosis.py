@@ -101,10 +101,12 @@ def encoder_probe(train: TokenGroup, test: TokenGroup, offsets: tuple[int, ...],
             p = val_pairs(test, k)
             preds.append(probe(p["ref"], p["view"], test.grid).double().numpy())
             trues.append(p["rel_c2w"][:, :3, 3].norm(dim=-1).double().numpy())
+    # per k as the decoders are scored, so the probe bounds what a frozen encoder gives each offset
+    corr = {f"k{k}": step_correlation(p, t) for k, p, t in zip(offsets, preds, trues)}
     pred, true = np.concatenate(preds), np.concatenate(trues)
     r2 = 1 - ((pred - true) ** 2).sum() / ((true - true.mean()) ** 2).sum()
-    return {"r2": float(r2), "l1": float(np.abs(pred - true).mean()), "l1_mean": float(np.abs(true - true.mean()).mean()),
-            "pairs": steps * batch}
+    return {"r2": float(r2), "corr": corr, "l1": float(np.abs(pred - true).mean()),
+            "l1_mean": float(np.abs(true - true.mean()).mean()), "pairs": steps * batch}
 
 
 def diagnose_motion(cfg: MotionDiagnosisConfig, log=print) -> dict:
@@ -122,8 +124,9 @@ def diagnose_motion(cfg: MotionDiagnosisConfig, log=print) -> dict:
     if cfg.probe_pairs:
         (train,) = (g for g in encoder_bank(model, (cfg.probe_train,), log).values() if g.grid == group.grid)
         out["probe"] = encoder_probe(train, group, cfg.offsets, cfg.probe_pairs, cfg.seed, log=log)
-        log(f"encoder probe: R^2 {out['probe']['r2']:.3f}, L1 {out['probe']['l1']:.3f} m "
-            f"(mean predictor {out['probe']['l1_mean']:.3f} m)")
+        log(f"encoder probe: R^2 {out['probe']['r2']:.3f}, corr "
+            + " / ".join(f"{k} {v:.3f}" for k, v in out["probe"]["corr"].items())
+            + f", L1 {out['probe']['l1']:.3f} m (mean predictor {out['probe']['l1_mean']:.3f} m)")
     if cfg.sequences:
         from pipeline.stages.eval_teacher import EvalTeacherConfig, evaluate_teacher
 
@@ -146,13 +149,15 @@ def motion_markdown(results: dict, *others: tuple[str, dict], label: str | None 
     def row(name: str | None, r: dict) -> str:
         f, p, seq = r["fresh"], r["pair"], r.get("sequences", {})
         ratio = seq.get("motion_ratio", {})
-        return (f"| {name or Path(r['weights']).name} | {fmt(r.get('probe', {}).get('r2'))} | "
+        probe = r.get("probe", {})
+        probe_corr = f" ({' / '.join(fmt(v) for v in probe['corr'].values())})" if "corr" in probe else ""
+        return (f"| {name or Path(r['weights']).name} | {fmt(probe.get('r2'))}{probe_corr} | "
                 f"{' / '.join(fmt(v['corr']) for v in f.values())} | {' / '.join(fmt(v['corr']) for v in p.values())} | "
                 f"{fmt(seq.get('motion_corr'))} | {fmt(ratio.get('early'))} / {fmt(ratio.get('late'))} | "
                 f"{fmt(seq.get('pose', {}).get('ate'))} | "
                 f"{fmt(seq.get('depth', {}).get('scale_shift', {}).get('abs_rel'), 3)} |")
 
     ks = " / ".join(f"k={k[1:]}" for k in results["fresh"])
-    head = (f"| weights | encoder probe R^2 | fresh-pair corr {ks} | pair-readout corr {ks} | "
+    head = (f"| weights | encoder probe R^2 (corr {ks}) | fresh-pair corr {ks} | pair-readout corr {ks} | "
             "sequence step corr | motion ratio early / late | ATE m | AbsRel s+s |\n|---|---|---|---|---|---|---|---|")
     return "\n".join([head, row(label, results), *(row(name, r) for name, r in others)])

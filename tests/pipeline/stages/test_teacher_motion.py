@@ -180,6 +180,10 @@ def test_diagnose_motion_prints_the_figures_and_writes_them(ingested, capsys):
     assert "fresh-pair corr k=1 / k=3" in out and "encoder probe R^2" in out
     results = __import__("json").loads(Path(out.split("results: ")[1].strip()).read_text())
     assert set(results["fresh"]) == {"k1", "k3"} and results["probe"]["pairs"] == 256
+    corr = results["probe"]["corr"]
+    assert set(corr) == {"k1", "k3"} and all(-1 <= v <= 1 for v in corr.values())
+    # the table's probe cell carries R^2 and the per-k correlations, as the JSON has them
+    assert f"| {results['probe']['r2']:.2f} ({corr['k1']:.2f} / {corr['k3']:.2f}) |" in out
 
 
 def _rcfg(init, out, **kw):
