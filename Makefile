@@ -64,7 +64,9 @@ reproduce: $(STAMP)
 # The teacher's motion curriculum (pipeline/teacher_curriculum.py: pairs, recurrent, joint; many hours on 2 cores;
 # resumable: rerun the same command). Keep its data and runs outside the work tree, e.g.
 #   FR3D_DATA=$$HOME/fr3d-data FR3D_CACHE=$$HOME/fr3d-cache nohup make teacher-curriculum > curriculum.log 2>&1 &
-# teacher-pairs: stage 1 alone (the same run as the curriculum's stage 1).
+# Flags of a curriculum other than the default (e.g. CURRICULUM_FLAGS='--recurrent-steps 4000'): give ship-teacher
+# the same ones, so it finds that curriculum's runs. teacher-pairs: stage 1 alone (the same run as the curriculum's).
+CURRICULUM_FLAGS ?=
 teacher-data: $(STAMP)
 	$(FR3D) render --world teacher-motion --no-progress
 	$(FR3D) render --world default --no-progress
@@ -74,11 +76,11 @@ teacher-pairs: teacher-data
 	$(FR3D) train-teacher-pairs --steps 8000 --no-progress
 
 teacher-curriculum: teacher-data
-	$(FR3D) train-teacher-curriculum --no-progress
+	$(FR3D) train-teacher-curriculum --no-progress $(CURRICULUM_FLAGS)
 
 # After the curriculum: its teacher becomes weights/cut3r-tiny-synthetic.safetensors (card, curves, old and new scores).
 ship-teacher: $(STAMP)
-	$(FR3D) ship-teacher
+	$(FR3D) ship-teacher $(CURRICULUM_FLAGS)
 
 eval: $(STAMP)
 	$(FR3D) evaluate --splits val --tag val

@@ -2,14 +2,16 @@
 
 1. It finds the curriculum's three run folders as ``fr3d train-teacher-curriculum`` keyed them (its settings
    are this command's: :class:`ShipTeacherConfig` extends :class:`pipeline.teacher_curriculum.CurriculumConfig`)
-   and refuses unless each stage is finished.
+   and refuses unless each stage is finished; or, with ``joint_run``, from the joint stage's folder back along
+   each stage's ``init`` (a curriculum that finished under code or data whose keys have changed since).
 2. It scores the previous default teacher and the new one alike: ``fr3d eval-teacher`` on ``splits`` and on
    ``val`` rendered with world seed ``other_seed`` (towns nobody tuned on, rendered and ingested into a folder of
    its own), and ``fr3d diagnose motion`` on ``val``. The previous weights are copied into the work folder first,
    so a rerun after the swap still compares against them; each score is a file of its own there, kept.
-3. It writes the joint stage's weights to ``weights/<name>.safetensors``, each stage's curves (``loss.csv``,
-   ``val.csv``, ``progress.png`` / ``loss.png``) to ``weights/<name>-curves/`` and the card
-   ``weights/<name>.md``: commands, stages, steps, data, wall time, and the old and new scores side by side.
+3. It writes each stage's curves (``loss.csv``, ``val.csv``, ``progress.png`` / ``loss.png``) to
+   ``weights/<name>-curves/`` (removing the previous teacher's loose ``<name>-*loss.*`` files), the card
+   ``weights/<name>.md`` (commands, stages, steps, data, training time, and the old and new scores side by side),
+   and last the joint stage's weights as ``weights/<name>.safetensors``.
 
 Stores and students keyed by the old teacher's hash are stale from then on and rebuild on their next run (the
 teacher's hash is in their keys); ``make reproduce`` re-ships the students on the new teacher's tokens.
@@ -44,6 +46,7 @@ class ShipTeacherConfig(CurriculumConfig):
     name: str = "cut3r-tiny-synthetic"  # file stem in the weights folder
     weights_dir: str | None = None  # where the weights, curves and card go (None: the checkout's weights/)
     work: str | None = None  # previous weights and scores (None: $FR3D_CACHE/ship-teacher/<new sha256[:12]>)
+    joint_run: str | None = None  # the joint stage's run folder (None: found by the curriculum's keys)
 
 
 def stage_runs(cfg: CurriculumConfig) -> dict[str, Path]:
@@ -55,31 +58,64 @@ def stage_runs(cfg: CurriculumConfig) -> dict[str, Path]:
         run = scfg.run_dir()
         if not (run / "teacher.safetensors").is_file():
             raise ValidationError(str(run), f"curriculum stage {stage!r} is not finished (no teacher.safetensors); "
-                                            "run `make teacher-curriculum` until it is")
+                                            "run `make teacher-curriculum` until it is (same FR3D_CACHE and flags), "
+                                            "or, for a curriculum that finished under code or data keyed otherwise, "
+                                            "name its joint run folder with --joint-run")
         runs[stage], weights = run, str(run / "teacher.safetensors")
     return runs
 
 
-def _find_runs(cfg: ShipTeacherConfig) -> tuple[dict[str, Path], ShipTeacherConfig]:
-    """The stage runs, and the config that finds them. After the swap the curriculum's default init (the
-    default teacher's file) is the new teacher, so its runs are found through the previous teacher kept in a
-    work folder instead."""
+def runs_from_joint(joint: Path) -> dict[str, Path]:
+    """The stage runs that led to the joint run folder ``joint``, each found from the next one's ``init``."""
+    runs = {"joint": joint}
+    for stage, after in (("recurrent", "joint"), ("pairs", "recurrent")):
+        config = runs[after] / "config.json"
+        if not config.is_file():
+            raise ValidationError(str(config), "no stage config here; name a run folder of the curriculum")
+        runs[stage] = Path(read_json(config)["init"]).parent
+    for stage, run in runs.items():
+        if not (run / "teacher.safetensors").is_file():
+            raise ValidationError(str(run), f"curriculum stage {stage!r} is not finished (no teacher.safetensors)")
+    return {k: runs[k] for k in ("pairs", "recurrent", "joint")}
+
+
+def _find_runs(cfg: ShipTeacherConfig, target: Path) -> tuple[dict[str, Path], ShipTeacherConfig]:
+    """The stage runs, and the config (its ``init`` the curriculum's, hashed as it was before the swap) that finds
+    them. After the swap the curriculum's default init (the default teacher's file, ``target``) is the new teacher,
+    so the runs are found through the previous teacher kept in the work folder named after the teacher in place."""
+    from pipeline.data.stores import teacher_identity
+
+    def kept_previous() -> Path | None:
+        if not target.is_file():
+            return None
+        work = Path(cfg.work) if cfg.work else paths.artefact("teacher-ship") / teacher_identity(target).sha256[:12]
+        return work / "previous.safetensors" if (work / "previous.safetensors").is_file() else None
+
+    if cfg.joint_run:
+        runs = runs_from_joint(Path(cfg.joint_run))
+        init = Path(read_json(runs["pairs"] / "config.json")["init"])
+        final = teacher_identity(runs["joint"] / "teacher.safetensors").sha256
+        if init.is_file() and teacher_identity(init).sha256 == final and kept_previous():
+            init = kept_previous()  # the init was the default file, which now holds the new teacher
+        return runs, dataclasses.replace(cfg, init=str(init))
     try:
         return stage_runs(cfg), cfg
     except ValidationError as missing:
-        kept = ([Path(cfg.work) / "previous.safetensors"] if cfg.work
-                else sorted(paths.artefact("teacher-ship").glob("*/previous.safetensors")))
-        for previous in (p for p in kept if p.is_file()):
-            alt = dataclasses.replace(cfg, init=str(previous))
-            try:
-                return stage_runs(alt), alt
-            except ValidationError:
-                continue
-        raise missing
+        previous = kept_previous()
+        if previous is None:
+            raise
+        alt = dataclasses.replace(cfg, init=str(previous))
+        try:
+            return stage_runs(alt), alt
+        except ValidationError:
+            raise missing from None
 
 
-def _scores_key(cfg: ShipTeacherConfig) -> str:
+def _scores_key(cfg: ShipTeacherConfig, weights: Path) -> str:
+    from pipeline.data.stores import teacher_identity
+
     d = {k: getattr(cfg, k) for k in ("splits", "other_world", "other_seed", "probe_pairs", "seed")}
+    d["weights"] = teacher_identity(weights).sha256  # a work folder reused across curricula scores each teacher
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:8]
 
 
@@ -109,14 +145,16 @@ def score_teacher(weights: Path, cfg: ShipTeacherConfig, work: Path, role: str, 
     from pipeline.stages.eval_teacher import EvalTeacherConfig, evaluate_teacher
     from pipeline.studies.motion_diagnosis import MotionDiagnosisConfig, diagnose_motion
 
-    out = work / f"{role}-{_scores_key(cfg)}"
+    out = work / f"{role}-{_scores_key(cfg, weights)}"
 
     def splits(path: Path):
-        evaluate_teacher(EvalTeacherConfig(weights=str(weights), splits=tuple(cfg.splits), out=str(path)), log=log)
+        evaluate_teacher(EvalTeacherConfig(weights=str(weights), splits=tuple(cfg.splits), device=cfg.device,
+                                           out=str(path)), log=log)
 
     def other(path: Path):
         cache = _other_world_cache(cfg, work, log)
-        evaluate_teacher(EvalTeacherConfig(weights=str(weights), splits=("val",), out=str(path)), log=log, cache=cache)
+        evaluate_teacher(EvalTeacherConfig(weights=str(weights), splits=("val",), device=cfg.device, out=str(path)),
+                         log=log, cache=cache)
 
     def motion(path: Path):
         diagnose_motion(MotionDiagnosisConfig(weights=str(weights), probe_pairs=cfg.probe_pairs, sequences=False,
@@ -147,61 +185,85 @@ def _stage_rows(runs: dict[str, Path]) -> list[dict]:
     return rows
 
 
-def _copy_curves(runs: dict[str, Path], dest: Path) -> list[str]:
-    """Each stage's curve files into ``dest`` as ``<stage>-<file>``; the names written."""
+def _curve_files(runs: dict[str, Path]) -> list[tuple[Path, str]]:
+    """Each stage's curve files, with their names in the curves folder (``<stage>-<file>``)."""
+    return [(run / f, f"{stage}-{f}") for stage, run in runs.items() for f in CURVE_FILES if (run / f).is_file()]
+
+
+def _curve_names(runs: dict[str, Path]) -> list[str]:
+    return [name for _, name in _curve_files(runs)]
+
+
+def _copy_curves(runs: dict[str, Path], dest: Path) -> None:
     dest.mkdir(parents=True, exist_ok=True)
-    written = []
-    for stage, run in runs.items():
-        for f in CURVE_FILES:
-            if (run / f).is_file():
-                with atomic_path(dest / f"{stage}-{f}") as tmp:
-                    shutil.copyfile(run / f, tmp)
-                written.append(f"{stage}-{f}")
-    return written
+    for source, name in _curve_files(runs):
+        with atomic_path(dest / name) as tmp:
+            shutil.copyfile(source, tmp)
 
 
-def card_text(cfg: ShipTeacherConfig, target: Path, runs: dict[str, Path], old: dict, new: dict,
-              previous: Path, curves: list[str], init_sha: str) -> str:
-    """The new default teacher's card (``init_sha``: the curriculum's init, hashed before the swap)."""
+def curriculum_flags(cfg: CurriculumConfig) -> str:
+    """The flags of ``make teacher-curriculum`` / ``make ship-teacher`` (``CURRICULUM_FLAGS``) that give ``cfg``'s
+    curriculum: its fields that differ from the defaults, but where it ran (threads, device)."""
+    default = CurriculumConfig()
+    flags = []
+    for f in dataclasses.fields(CurriculumConfig):
+        value = getattr(cfg, f.name)
+        if f.name in ("threads", "device") or value == getattr(default, f.name):
+            continue
+        values = value if isinstance(value, (tuple, list)) else (value,)
+        flags.append(f"--{f.name.replace('_', '-')} " + " ".join(map(str, values)))
+    return " ".join(flags)
+
+
+def card_text(cfg: ShipTeacherConfig, weights: Path, runs: dict[str, Path], old: dict, new: dict,
+              previous: Path, curves: list[str], init_sha: str, flags: str = "") -> str:
+    """The new default teacher's card (``init_sha``: the curriculum's init, hashed before the swap; ``flags``: the
+    curriculum's, as :func:`curriculum_flags` gives them)."""
     from fr3d_core.teacher.checkpoint import load_teacher
     from pipeline.data.stores import teacher_identity
     from pipeline.infra.machine import machine_description
     from pipeline.stages.eval_teacher import results_markdown
     from pipeline.studies.motion_diagnosis import motion_markdown
 
-    model = load_teacher(target)
+    model = load_teacher(weights)  # the new teacher, before it replaces the default (``cfg.name``'s file)
+    shipped = f"{cfg.name}.safetensors"
     mc = model.config
     n_params = sum(t.numel() for t in model.state_dict().values())
     stages = _stage_rows(runs)
     total = sum(r["seconds"] for r in stages)
     other = f"val of the `{cfg.other_world}` world rendered with world seed {cfg.other_seed}"
+    flags = f" CURRICULUM_FLAGS='{flags}'" if flags else ""
     start = (f"the previous default teacher (sha256 `{init_sha[:12]}`)" if init_sha == teacher_identity(previous).sha256
              else f"`{Path(cfg.init).name}` (sha256 `{init_sha[:12]}`)")
     lines = [
         f"# {cfg.name}: the small teacher shipped with fr3d", "",
-        f"`{target.name}` holds a `{mc.name}` teacher (the official CUT3R structure at small widths: encoder "
+        f"`{shipped}` holds a `{mc.name}` teacher (the official CUT3R structure at small widths: encoder "
         f"{mc.enc_dim} x {mc.enc_depth} blocks, decoders {mc.dec_dim} x {mc.dec_depth}, {mc.state_size} state tokens; "
-        f"{n_params:,} parameters; sha256 `{teacher_identity(target).sha256[:12]}`), trained by the project's motion curriculum "
+        f"{n_params:,} parameters; sha256 `{teacher_identity(weights).sha256[:12]}`), trained by the project's motion curriculum "
         "(CroCo -> DUSt3R -> CUT3R's lineage: a pair stage, a recurrent stage, a joint stage; docs/teacher-curriculum.md). "
         "The model config is in the file's safetensors metadata (`fr3d teacher inspect`).", "",
         "## How it was made", "", "```bash",
-        "FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache make teacher-curriculum   # resumable: rerun after a stop",
-        "FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache make ship-teacher   # this card", "```", "",
+        f"FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache make teacher-curriculum{flags}   # resumable: rerun after a stop",
+        f"FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache make ship-teacher{flags}   # this card", "```", "",
         "Once this file is in place, the curriculum's default init is this teacher itself; to make it again, start "
         "from the previous one (the file as it was before the commit that brought this one: `git log -- "
-        f"weights/{target.name}`), e.g. `git show <that commit>^:weights/{target.name} > previous.safetensors` and "
-        "`fr3d train-teacher-curriculum --init previous.safetensors`.", "",
-        f"From {start} (its encoder, frozen throughout), seed {cfg.seed}, on {machine_description()['summary']}:", "",
-        "| stage | run folder | steps x batch | windows | lr | data | wall time | last val scores |",
+        f"weights/{shipped}`), e.g. `git show <that commit>^:weights/{shipped} > previous.safetensors` and "
+        "`fr3d train-teacher-curriculum --init previous.safetensors`; to make this card again in a cache that lacks "
+        "the previous teacher, `make ship-teacher CURRICULUM_FLAGS='--init previous.safetensors --previous "
+        "previous.safetensors'`.", "",
+        f"From {start} (its encoder, frozen throughout), seed {cfg.seed}. Training time is the stages' `loss.csv` "
+        "clock summed over sessions (building the encoder-token bank and loading the frames not counted); the "
+        f"scores below were computed on {machine_description()['summary']}:", "",
+        "| stage | run folder | steps x batch | windows | lr | data | training time | last val scores |",
         "|---|---|---|---|---|---|---|---|"]
     for r in stages:
-        val = ", ".join(f"{k} {float(v):.2f}" for k, v in r["val"].items() if v not in ("", None)) or "-"
+        val = ", ".join(f"{k} {float(v):.3g}" for k, v in r["val"].items() if v not in ("", None)) or "-"
         # the recurrent stage's windows grow in turn; the joint stage draws one of its lengths per window
         windows = (" -> " if r["stage"] == "recurrent" else ", ").join(map(str, r["windows"])) if r["windows"] else "pairs"
         lines.append(f"| {r['stage']} | `{r['run']}` | {r['steps']:,} x {r['batch']} | {windows} | {r['lr']:g} | "
                      f"{r['data']} | {r['seconds']:,.0f} s ({r['seconds'] / 3600:.1f} h) | {val} |")
     lines += [f"| all | | | | | | {total:,.0f} s ({total / 3600:.1f} h) | |", "",
-              f"Curves (each stage's `loss.csv`, `val.csv` and picture): `{target.stem}-curves/` "
+              f"Curves (each stage's `loss.csv`, `val.csv` and picture): `{cfg.name}-curves/` "
               f"({', '.join(curves)}).", "",
               "## Scores, the previous teacher and this one", "",
               f"Previous: `{previous.name}` (sha256 `{teacher_identity(previous).sha256[:12]}`). `fr3d eval-teacher` "
@@ -219,14 +281,17 @@ def ship_teacher(cfg: ShipTeacherConfig, log=print) -> dict:
     """Score the previous and the new teacher, then put the new one in place with its curves and card."""
     from pipeline.data.stores import teacher_identity
 
-    runs, cfg = _find_runs(cfg)
-    final = runs["joint"] / "teacher.safetensors"
-    sha = teacher_identity(final).sha256
     out_dir = Path(cfg.weights_dir) if cfg.weights_dir else paths.WEIGHTS_DIR
     target = out_dir / f"{cfg.name}.safetensors"
+    flags = curriculum_flags(cfg)  # as asked: after the swap _find_runs points init at the kept previous teacher
+    runs, cfg = _find_runs(cfg, target)
+    final = runs["joint"] / "teacher.safetensors"
+    sha = teacher_identity(final).sha256
     work = Path(cfg.work) if cfg.work else paths.artefact("teacher-ship") / sha[:12]
     work.mkdir(parents=True, exist_ok=True)
     previous = work / "previous.safetensors"
+    if previous.is_file() and cfg.previous and teacher_identity(cfg.previous).sha256 != teacher_identity(previous).sha256:
+        raise ValidationError(str(cfg.previous), f"this work folder already keeps another previous teacher ({previous})")
     if not previous.is_file():  # before the swap: the default as it stands, unless told
         source = Path(cfg.previous) if cfg.previous else target
         if not source.is_file():
@@ -238,12 +303,18 @@ def ship_teacher(cfg: ShipTeacherConfig, log=print) -> dict:
     init_sha = teacher_identity(cfg.init).sha256
     old = score_teacher(previous, cfg, work, "previous", log)
     new = score_teacher(final, cfg, work, "new", log)
-    with atomic_path(target) as tmp:
-        shutil.copyfile(final, tmp)
-    curves = _copy_curves(runs, out_dir / f"{cfg.name}-curves")
+    # the card is built from the new weights before anything in the weights folder changes, and the weights go
+    # in last: a failure on the way leaves the previous teacher in place with its own card
+    text = card_text(cfg, final, runs, old, new, previous, curves=_curve_names(runs), init_sha=init_sha,
+                     flags=flags)
+    _copy_curves(runs, out_dir / f"{cfg.name}-curves")
+    for stale in (*out_dir.glob(f"{cfg.name}-loss.*"), *out_dir.glob(f"{cfg.name}-finetune-loss.*")):
+        stale.unlink()  # the previous teacher's curves, named as if they were the default's
     card = target.with_suffix(".md")
     with atomic_path(card) as tmp:
-        tmp.write_text(card_text(cfg, target, runs, old, new, previous, curves, init_sha))
+        tmp.write_text(text)
+    with atomic_path(target) as tmp:
+        shutil.copyfile(final, tmp)
     write_json(work / "config.json", asdict(cfg))
     log(f"shipped {target} (card {card})")
     return {"weights": str(target), "card": str(card), "work": str(work), "previous": old, "new": new,

@@ -12,8 +12,8 @@ import torch
 from cache_schema.errors import ValidationError
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline.stages.ingest import ingest_frames
-from pipeline.studies.ship_teacher import ShipTeacherConfig, ship_teacher, stage_runs
-from pipeline.teacher_curriculum import run_curriculum
+from pipeline.studies.ship_teacher import ShipTeacherConfig, curriculum_flags, ship_teacher, stage_runs
+from pipeline.teacher_curriculum import CurriculumConfig, run_curriculum
 from tests.factories import micro_teacher_file
 
 quiet = {"log": lambda *_: None}
@@ -50,8 +50,11 @@ def test_ship_teacher_puts_the_curriculums_teacher_in_place_scored_beside_the_pr
     runs = stage_runs(shipping)
     assert list(runs) == ["pairs", "recurrent", "joint"]
 
+    stale = tmp_path / "weights" / "teacher-loss.csv"  # the previous teacher's loose curve file
+    stale.write_text("step,loss\n")
     r = ship_teacher(shipping, **quiet)
     target = tmp_path / "weights" / "teacher.safetensors"
+    assert not stale.exists()
     assert r["weights"] == str(target)
     shipped, final = load_teacher(target).state_dict(), load_teacher(runs["joint"] / "teacher.safetensors").state_dict()
     assert shipped.keys() == final.keys() and all(torch.equal(shipped[k], final[k]) for k in final)
@@ -83,6 +86,21 @@ def test_ship_teacher_puts_the_curriculums_teacher_in_place_scored_beside_the_pr
     assert again["previous"]["splits"] == r["previous"]["splits"]
     assert [p.stat().st_mtime_ns for p in sorted((tmp_path / "work").glob("*-*/*.json"))] == stamps
     assert (tmp_path / "weights" / "teacher.md").read_text() == card
+
+    # keyed otherwise (another stage-1 length: its key names no run), the runs are found from the joint run's folder
+    moved = ShipTeacherConfig(**{**shipping.__dict__, "pair_steps": 7})
+    with pytest.raises(ValidationError, match="--joint-run"):
+        ship_teacher(moved, **quiet)
+    by_folder = ship_teacher(ShipTeacherConfig(**{**moved.__dict__, "joint_run": str(runs["joint"])}), **quiet)
+    assert by_folder["runs"] == {k: str(v) for k, v in runs.items()}
+    assert by_folder["previous"]["splits"] == r["previous"]["splits"]
+    assert "From the previous default teacher" in (tmp_path / "weights" / "teacher.md").read_text()
+
+
+def test_curriculum_flags_name_what_differs_from_the_default():
+    assert curriculum_flags(CurriculumConfig()) == ""
+    cfg = CurriculumConfig(pair_steps=5, data=("synthetic/a", "synthetic/b"), threads=1)
+    assert curriculum_flags(cfg) == "--data synthetic/a synthetic/b --pair-steps 5"  # where it ran is not a flag
 
 
 def test_ship_teacher_will_not_score_the_new_teacher_as_its_own_previous(shipping, tmp_path):
