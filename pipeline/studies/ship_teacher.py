@@ -56,11 +56,9 @@ def stage_runs(cfg: CurriculumConfig) -> dict[str, Path]:
     for stage in ("pairs", "recurrent", "joint"):
         scfg = cfg.pair() if stage == "pairs" else cfg.recurrent(weights) if stage == "recurrent" else cfg.joint(weights)
         run = scfg.run_dir()
-        if not (run / "teacher.safetensors").is_file():
-            raise ValidationError(str(run), f"curriculum stage {stage!r} is not finished (no teacher.safetensors); "
-                                            "run `make teacher-curriculum` until it is (same FR3D_CACHE and flags), "
-                                            "or, for a curriculum that finished under code or data keyed otherwise, "
-                                            "name its joint run folder with --joint-run")
+        _require_finished(stage, run, "; run `make teacher-curriculum` until it is (same FR3D_CACHE and flags), or, "
+                                      "for a curriculum that finished under code or data keyed otherwise, name its "
+                                      "joint run folder with --joint-run")
         runs[stage], weights = run, str(run / "teacher.safetensors")
     return runs
 
@@ -74,9 +72,13 @@ def runs_from_joint(joint: Path) -> dict[str, Path]:
             raise ValidationError(str(config), "no stage config here; name a run folder of the curriculum")
         runs[stage] = Path(read_json(config)["init"]).parent
     for stage, run in runs.items():
-        if not (run / "teacher.safetensors").is_file():
-            raise ValidationError(str(run), f"curriculum stage {stage!r} is not finished (no teacher.safetensors)")
+        _require_finished(stage, run)
     return {k: runs[k] for k in ("pairs", "recurrent", "joint")}
+
+
+def _require_finished(stage: str, run: Path, hint: str = "") -> None:
+    if not (run / "teacher.safetensors").is_file():
+        raise ValidationError(str(run), f"curriculum stage {stage!r} is not finished (no teacher.safetensors){hint}")
 
 
 def _find_runs(cfg: ShipTeacherConfig, target: Path) -> tuple[dict[str, Path], ShipTeacherConfig]:
@@ -85,23 +87,20 @@ def _find_runs(cfg: ShipTeacherConfig, target: Path) -> tuple[dict[str, Path], S
     so the runs are found through the previous teacher kept in the work folder named after the teacher in place."""
     from pipeline.data.stores import teacher_identity
 
-    def kept_previous() -> Path | None:
-        if not target.is_file():
-            return None
+    previous = None
+    if target.is_file():
         work = Path(cfg.work) if cfg.work else paths.artefact("teacher-ship") / teacher_identity(target).sha256[:12]
-        return work / "previous.safetensors" if (work / "previous.safetensors").is_file() else None
-
+        previous = work / "previous.safetensors" if (work / "previous.safetensors").is_file() else None
     if cfg.joint_run:
         runs = runs_from_joint(Path(cfg.joint_run))
         init = Path(read_json(runs["pairs"] / "config.json")["init"])
         final = teacher_identity(runs["joint"] / "teacher.safetensors").sha256
-        if init.is_file() and teacher_identity(init).sha256 == final and kept_previous():
-            init = kept_previous()  # the init was the default file, which now holds the new teacher
+        if previous and init.is_file() and teacher_identity(init).sha256 == final:
+            init = previous  # the init was the default file, which now holds the new teacher
         return runs, dataclasses.replace(cfg, init=str(init))
     try:
         return stage_runs(cfg), cfg
     except ValidationError as missing:
-        previous = kept_previous()
         if previous is None:
             raise
         alt = dataclasses.replace(cfg, init=str(previous))
@@ -190,13 +189,9 @@ def _curve_files(runs: dict[str, Path]) -> list[tuple[Path, str]]:
     return [(run / f, f"{stage}-{f}") for stage, run in runs.items() for f in CURVE_FILES if (run / f).is_file()]
 
 
-def _curve_names(runs: dict[str, Path]) -> list[str]:
-    return [name for _, name in _curve_files(runs)]
-
-
-def _copy_curves(runs: dict[str, Path], dest: Path) -> None:
+def _copy_curves(files: list[tuple[Path, str]], dest: Path) -> None:
     dest.mkdir(parents=True, exist_ok=True)
-    for source, name in _curve_files(runs):
+    for source, name in files:
         with atomic_path(dest / name) as tmp:
             shutil.copyfile(source, tmp)
 
@@ -305,9 +300,10 @@ def ship_teacher(cfg: ShipTeacherConfig, log=print) -> dict:
     new = score_teacher(final, cfg, work, "new", log)
     # the card is built from the new weights before anything in the weights folder changes, and the weights go
     # in last: a failure on the way leaves the previous teacher in place with its own card
-    text = card_text(cfg, final, runs, old, new, previous, curves=_curve_names(runs), init_sha=init_sha,
+    curves = _curve_files(runs)
+    text = card_text(cfg, final, runs, old, new, previous, curves=[name for _, name in curves], init_sha=init_sha,
                      flags=flags)
-    _copy_curves(runs, out_dir / f"{cfg.name}-curves")
+    _copy_curves(curves, out_dir / f"{cfg.name}-curves")
     for stale in (*out_dir.glob(f"{cfg.name}-loss.*"), *out_dir.glob(f"{cfg.name}-finetune-loss.*")):
         stale.unlink()  # the previous teacher's curves, named as if they were the default's
     card = target.with_suffix(".md")
