@@ -68,7 +68,7 @@ _FLIP = np.diag([-1.0, 1.0, 1.0, 1.0])
 class PairStageConfig:
     """Settings of the pair stage."""
 
-    init: str = "weights/cut3r-tiny-synthetic.safetensors"  # teacher whose encoder is frozen and whose decoders start
+    init: str = str(paths.default_teacher_weights())  # teacher whose encoder is frozen and whose decoders start
     data: tuple[str, ...] = MOTION_DATA  # ingested dataset/split manifests
     val: str = "synthetic/val"  # dataset/split scored every checkpoint on fresh pairs at k = 1 and 3
     steps: int = 8000  # optimisation steps

@@ -178,10 +178,27 @@ def _stage_rows(runs: dict[str, Path]) -> list[dict]:
         val = MetricsLog.read(run / "val.csv")
         batch = (f"{c['pairs_per_step']} pairs" if stage == "pairs" else f"{c['frames_per_step']} frames")
         rows.append({"stage": stage, "run": run.name, "steps": c["steps"], "batch": batch, "lr": c["lr"],
-                     "data": ", ".join(c["data"]), "seconds": MetricsLog.wall_seconds(loss),
+                     "data": data_text(c["data"]), "seconds": MetricsLog.wall_seconds(loss),
                      "val": {k: v for k, v in (val[-1] if val else {}).items() if k != "step"},
                      "windows": c.get("window_lengths")})
     return rows
+
+
+def data_text(specs: list[str]) -> str:
+    """The ``dataset/split`` manifests a stage read, each with its sequence and frame counts as ingested now (a
+    split not ingested here is named alone)."""
+    from pipeline.data.manifests import load_manifest
+
+    parts = []
+    for spec in specs:
+        try:
+            table = load_manifest(*spec.split("/", 1))
+        except ValidationError:
+            parts.append(spec)
+            continue
+        n_seq = len(set(table.column("sequence_id").to_pylist()))
+        parts.append(f"{spec} ({n_seq:,} sequences, {table.num_rows:,} frames)")
+    return ", ".join(parts)
 
 
 def _curve_files(runs: dict[str, Path]) -> list[tuple[Path, str]]:

@@ -271,3 +271,13 @@ def test_the_curriculum_runs_its_stages_in_order_and_a_rerun_resumes_nothing(ing
     assert again["weights"] == r["weights"] and sum(line.startswith("already trained") for line in lines) == 3
     assert [p.stat().st_mtime_ns for p in stages] == stamps  # stages 1 and 2 wrote nothing
     assert _same_weights(again["weights"], r["weights"])
+
+
+def test_the_curriculum_starts_from_the_shipped_teacher_whatever_the_working_directory(tmp_path, monkeypatch):
+    from pipeline.data.stores import teacher_identity
+    from pipeline.infra import paths
+    from pipeline.teacher_curriculum import CurriculumConfig
+
+    monkeypatch.chdir(tmp_path)  # not the checkout: a relative default would name no file here
+    init = CurriculumConfig().pair().init
+    assert teacher_identity(init).sha256 == teacher_identity(paths.default_teacher_weights()).sha256

@@ -11,6 +11,7 @@ import torch
 
 from cache_schema.errors import ValidationError
 from fr3d_core.teacher.checkpoint import load_teacher
+from pipeline.data.manifests import load_manifest
 from pipeline.stages.ingest import ingest_frames
 from pipeline.studies.ship_teacher import ShipTeacherConfig, curriculum_flags, ship_teacher, stage_runs
 from pipeline.teacher_curriculum import CurriculumConfig, run_curriculum
@@ -67,6 +68,9 @@ def test_ship_teacher_puts_the_curriculums_teacher_in_place_scored_beside_the_pr
     assert "| val | previous |" in card and "| val | new |" in card  # eval-teacher, side by side
     assert "| previous |" in card and "| new |" in card  # the motion diagnosis' rows
     assert "world seed 5" in card
+    train = load_manifest("synthetic", "train")  # each stage's data with its counts
+    n_seq = len(set(train.column("sequence_id").to_pylist()))
+    assert card.count(f"synthetic/train ({n_seq:,} sequences, {train.num_rows:,} frames)") == 3
     for table in _tables(card):  # every row as wide as its header, the separator included
         assert len({row.count("|") for row in table}) == 1, table
     # the other seed's val is a world of its own, not the ingested val
