@@ -150,6 +150,8 @@ CUT3R_224_LINEAR = dataclasses.replace(CUT3R_512_DPT, name="cut3r-224-linear", l
 # patches): ~5.9 M parameters, ~0.70 GFLOP for encode + step and ~0.97 GFLOP for the three DPT heads per
 # frame. The DPTs dominate because they run at full resolution, so they get the narrowest widths. One
 # read and one write block keep the pose memory (2 * dec_dim wide, the largest blocks) at 1.2 M parameters.
+# The state outnumbers the patches, as the official 768 state tokens do its 672: 196 on a 14-wide grid put its
+# first 126 tokens at the 9 x 14 patch positions (the motion curriculum's stage 2 grew it from 64; issue 33).
 CUT3R_TINY = TeacherConfig(
     name="cut3r-tiny",
     long_side=224,
@@ -160,7 +162,7 @@ CUT3R_TINY = TeacherConfig(
     dec_dim=96,
     dec_depth=6,
     dec_heads=3,
-    state_size=64,
+    state_size=196,
     state_dec_heads=3,
     mem_size=32,
     mem_heads=3,

@@ -41,6 +41,7 @@ from fr3d_core import rigid
 from fr3d_core.losses.teacher import pair_pose_loss, relative_motion_errors
 from fr3d_core.metrics import length_ratio, step_correlation, step_lengths
 from fr3d_core.teacher.checkpoint import load_teacher, save_teacher, weights_sha256
+from fr3d_core.teacher.config import CUT3R_TINY
 from fr3d_core.teacher.encoder import grid_positions
 from fr3d_core.teacher.heads import pose_to_matrix
 from fr3d_core.teacher.model import IMAGE_ENCODER, Teacher
@@ -381,7 +382,7 @@ class RecurrentStageConfig:
     init: str  # pair-stage teacher weights
     data: tuple[str, ...] = MOTION_DATA  # ingested dataset/split manifests
     val: str = "synthetic/val"  # scored every checkpoint: fresh pairs and whole sequences, pose only
-    state_size: int | None = 196  # state tokens (None: the init's; a new size starts its register tokens afresh)
+    state_size: int | None = CUT3R_TINY.state_size  # state tokens (None: the init's; a new size starts afresh)
     steps: int = 8000
     frames_per_step: int = 160  # windows x window length
     # the curriculum: from step window_steps[i] on, windows of window_lengths[i] frames, growing to the

@@ -130,6 +130,8 @@ def run_key(cfg: TeacherTrainConfig) -> str:
     if not cfg.freeze_encoder:  # the same for the frozen encoder
         d.pop("freeze_encoder")
     d["init"] = teacher_identity(cfg.init).sha256 if cfg.init else None
+    if not cfg.init:  # from scratch the preset is the structure: a preset changed since is another run
+        d["preset_config"] = get_preset(cfg.preset).to_dict()
     d["data"] = [[spec, manifest_fingerprint(*spec.split("/", 1))] for spec in cfg.data]
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 

@@ -59,8 +59,10 @@ def test_cut_every_cuts_the_gradient_through_the_recurrence_not_the_values():
     whole = list(stream(teacher, enc))
     cut = list(stream(teacher, enc, cut_every=2))
     assert all(torch.allclose(a.tokens.pose, b.tokens.pose) for a, b in zip(whole, cut))
-    grads = torch.autograd.grad(cut[3].tokens.pose.sum(), [e.tokens for e in enc], allow_unused=True)
+    # a random readout: the plain sum of a layer-normed token is constant, its gradient rounding noise
+    w = torch.randn(cut[3].tokens.pose.shape, generator=torch.Generator().manual_seed(0))
+    grads = torch.autograd.grad((cut[3].tokens.pose * w).sum(), [e.tokens for e in enc], allow_unused=True)
     assert grads[0] is None or not grads[0].any()  # frame 0 is behind the cut before frame 2
-    assert grads[2] is not None and grads[2].any()
-    full = torch.autograd.grad(whole[3].tokens.pose.sum(), [enc[0].tokens], allow_unused=True)[0]
-    assert full is not None and full.any()
+    assert grads[2] is not None and grads[2].abs().max() > 1e-4
+    full = torch.autograd.grad((whole[3].tokens.pose * w).sum(), [enc[0].tokens], allow_unused=True)[0]
+    assert full is not None and full.abs().max() > 1e-4

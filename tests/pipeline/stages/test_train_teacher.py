@@ -320,6 +320,23 @@ def test_the_joint_prompt_loss_reads_the_image_pass_state_as_a_second_pass_would
     assert all(torch.allclose(grads[n], p.grad, rtol=1e-4, atol=1e-7) for n, p in model.named_parameters() if n in grads)
 
 
+def test_a_run_from_scratch_is_keyed_by_its_presets_structure(ingested, tmp_path, monkeypatch):
+    """A preset changed since (the small teacher's state grew from 64 to 196 tokens) never finds the run of the
+    old structure; a fine-tune takes its structure from its init, so the preset stays out of its key."""
+    import dataclasses
+
+    from fr3d_core.teacher import config as teacher_config
+    from tests.factories import micro_teacher_file
+
+    init = micro_teacher_file(tmp_path / "init.safetensors")
+    scratch, tuned = _cfg(tmp_path), _cfg(tmp_path, init=str(init), model_overrides={})
+    before = tt.run_key(scratch), tt.run_key(tuned)
+    tiny = teacher_config.PRESETS["cut3r-tiny"]
+    monkeypatch.setitem(teacher_config.PRESETS, "cut3r-tiny", dataclasses.replace(tiny, state_size=64))
+    assert tt.run_key(scratch) != before[0]
+    assert tt.run_key(tuned) == before[1]
+
+
 def test_ray_path_settings_are_checked_and_keyed_only_when_used(ingested, tmp_path):
     with pytest.raises(ValidationError, match="needs --init"):
         _cfg(tmp_path, ray_path_only=True, prompt_views=2)
