@@ -43,7 +43,7 @@ def demo_flow(scale: float = 1.0, workers: int = 2, variants: list[str] | None =
     # on a few cores, so the two take about the time of the longer one (docs/performance.md). Their threads are
     # named (placement only: the runs are the same), so the last one keeps its share instead of taking every core,
     # and the first one's share goes to the background evaluations.
-    shipped = shipped_for(None)
+    shipped = shipped_for(None, log=logger.warning)
     background = [EvalConfig(splits=(s,), students=shipped, tag=f"background-{s}") for s in ("val", *ZERO_SHOT)]
     with background_evaluations(background, log=logger.info):
         students = train_student_flow(variants=list(variants or DEMO_VARIANTS), schedule="demo", at_once=DEMO_AT_ONCE,

@@ -367,10 +367,12 @@ def _comparisons(d, paired, claims) -> list[str]:
                   "95 % interval from resampling whole sequences. Holds: the difference has the claimed sign; "
                   "resolved: the interval excludes 0."), "", claims_table(paper), ""]
     if teacher is not None and not teacher.empty:
+        fr3d = teacher.loc[teacher["claim"].str.startswith("FR3D"), "method"]
+        named = f" ({labels.get(fr3d.iloc[0], fr3d.iloc[0])})" if not fr3d.empty else ""
         lines += ["### What the method needs of its teacher, checked on this split", "",
                   ("The Oracle is the teacher run on the true future frames: its future poses should beat a straight "
                   "line through the context; CUT3R-Prompt queries the teacher's state with the future ray maps; the "
-                  f"FR3D under test should carry the teacher's motion (ATE minus {ORACLE_ATE_FACTOR:g} x the "
+                  f"FR3D under test{named} should carry the teacher's motion (ATE minus {ORACLE_ATE_FACTOR:g} x the "
                   "Oracle's). Same differences and intervals as above."), "", claims_table(teacher), ""]
     return lines
 

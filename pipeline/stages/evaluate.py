@@ -149,15 +149,23 @@ def load_students(cfg: EvalConfig) -> list[StudentMethod]:
     return students
 
 
-def shipped_for(teacher_weights: str | None) -> dict[str, str]:
+def shipped_for(teacher_weights: str | None, log=print) -> dict[str, str]:
     """The shipped students distilled from this teacher (None: the shipped one), id -> weights; the roles go
-    to the first A6 and A2 listed, so these come first."""
+    to the first A6 and A2 listed, so these come first. A shipped student of another teacher is left out, and
+    ``log`` says so (the FR3D role then goes to a trained student)."""
     from fr3d_core.student.checkpoint import read_student_header
     from pipeline.data.stores import teacher_identity
 
     sha = teacher_identity(teacher_weights).sha256
-    return {sid: str(w) for sid, w in paths.shipped_students().items()
-            if read_student_header(w)[1].get("teacher_weights_sha256") == sha}
+    kept = {}
+    for sid, w in paths.shipped_students().items():
+        theirs = read_student_header(w)[1].get("teacher_weights_sha256")
+        if theirs == sha:
+            kept[sid] = str(w)
+        else:
+            log(f"{w}: shipped student {sid} was distilled from teacher {str(theirs)[:12]}, not this one ({sha[:12]}): "
+                "left out; `make reproduce` ships students of the current teacher")
+    return kept
 
 
 def check_students(students: list[StudentMethod], cfg: EvalConfig, attrs: dict, store: Path) -> float | None:

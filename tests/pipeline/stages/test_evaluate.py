@@ -83,6 +83,7 @@ def test_report_tables_and_pictures_on_a_tiny_run(trained, tmp_path):
     assert "FR3D error grows with the horizon (AbsRel)" in set(claims["claim"])
     assert set(claims.loc[claims["about"] == "paper", "method"]) == {"A6"}
     assert "What the method needs of its teacher" in text and "| Oracle pose ATE beats Const. velocity |" in text
+    assert "the FR3D under test (FR3D (A6)) should carry" in text  # which student the teacher checks are about
     # paired.csv: FR3D minus each method on the same windows = the difference of the two rows of results
     paired = pd.read_csv(r["paired"])
     assert set(paired["baseline"]) == {"oracle", "copy-last", "cut3r-prompt", "ego-warp-gt", "ego-warp-cv"}
@@ -461,7 +462,7 @@ def test_shipped_students_of_the_stores_teacher_are_evaluated_first_with_the_rol
     gap closed from the evaluation's own numbers."""
     from fr3d_core.student.checkpoint import load_student, save_student
     from pipeline.infra import paths
-    from pipeline.stages.evaluate import load_students
+    from pipeline.stages.evaluate import load_students, shipped_for
     from pipeline.studies.ship import card_text, gap_rows
 
     weights, student = trained
@@ -477,6 +478,9 @@ def test_shipped_students_of_the_stores_teacher_are_evaluated_first_with_the_rol
     students = load_students(cfg)
     assert [(s.id, s.label, s.role) for s in students] == [("A6-shipped", "FR3D (A6, shipped)", "fr3d")]
     assert load_students(EvalConfig(**{**cfg.__dict__, "shipped": False})) == []
+    said = []  # the one left out is named, not dropped silently
+    assert list(shipped_for(str(weights), log=said.append)) == ["A6-shipped"]
+    assert len(said) == 1 and "A2-shipped" in said[0] and "000000000000" in said[0] and "make reproduce" in said[0]
     r = evaluate_rollouts(cfg, log=lambda *_: None)
     df = pd.read_parquet(r["results"])
     assert "FR3D (A6, shipped)" in set(df["label"])
