@@ -167,6 +167,50 @@ def score_teacher(weights: Path, cfg: ShipTeacherConfig, work: Path, role: str, 
     return scores
 
 
+@dataclass(frozen=True)
+class TeacherTargets:
+    """What the motion curriculum's teacher is for (issue 33's "done when"), checked on the card."""
+
+    fresh_corr: float = 0.9  # fresh val pairs: decoded against true step length, at k = 1 and 3
+    step_corr: float = 0.8  # whole sequences, every split scored: decoded against true step length
+    ratio: tuple[float, float] = (0.8, 1.25)  # motion ratio (decoded / true path) before and from frame 16
+    val_ate: float = 2.0  # val whole-sequence ATE (m)
+    val_abs_rel: float = 0.16  # val depth AbsRel under scale and shift
+
+
+def teacher_checks(old: dict, new: dict, targets: TeacherTargets = TeacherTargets()) -> list[dict]:
+    """The new teacher's scores against ``targets`` (and, on the splits but val, its depth against the previous
+    teacher's): rows of check, value (None where not scored), target and holds."""
+    rows = []
+
+    def check(what: str, value: float | None, lo: float | None = None, hi: float | None = None, note: str = ""):
+        target = (f"{lo:g} - {hi:g}" if lo is not None and hi is not None else
+                  f">= {lo:g}" if lo is not None else f"<= {hi:.3g}{note}")
+        holds = value is not None and (lo is None or value >= lo) and (hi is None or value <= hi)
+        rows.append({"check": what, "value": value, "target": target, "holds": bool(holds)})
+
+    for k, r in new["motion"]["fresh"].items():
+        check(f"fresh val pairs, step-length corr at k = {k[1:]}", r["corr"], lo=targets.fresh_corr)
+    scored = {**new["splits"], **{f"{s} (other seed)": v for s, v in new["other_seed"].items()}}
+    for split, r in scored.items():
+        check(f"{split}: step-length corr", r["motion_corr"], lo=targets.step_corr)
+        for part, where in (("early", "before"), ("late", "from")):
+            check(f"{split}: motion ratio {where} frame {r['late_from']}", r["motion_ratio"][part], *targets.ratio)
+    for split, r in new["splits"].items():
+        abs_rel = r["depth"]["scale_shift"]["abs_rel"]
+        if split == "val":
+            check("val: ATE (m)", r["pose"]["ate"], hi=targets.val_ate)
+            check("val: AbsRel s+s", abs_rel, hi=targets.val_abs_rel)
+        elif split in old["splits"]:
+            check(f"{split}: AbsRel s+s", abs_rel, hi=old["splits"][split]["depth"]["scale_shift"]["abs_rel"],
+                  note=" (previous)")
+    return rows
+
+
+def _value_text(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
 def _stage_rows(runs: dict[str, Path]) -> list[dict]:
     """Per stage: steps, batch, wall time over its sessions, data and last val scores."""
     from pipeline.training.training_run import MetricsLog
@@ -277,6 +321,11 @@ def card_text(cfg: ShipTeacherConfig, weights: Path, runs: dict[str, Path], old:
     lines += [f"| all | | | | | | {total:,.0f} s ({total / 3600:.1f} h) | |", "",
               f"Curves (each stage's `loss.csv`, `val.csv` and picture): `{cfg.name}-curves/` "
               f"({', '.join(curves)}).", "",
+              "## Targets", "",
+              "What the curriculum was for (docs/teacher-curriculum.md), on the scores below:", "",
+              "| check | this teacher | target | holds |", "|---|---|---|---|",
+              *(f"| {c['check']} | {_value_text(c['value'])} | {c['target']} | {'yes' if c['holds'] else '**no**'} |"
+                for c in teacher_checks(old, new)), "",
               "## Scores, the previous teacher and this one", "",
               f"Previous: `{previous.name}` (sha256 `{teacher_identity(previous).sha256[:12]}`). `fr3d eval-teacher` "
               f"(whole sequences, state carried; depth beyond 80 m not scored):", "",

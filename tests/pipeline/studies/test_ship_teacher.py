@@ -13,7 +13,7 @@ from cache_schema.errors import ValidationError
 from fr3d_core.teacher.checkpoint import load_teacher
 from pipeline.data.manifests import load_manifest
 from pipeline.stages.ingest import ingest_frames
-from pipeline.studies.ship_teacher import ShipTeacherConfig, curriculum_flags, ship_teacher, stage_runs
+from pipeline.studies.ship_teacher import ShipTeacherConfig, curriculum_flags, ship_teacher, stage_runs, teacher_checks
 from pipeline.teacher_curriculum import CurriculumConfig, run_curriculum
 from tests.factories import micro_teacher_file
 
@@ -68,6 +68,8 @@ def test_ship_teacher_puts_the_curriculums_teacher_in_place_scored_beside_the_pr
     assert "| val | previous |" in card and "| val | new |" in card  # eval-teacher, side by side
     assert "| previous |" in card and "| new |" in card  # the motion diagnosis' rows
     assert "world seed 5" in card
+    assert "## Targets" in card and "| fresh val pairs, step-length corr at k = 1 |" in card
+    assert "| val (other seed): step-length corr |" in card
     train = load_manifest("synthetic", "train")  # each stage's data with its counts
     n_seq = len(set(train.column("sequence_id").to_pylist()))
     assert card.count(f"synthetic/train ({n_seq:,} sequences, {train.num_rows:,} frames)") == 3
@@ -112,3 +114,25 @@ def test_ship_teacher_will_not_score_the_new_teacher_as_its_own_previous(shippin
     final = stage_runs(shipping)["joint"] / "teacher.safetensors"
     with pytest.raises(ValidationError, match="already the new teacher"):
         ship_teacher(ShipTeacherConfig(**{**shipping.__dict__, "previous": str(final)}), **quiet)
+
+
+def _split(corr, early, late, ate=1.0, abs_rel=0.1):
+    return {"motion_corr": corr, "motion_ratio": {"early": early, "late": late}, "late_from": 16,
+            "pose": {"ate": ate}, "depth": {"scale_shift": {"abs_rel": abs_rel}}}
+
+
+def test_the_targets_hold_where_each_score_meets_its_own():
+    old = {"splits": {"val": _split(0.2, 0.6, 0.0, 6.4, 0.199), "zs-wide": _split(0.1, 0.7, 0.1, abs_rel=0.275)}}
+    new = {"motion": {"fresh": {"k1": {"corr": 0.89}, "k3": {"corr": 0.93}}},
+           "splits": {"val": _split(0.85, 0.9, 1.3, 1.9, 0.16), "zs-wide": _split(0.81, 1.25, 0.8, abs_rel=0.276)},
+           "other_seed": {"val": _split(0.79, 1.0, 1.0)}}
+    got = {c["check"]: c["holds"] for c in teacher_checks(old, new)}
+    assert got == {
+        "fresh val pairs, step-length corr at k = 1": False, "fresh val pairs, step-length corr at k = 3": True,
+        "val: step-length corr": True, "val: motion ratio before frame 16": True, "val: motion ratio from frame 16": False,
+        "zs-wide: step-length corr": True, "zs-wide: motion ratio before frame 16": True,
+        "zs-wide: motion ratio from frame 16": True,  # the range's ends are inside
+        "val (other seed): step-length corr": False, "val (other seed): motion ratio before frame 16": True,
+        "val (other seed): motion ratio from frame 16": True,
+        "val: ATE (m)": True, "val: AbsRel s+s": True,
+        "zs-wide: AbsRel s+s": False}  # no worse than the previous teacher's 0.275
