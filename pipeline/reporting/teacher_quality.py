@@ -30,6 +30,7 @@ class SequenceScores:
     motion: dict[str, list[float]] = field(default_factory=lambda: {"early": [], "late": []})
     steps: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (predicted, true) step lengths
     frames: int = 0
+    late_from: int = 16
 
     def add(self, depth: np.ndarray, s: dict, camera_pose: np.ndarray, max_depth: float, late_from: int) -> None:
         """Score one sequence's predicted depth (T, H, W) and poses against its ground truth ``s``."""
@@ -48,6 +49,7 @@ class SequenceScores:
         self.motion["late"] += ratio[late_from - 1:].tolist()
         self.steps.append(lengths)
         self.frames += len(depth)
+        self.late_from = late_from
 
     def means(self) -> dict:
         def median(v):  # None where the split has no such step (sequences shorter than late_from)
@@ -57,8 +59,16 @@ class SequenceScores:
         return {"depth": {a: {k: float(np.mean(v)) for k, v in m.items()} for a, m in self.depth.items()},
                 "pose": {k: float(np.mean(v)) for k, v in self.pose.items()},
                 "motion_ratio": {k: median(v) for k, v in self.motion.items()},
-                "motion_corr": _or_none(step_correlation(*(np.concatenate(x) for x in zip(*self.steps)))),
+                "motion_corr": self._corr(slice(None)),
+                # before and from frame late_from: a pose memory trained on shorter windows loses the motion past them
+                "motion_corr_parts": {"early": self._corr(slice(None, self.late_from - 1)),
+                                      "late": self._corr(slice(self.late_from - 1, None))},
                 "frames": self.frames}
+
+    def _corr(self, steps: slice) -> float | None:
+        """Correlation of predicted and true step lengths over the split's steps ``steps`` of each sequence."""
+        pred, true = (np.concatenate([x[steps] for x in part]) for part in zip(*self.steps))
+        return _or_none(step_correlation(pred, true)) if len(pred) > 1 else None
 
 
 def _or_none(v: float) -> float | None:

@@ -48,9 +48,10 @@ def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, *, cache: P
     ``$FR3D_CACHE``; a world rendered and ingested apart, as ``fr3d ship-teacher``'s other world seed).
 
     Returns ``{split: {"depth": {align: {abs_rel, delta1}}, "pose": {ate, rpe_t, rpe_r}, "motion_ratio":
-    {early, late}, "motion_corr", "frames", ...}}`` (means over frames for depth, over sequences for pose; the
-    motion ratio's medians over the steps before and from frame ``late_from``; the correlation of predicted and
-    true step lengths over the split), also written as JSON to ``cfg.out_path()``, with a
+    {early, late}, "motion_corr", "motion_corr_parts": {early, late}, "frames", ...}}`` (means over frames for
+    depth, over sequences for pose; the motion ratio's medians over the steps before and from frame ``late_from``;
+    the correlation of predicted and true step lengths over the split, and over its steps before and from
+    ``late_from``), also written as JSON to ``cfg.out_path()``, with a
     PNG per split beside it (rows: RGB, GT depth, predicted depth for four frames of the first sequence).
     """
     if not isinstance(cfg, EvalTeacherConfig):
@@ -87,7 +88,7 @@ def results_markdown(results: dict, *others: tuple[str, dict], label: str | None
     sets = [(label, results), *others]
     lead = "| split | weights " if others or label else "| split "
     lines = [lead + "| AbsRel (s+s) | d1 (s+s) | AbsRel (median) | d1 (median) | AbsRel (metric) | d1 (metric) "
-             "| ATE m | RPE_t m | RPE_R deg | motion ratio (early / late) | motion corr. | frames |",
+             "| ATE m | RPE_t m | RPE_R deg | motion ratio (early / late) | motion corr. (early / late) | frames |",
              "|---" * (lead.count("|") + 12) + "|"]
     for split in results:
         for name, res in sets:
@@ -95,11 +96,13 @@ def results_markdown(results: dict, *others: tuple[str, dict], label: str | None
                 continue
             r, d = res[split], res[split]["depth"]
             ratio = " / ".join(_fmt(v) for v in r.get("motion_ratio", {}).values()) or "-"
+            parts = r.get("motion_corr_parts")  # absent from scores written before it
+            corr = _fmt(r.get("motion_corr")) + (f" ({' / '.join(_fmt(v) for v in parts.values())})" if parts else "")
             lines.append(
                 f"| {split} | " + (f"{name} | " if others or label else "")
                 + f"{d['scale_shift']['abs_rel']:.3f} | {d['scale_shift']['delta1']:.3f} | "
                 f"{d['median']['abs_rel']:.3f} | {d['median']['delta1']:.3f} | {d['none']['abs_rel']:.3f} | "
                 f"{d['none']['delta1']:.3f} | {r['pose']['ate']:.3f} | {r['pose']['rpe_t']:.3f} | "
-                f"{r['pose']['rpe_r']:.2f} | {ratio} | {_fmt(r.get('motion_corr'))} | {r['frames']} |"
+                f"{r['pose']['rpe_r']:.2f} | {ratio} | {corr} | {r['frames']} |"
             )
     return "\n".join(lines)
