@@ -231,6 +231,7 @@ def _stage_rows(runs: dict[str, Path]) -> list[dict]:
 def data_text(specs: list[str]) -> str:
     """The ``dataset/split`` manifests a stage read, each with its sequence and frame counts as ingested now (a
     split not ingested here is named alone)."""
+    from pipeline.data.frames import sequence_ids
     from pipeline.data.manifests import load_manifest
 
     parts = []
@@ -240,8 +241,7 @@ def data_text(specs: list[str]) -> str:
         except ValidationError:
             parts.append(spec)
             continue
-        n_seq = len(set(table.column("sequence_id").to_pylist()))
-        parts.append(f"{spec} ({n_seq:,} sequences, {table.num_rows:,} frames)")
+        parts.append(f"{spec} ({len(sequence_ids(table)):,} sequences, {table.num_rows:,} frames)")
     return ", ".join(parts)
 
 
