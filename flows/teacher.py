@@ -41,6 +41,7 @@ def train_teacher_flow(
     prompt_weight: float = _D.prompt_weight,
     ray_path_only: bool = _D.ray_path_only,
     freeze_encoder: bool = _D.freeze_encoder,
+    head_warmup_steps: int = _D.head_warmup_steps,
     val: str | None = _D.val,
     evaluate: bool = True,
 ) -> dict:

@@ -28,6 +28,7 @@ import hashlib
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -94,6 +95,11 @@ class TeacherTrainConfig:
     # keep the image encoder's weights (as CUT3R trains, freeze='encoder'): the motion curriculum's earlier stages
     # trained on its cached tokens, and the stores' encoder channels stay the init's
     freeze_encoder: bool = False
+    # the first steps train only the heads (pointmaps, pose, RGB) and the ray-map path, the decoders, state and pose
+    # memory held: from weights whose decoders were trained without these heads (the motion curriculum's stage 2) the
+    # heads' first, large errors would otherwise flow into the decoders and undo what they learnt (linear probing
+    # before fine-tuning)
+    head_warmup_steps: int = 0
     # dataset/split scored at the start and at every checkpoint (val.csv, progress.png beside loss.csv): depth
     # AbsRel and delta1 (scale & shift), step-length correlation, motion ratio before / from frame 16, ATE;
     # None: not scored. It decides nothing of the weights, so it is not in the run's key.
@@ -127,8 +133,9 @@ def run_key(cfg: TeacherTrainConfig) -> str:
     if not cfg.prompt_views:  # fields at a neutral value stay out, so runs keyed without them keep their folders
         for k in ("prompt_views", "prompt_weight", "ray_path_only"):
             d.pop(k)
-    if not cfg.freeze_encoder:  # the same for the frozen encoder
-        d.pop("freeze_encoder")
+    for k in ("freeze_encoder", "head_warmup_steps"):  # the same for these
+        if not d[k]:
+            d.pop(k)
     d["init"] = teacher_identity(cfg.init).sha256 if cfg.init else None
     if not cfg.init:  # from scratch the preset is the structure: a preset changed since is another run
         d["preset_config"] = get_preset(cfg.preset).to_dict()
@@ -293,7 +300,8 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
         if cfg.freeze_encoder:
             for p in model.image_encoder_parameters():
                 p.requires_grad_(False)
-        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
+        trained = [p for p in model.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(trained, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
         state = resume_checkpoint(run, lambda p: model.load_state_dict(load_teacher(p).state_dict()), opt, log)
         if state.get("step", 0) >= cfg.steps:
             log(f"already trained ({run})")
@@ -303,8 +311,23 @@ def train_teacher(cfg: TeacherTrainConfig, progress: bool = True, log=print) -> 
         score = _val_scorer(cfg, run, model, device, int(state.get("step", 0)), log) if cfg.val and seqs else None
         loop = TrainingLoop(cfg, run, model, opt, make_batch=lambda step: [make_batch(seqs, cfg, step)],
                             micro_loss=lambda batch: batch_loss(model, batch, cfg, device),
-                            write_model=lambda p: save_teacher(model, p), metrics=METRICS, on_checkpoint=score)
+                            write_model=lambda p: save_teacher(model, p), metrics=METRICS, on_checkpoint=score,
+                            before_step=_head_warmup(cfg, model, trained))
         return loop.train(state, run / "teacher.safetensors", progress, log)
+
+
+def _head_warmup(cfg: TeacherTrainConfig, model, trained: list) -> Callable[[int], None] | None:
+    """``TrainingLoop.before_step`` for ``head_warmup_steps``: below it only the heads and the ray-map path take
+    gradients (the held weights get none, so AdamW leaves them as they are, weight decay included)."""
+    if not cfg.head_warmup_steps:
+        return None
+    warm = {id(p) for p in [*model.downstream_head.parameters(), *model.ray_path_parameters()]}
+    held = [p for p in trained if id(p) not in warm]
+
+    def before_step(step: int) -> None:
+        for p in held:
+            p.requires_grad_(step >= cfg.head_warmup_steps)
+    return before_step
 
 
 VAL_FIELDS = ("step", "abs_rel_ss", "delta1_ss", "step_corr", "ratio_early", "ratio_late", "ate")

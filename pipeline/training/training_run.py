@@ -365,6 +365,8 @@ class TrainingLoop:
         ddp: the DistributedDataParallel wrapper of ``model`` when data-parallel (gradients all-reduced with
             the last micro-batch only); only ``rank`` 0 writes.
         on_checkpoint: called with the step after each checkpoint is written (rank 0), e.g. to score it.
+        before_step: called with the step before its forward, e.g. to hold some weights for the first steps
+            (deterministic in the step, so a resumed run trains what an uninterrupted one would).
     """
 
     cfg: LoopConfig
@@ -381,6 +383,7 @@ class TrainingLoop:
     ddp: torch.nn.Module | None = None
     rank: int = 0
     on_checkpoint: Callable[[int], None] | None = None
+    before_step: Callable[[int], None] | None = None
 
     def __post_init__(self):
         self.schedule = LRSchedule.of(self.cfg)
@@ -443,6 +446,8 @@ class TrainingLoop:
         for g in self.optimizer.param_groups:
             g["lr"] = self.schedule.at(step)
         self.optimizer.zero_grad(set_to_none=True)
+        if self.before_step is not None:
+            self.before_step(step)
         parts = self._accumulate(micro)
         if not math.isfinite(parts["loss"]):
             raise FloatingPointError(f"{self.metrics.desc}: non-finite loss at step {step}: {parts}")

@@ -337,6 +337,32 @@ def test_a_run_from_scratch_is_keyed_by_its_presets_structure(ingested, tmp_path
     assert tt.run_key(tuned) == before[1]
 
 
+def test_a_head_warmup_holds_all_but_the_heads_and_ray_path_then_trains_them_too(ingested, tmp_path):
+    """--head-warmup-steps: below it the decoders, state and pose memory keep their weights bit for bit while the
+    heads and the ray-map path train; from it on they train as well (the frozen encoder never does)."""
+    from fr3d_core.teacher.model import IMAGE_ENCODER, RAY_PATH
+    from tests.factories import micro_teacher_file
+
+    init = micro_teacher_file(tmp_path / "init.safetensors", seed=5)
+    r = tt.train_teacher(_cfg(tmp_path / "warm", init=str(init), model_overrides={}, steps=4, prompt_views=2,
+                              head_warmup_steps=2, freeze_encoder=True), **quiet)
+    a = load_teacher(init).state_dict()
+    at2 = load_teacher(Path(r["run"]) / "checkpoints" / "000002" / "model.safetensors").state_dict()
+    at4 = load_teacher(r["weights"]).state_dict()
+    warm = [k for k in a if k.startswith(("downstream_head.", *RAY_PATH))]
+    held = [k for k in a if k not in warm and not k.startswith(IMAGE_ENCODER)]
+
+    def moved(b, keys):
+        return [k for k in keys if not torch.equal(a[k], b[k])]
+
+    assert moved(at2, warm) and not moved(at2, held)
+    assert len(moved(at4, held)) > len(held) // 2
+    assert not moved(at4, [k for k in a if k.startswith(IMAGE_ENCODER)])
+    base = _cfg(tmp_path)
+    assert tt.run_key(_cfg(tmp_path, head_warmup_steps=0)) == tt.run_key(base)
+    assert tt.run_key(_cfg(tmp_path, head_warmup_steps=2)) != tt.run_key(base)
+
+
 def test_ray_path_settings_are_checked_and_keyed_only_when_used(ingested, tmp_path):
     with pytest.raises(ValidationError, match="needs --init"):
         _cfg(tmp_path, ray_path_only=True, prompt_views=2)
