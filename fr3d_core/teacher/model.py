@@ -292,6 +292,10 @@ class Teacher(nn.Module):
         """The image encoder's weights: all that a frame's tokens depend on before the state is read."""
         return [p for n, p in self.named_parameters() if n.startswith(IMAGE_ENCODER)]
 
+    def head_parameters(self) -> list[nn.Parameter]:
+        """The heads' weights (pointmaps, confidences, pose, intrinsics): what reads the decoders' tokens out."""
+        return list(self.downstream_head.parameters())
+
     def freeze(self) -> Teacher:
         """Frozen-teacher mode: eval() and no gradients. Returns self."""
         self.eval()

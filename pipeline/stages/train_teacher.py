@@ -321,7 +321,7 @@ def _head_warmup(cfg: TeacherTrainConfig, model, trained: list) -> Callable[[int
     gradients (the held weights get none, so AdamW leaves them as they are, weight decay included)."""
     if not cfg.head_warmup_steps:
         return None
-    warm = {id(p) for p in [*model.downstream_head.parameters(), *model.ray_path_parameters()]}
+    warm = {id(p) for p in [*model.head_parameters(), *model.ray_path_parameters()]}
     held = [p for p in trained if id(p) not in warm]
 
     def before_step(step: int) -> None:
