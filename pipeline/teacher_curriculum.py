@@ -4,8 +4,9 @@
    on cached encoder tokens, pose only;
 2. recurrent (:func:`pipeline.stages.teacher_motion.train_recurrent_stage`): the same decoders read the motion through
    the state, on windows growing to the evaluation's length, pose only;
-3. joint (:func:`pipeline.stages.train_teacher.train_teacher`): every head on images (pointmaps, depth, pose, RGB and
-   the ray-map readout), the heads alone first, then every weight, windows up to 40 frames.
+3. joint (:func:`pipeline.stages.train_teacher.train_teacher`): every head on images (pointmaps, depth, pose, RGB;
+   the ray-map readouts only with ``joint_prompt_weight``), the heads alone first, then every weight, windows up to
+   40 frames.
 
 Each stage's run folder is keyed by its config and its init's weights, so rerunning the same command after a
 kill skips the finished stages and resumes the running one. ``fr3d train-teacher-curriculum`` runs it;
@@ -34,6 +35,9 @@ class CurriculumConfig:
     recurrent_steps: int = 8000  # stage 2 steps (160 frames each)
     joint_steps: int = 1500  # stage 3 steps (40 frames each)
     joint_head_warmup: int = 200  # stage 3's first steps that train only the heads and the ray-map path
+    # weight of the ray-map readouts (CUT3R-Prompt's path) in stage 3's loss, 0 for none (the stage 3 pilots in
+    # docs/teacher-curriculum.md: through the decoders they undid the motion)
+    joint_prompt_weight: float = 0.0
     joint_data: tuple[str, ...] = (*MOTION_DATA, "synthetic/train")  # stage 3's ingested dataset/split manifests
     seed: int = 0
     threads: int | None = None
@@ -51,7 +55,8 @@ class CurriculumConfig:
     def joint(self, init: str) -> TeacherTrainConfig:
         return TeacherTrainConfig(
             init=init, data=self.joint_data, steps=self.joint_steps, frames_per_step=40, window_lengths=(8, 16, 40),
-            lr=2e-4, warmup_steps=50, prompt_views=2, seed=self.seed, checkpoint_every=50, val=self.val,
+            lr=2e-4, warmup_steps=50, seed=self.seed, checkpoint_every=50, val=self.val,
+            prompt_views=2 if self.joint_prompt_weight else 0, prompt_weight=self.joint_prompt_weight or 1.0,
             # the heads first, so their first errors do not undo stages 1-2's decoders; then every weight, the encoder
             # too (the stage 3 pilots in docs/teacher-curriculum.md: depth learnt faster with it, at the same cost)
             head_warmup_steps=self.joint_head_warmup,
