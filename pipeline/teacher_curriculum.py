@@ -56,7 +56,7 @@ class CurriculumConfig:
         return TeacherTrainConfig(
             init=init, data=self.joint_data, steps=self.joint_steps, frames_per_step=40, window_lengths=(8, 16, 40),
             lr=2e-4, warmup_steps=50, seed=self.seed, checkpoint_every=50, val=self.val,
-            prompt_views=2 if self.joint_prompt_weight else 0, prompt_weight=self.joint_prompt_weight or 1.0,
+            prompt_views=2 if self.joint_prompt_weight else 0, prompt_weight=self.joint_prompt_weight,
             # the heads first, so their first errors do not undo stages 1-2's decoders; then every weight, the encoder
             # too (the stage 3 pilots in docs/teacher-curriculum.md: depth learnt faster with it, at the same cost)
             head_warmup_steps=self.joint_head_warmup,

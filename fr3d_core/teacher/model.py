@@ -36,6 +36,8 @@ from fr3d_core.teacher.tokens import EncodedFrame, FrameTokens
 RAY_PATH = ("patch_embed_ray_map.", "enc_blocks_ray_map.", "enc_norm_ray_map.")
 # parameter-name prefixes of the image encoder (what CUT3R trains frozen, freeze='encoder')
 IMAGE_ENCODER = ("patch_embed.", "enc_blocks.", "enc_norm.")
+# parameter-name prefix of the heads (pointmaps, confidences, pose, intrinsics, RGB)
+HEADS = ("downstream_head.",)
 
 
 class Teacher(nn.Module):
@@ -284,17 +286,21 @@ class Teacher(nn.Module):
 
     # ------------------------------------------------------------------------------------ utils
 
+    def parameters_under(self, prefixes: tuple[str, ...]) -> list[nn.Parameter]:
+        """The weights whose names start with one of ``prefixes`` (``RAY_PATH``, ``IMAGE_ENCODER``, ``HEADS``...)."""
+        return [p for n, p in self.named_parameters() if n.startswith(prefixes)]
+
     def ray_path_parameters(self) -> list[nn.Parameter]:
         """The ray-map encoder's weights: all that CUT3R-Prompt's readout has that the image path has not."""
-        return [p for n, p in self.named_parameters() if n.startswith(RAY_PATH)]
+        return self.parameters_under(RAY_PATH)
 
     def image_encoder_parameters(self) -> list[nn.Parameter]:
         """The image encoder's weights: all that a frame's tokens depend on before the state is read."""
-        return [p for n, p in self.named_parameters() if n.startswith(IMAGE_ENCODER)]
+        return self.parameters_under(IMAGE_ENCODER)
 
     def head_parameters(self) -> list[nn.Parameter]:
         """The heads' weights (pointmaps, confidences, pose, intrinsics): what reads the decoders' tokens out."""
-        return list(self.downstream_head.parameters())
+        return self.parameters_under(HEADS)
 
     def freeze(self) -> Teacher:
         """Frozen-teacher mode: eval() and no gradients. Returns self."""

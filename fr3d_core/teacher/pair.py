@@ -51,4 +51,4 @@ def pair_pose_token(model: Teacher, ref: Tensor, view: Tensor, pos: Tensor) -> T
 
 def pair_path_parameters(model: Teacher) -> list[torch.nn.Parameter]:
     """The weights :func:`pair_pose_token` trains (see ``PAIR_PATH``)."""
-    return [p for n, p in model.named_parameters() if n.startswith(PAIR_PATH)]
+    return model.parameters_under(PAIR_PATH)

@@ -335,7 +335,7 @@ def _train_on_tokens(cfg, label: str, build, prefixes: tuple[str, ...], make_bat
         write_json(run / "config.json", asdict(cfg))
         model = build().to(device)
         model.requires_grad_(False)
-        trainable = [p for n, p in model.named_parameters() if n.startswith(prefixes)]
+        trainable = model.parameters_under(prefixes)
         for p in trainable:
             p.requires_grad_(True)
         opt = torch.optim.AdamW(trainable, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
