@@ -6,7 +6,9 @@
    the state, on windows growing to the evaluation's length, pose only;
 3. joint (:func:`pipeline.stages.train_teacher.train_teacher`): every head on images (pointmaps, depth, pose, RGB;
    the ray-map readouts only with ``joint_prompt_weight``), the heads alone first, then every weight, windows up to
-   40 frames.
+   40 frames;
+4. readout (:func:`pipeline.stages.train_teacher.train_teacher` with ``ray_path_only``): the ray-map encoder alone, so
+   CUT3R-Prompt queries the state stage 3 left, every other weight (and every token a store holds) stage 3's.
 
 Each stage's run folder is keyed by its config and its init's weights, so rerunning the same command after a
 kill skips the finished stages and resumes the running one. ``fr3d train-teacher-curriculum`` runs it;
@@ -38,7 +40,8 @@ class CurriculumConfig:
     # weight of the ray-map readouts (CUT3R-Prompt's path) in stage 3's loss, 0 for none (the stage 3 pilots in
     # docs/teacher-curriculum.md: through the decoders they undid the motion)
     joint_prompt_weight: float = 0.0
-    joint_data: tuple[str, ...] = (*MOTION_DATA, "synthetic/train")  # stage 3's ingested dataset/split manifests
+    joint_data: tuple[str, ...] = (*MOTION_DATA, "synthetic/train")  # stages 3 and 4's ingested dataset/split manifests
+    readout_steps: int = 400  # stage 4 steps (40 frames, 4 ray-map readouts each)
     seed: int = 0
     threads: int | None = None
     device: str = "cpu"
@@ -66,13 +69,25 @@ class CurriculumConfig:
             loss=TeacherLossWeights(pose_rel_t=2.0, pose_rel_r=1.0),
         )
 
+    def readout(self, init: str) -> TeacherTrainConfig:
+        # a readout is scored as the evaluation reads one: from a state stepped up to 40 frames (the sequence's
+        # start to a window's end), a camera up to the window's end ahead
+        return TeacherTrainConfig(
+            init=init, data=self.joint_data, steps=self.readout_steps, frames_per_step=40, window_lengths=(16, 40),
+            lr=1e-3, warmup_steps=20, seed=self.seed, checkpoint_every=50, val=self.val, prompt_views=4,
+            ray_path_only=True, threads=self.threads, device=self.device,
+            out=str((Path(self.out) if self.out else paths.artefact("teacher-motion-runs")) / "readout"),
+        )
+
 
 def run_curriculum(cfg: CurriculumConfig, progress: bool = True, log=print) -> dict:
-    """Run (or resume) the three stages in order; returns each stage's result and the final weights."""
+    """Run (or resume) the four stages in order; returns each stage's result and the final weights."""
     pair = train_pair_stage(cfg.pair(), progress, log)
     log(f"stage 1 (pairs) done: {pair['weights']}")
     recurrent = train_recurrent_stage(cfg.recurrent(pair["weights"]), progress, log)
     log(f"stage 2 (recurrent) done: {recurrent['weights']}")
     joint = train_teacher(cfg.joint(recurrent["weights"]), progress, log)
     log(f"stage 3 (joint) done: {joint['weights']}")
-    return {"pairs": pair, "recurrent": recurrent, "joint": joint, "weights": joint["weights"]}
+    readout = train_teacher(cfg.readout(joint["weights"]), progress, log)
+    log(f"stage 4 (readout) done: {readout['weights']}")
+    return {"pairs": pair, "recurrent": recurrent, "joint": joint, "readout": readout, "weights": readout["weights"]}

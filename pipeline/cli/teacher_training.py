@@ -117,7 +117,7 @@ def _register_curriculum(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "train-teacher-curriculum",
-        help="the teacher's motion curriculum: pairs, recurrent, joint, each resumed where it stopped",
+        help="the teacher's motion curriculum: pairs, recurrent, joint, readout, each resumed where it stopped",
         description=teacher_curriculum.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_config_arguments(p, CurriculumConfig)

@@ -1,7 +1,7 @@
 """A teacher scored on ground truth over whole sequences (state carried): per-frame depth under three alignments,
 Sim(3)-aligned pose errors, and whether its camera moves as the true one does (step-length correlation, motion
-ratio before and from frame ``late_from``). ``fr3d eval-teacher`` reports it; teacher training scores its
-held-out split with it at every checkpoint."""
+ratio before and from frame ``late_from``) and, where asked, CUT3R-Prompt's readout a horizon ahead against Copy
+Last. ``fr3d eval-teacher`` reports it; teacher training scores its held-out split with it at every checkpoint."""
 
 from __future__ import annotations
 
@@ -11,8 +11,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fr3d_core import rigid
 from fr3d_core.geometry import relative_to_first
 from fr3d_core.metrics import depth_errors, length_ratio, pose_errors, step_correlation, step_lengths
+from fr3d_core.teacher.raymap import build_raymap
+from fr3d_core.teacher.stream import stream
 from pipeline.data import images
 from pipeline.data.frames import load_sequences, prepare_for_teacher, sequence_ids
 from pipeline.data.manifests import dataset_root_of, load_manifest
@@ -29,6 +32,8 @@ class SequenceScores:
     pose: dict[str, list[float]] = field(default_factory=lambda: {"ate": [], "rpe_t": [], "rpe_r": []})
     motion: dict[str, list[float]] = field(default_factory=lambda: {"early": [], "late": []})
     steps: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (predicted, true) step lengths
+    # per readout (:func:`readout_errors`): AbsRel s+s of CUT3R-Prompt's readout and of Copy Last
+    readout: dict[str, list[float]] = field(default_factory=lambda: {"prompt": [], "copy_last": []})
     frames: int = 0
     late_from: int = 16
 
@@ -63,7 +68,9 @@ class SequenceScores:
                 # before and from frame late_from: a pose memory trained on shorter windows loses the motion past them
                 "motion_corr_parts": {"early": self._corr(slice(None, self.late_from - 1)),
                                       "late": self._corr(slice(self.late_from - 1, None))},
-                "frames": self.frames}
+                "frames": self.frames,
+                **({"readout": {k: float(np.mean(v)) for k, v in self.readout.items()}} if self.readout["prompt"]
+                   else {})}
 
     def _corr(self, steps: slice) -> float | None:
         """Correlation of predicted and true step lengths over the split's steps ``steps`` of each sequence."""
@@ -83,11 +90,42 @@ def _panel(s: dict, depth: np.ndarray) -> list[list[np.ndarray]]:
             [images.colourise_depth(depth[t]) for t in ts]]
 
 
+def readout_errors(model, x: torch.Tensor, s: dict, depth: np.ndarray, gap: int, max_depth: float,
+                   context: int = 4) -> list[tuple[float, float]]:
+    """CUT3R-Prompt against Copy Last ``gap`` frames ahead, as the rollout evaluation scores them, at every
+    ``gap``-th frame e from the ``context``-th on: the state after frame e queried with frame e + gap's GT camera
+    (relative to the first frame, nothing written back), and frame e's own decoded ``depth``, each scored by
+    AbsRel (scale & shift) against frame e + gap's GT depth. ``x``: the sequence's (1, T, 3, H, W) input."""
+    T, (H, W) = x.shape[1], x.shape[-2:]
+    ends = set(range(context - 1, T - gap, gap))
+    out = []
+    for st in stream(model, (model.encode(x[:, t]) for t in range(max(ends, default=-1) + 1))):
+        if st.t not in ends:
+            continue
+        t = st.t + gap
+        rel = torch.from_numpy(rigid.invert(s["c2w"][0]) @ s["c2w"][t]).float()[None]
+        ray = build_raymap(rel, torch.from_numpy(s["K"][t]).float()[None], H, W).to(x.device)
+        prompt = model.query(st.state, st.memory, ray, with_intrinsics=False)["pts3d_self"][0, ..., 2].cpu().numpy()
+        p, c = (depth_errors(d, s["depth"][t], align="scale_shift", max_depth=max_depth) for d in (prompt, depth[st.t]))
+        if p["n"] and c["n"]:
+            out.append((p["abs_rel"], c["abs_rel"]))
+    return out
+
+
+def frames_ahead(timestamps_ns: np.ndarray, seconds: float) -> int:
+    """Frames spanning ``seconds`` at a sequence's median frame interval (at least 1)."""
+    dt = float(np.median(np.diff(timestamps_ns))) / 1e9 if len(timestamps_ns) > 1 else 0.0
+    return max(1, round(seconds / dt)) if dt > 0 else 1
+
+
 @torch.no_grad()
 def score_split(model, dataset: str, split: str, device: torch.device, max_depth: float = 80.0, late_from: int = 16,
-                max_sequences: int | None = None, cache: Path | None = None) -> tuple[dict, list]:
+                max_sequences: int | None = None, cache: Path | None = None,
+                readout_s: float | None = None) -> tuple[dict, list]:
     """One split's scores (the teacher run over each whole sequence, state carried) and its picture
-    (:func:`_panel` of the first sequence). ``cache``: the cache root of the manifest (None: $FR3D_CACHE)."""
+    (:func:`_panel` of the first sequence). ``cache``: the cache root of the manifest (None: $FR3D_CACHE).
+    ``readout_s``: also score CUT3R-Prompt against Copy Last this many seconds ahead (:func:`readout_errors`;
+    ``readout`` in the result)."""
     table = load_manifest(dataset, split, cache)
     ids = sequence_ids(table)[: max_sequences or None]
     scores, panel = SequenceScores(), None
@@ -99,8 +137,14 @@ def score_split(model, dataset: str, split: str, device: torch.device, max_depth
         pred = model(x)
         depth = pred["depth"][0].cpu().numpy()
         scores.add(depth, s, pred["camera_pose"][0].cpu().numpy(), max_depth, late_from)
+        if readout_s:
+            for p, c in readout_errors(model, x, s, depth, frames_ahead(seq.timestamps_ns, readout_s), max_depth):
+                scores.readout["prompt"].append(p)
+                scores.readout["copy_last"].append(c)
         if panel is None:
             panel = _panel(s, depth)
     model.train(was)
-    return {**scores.means(), "sequences": len(ids), "input_size": list(s["rgb"].shape[-2:]),
-            "late_from": late_from}, panel
+    result = {**scores.means(), "sequences": len(ids), "input_size": list(s["rgb"].shape[-2:]), "late_from": late_from}
+    if "readout" in result:
+        result["readout"]["seconds"] = readout_s
+    return result, panel

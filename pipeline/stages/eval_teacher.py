@@ -31,6 +31,9 @@ class EvalTeacherConfig:
     # steps into frames 1..late_from-1 and late_from..; 16: the longest window the shipped teacher's first
     # 1,700 steps trained on, past which its poses stalled (weights/cut3r-tiny-synthetic.md)
     late_from: int = 16
+    # CUT3R-Prompt's readout this many seconds ahead against Copy Last, both AbsRel s+s at every readout_s-th frame
+    # from the 4th on (pipeline.reporting.teacher_quality.readout_errors); None: not scored
+    readout_s: float | None = 1.0
     # results JSON, with a PNG per split beside it (None: $FR3D_CACHE/results/teacher/<weights stem>.json)
     out: str | None = None
 
@@ -51,7 +54,7 @@ def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, *, cache: P
     {early, late}, "motion_corr", "motion_corr_parts": {early, late}, "frames", ...}}`` (means over frames for
     depth, over sequences for pose; the motion ratio's medians over the steps before and from frame ``late_from``;
     the correlation of predicted and true step lengths over the split, and over its steps before and from
-    ``late_from``), also written as JSON to ``cfg.out_path()``, with a
+    ``late_from``; with ``readout_s``, ``"readout": {prompt, copy_last, seconds}``), also written as JSON to ``cfg.out_path()``, with a
     PNG per split beside it (rows: RGB, GT depth, predicted depth for four frames of the first sequence).
     """
     if not isinstance(cfg, EvalTeacherConfig):
@@ -65,14 +68,17 @@ def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, *, cache: P
     for split in cfg.splits:
         t0 = time.perf_counter()
         results[split], panel = score_split(model, cfg.dataset, split, device, max_depth=cfg.max_depth,
-                                            late_from=cfg.late_from, max_sequences=cfg.max_sequences, cache=cache)
+                                            late_from=cfg.late_from, max_sequences=cfg.max_sequences, cache=cache,
+                                            readout_s=cfg.readout_s)
         images.write_panel(target.parent / f"{target.stem}_{split}.png", panel)
         r = results[split]
         log(f"teacher on {cfg.dataset}/{split}: AbsRel {r['depth']['scale_shift']['abs_rel']:.3f} / "
             f"d1 {r['depth']['scale_shift']['delta1']:.3f} (scale+shift), metric AbsRel "
             f"{r['depth']['none']['abs_rel']:.3f}, ATE {r['pose']['ate']:.3f} m, motion ratio "
             f"{_fmt(r['motion_ratio']['early'])} before / {_fmt(r['motion_ratio']['late'])} from frame {cfg.late_from} "
-            f"({r['frames']} frames, {time.perf_counter() - t0:.1f} s)")
+            + (f", CUT3R-Prompt {r['readout']['prompt']:.3f} / Copy Last {r['readout']['copy_last']:.3f} AbsRel "
+               f"{r['readout']['seconds']:g} s ahead" if "readout" in r else "")
+            + f" ({r['frames']} frames, {time.perf_counter() - t0:.1f} s)")
     write_json(target, {"weights": str(cfg.weights), "dataset": cfg.dataset, "max_depth": cfg.max_depth,
                         "splits": results})
     return results
@@ -88,8 +94,9 @@ def results_markdown(results: dict, *others: tuple[str, dict], label: str | None
     sets = [(label, results), *others]
     lead = "| split | weights " if others or label else "| split "
     lines = [lead + "| AbsRel (s+s) | d1 (s+s) | AbsRel (median) | d1 (median) | AbsRel (metric) | d1 (metric) "
-             "| ATE m | RPE_t m | RPE_R deg | motion ratio (early / late) | motion corr. (early / late) | frames |",
-             "|---" * (lead.count("|") + 12) + "|"]
+             "| ATE m | RPE_t m | RPE_R deg | motion ratio (early / late) | motion corr. (early / late) "
+             "| CUT3R-Prompt / Copy Last AbsRel ahead | frames |",
+             "|---" * (lead.count("|") + 13) + "|"]
     for split in results:
         for name, res in sets:
             if split not in res:
@@ -98,11 +105,13 @@ def results_markdown(results: dict, *others: tuple[str, dict], label: str | None
             ratio = " / ".join(_fmt(v) for v in r.get("motion_ratio", {}).values()) or "-"
             parts = r.get("motion_corr_parts")  # absent from scores written before it
             corr = _fmt(r.get("motion_corr")) + (f" ({' / '.join(_fmt(v) for v in parts.values())})" if parts else "")
+            ro = r.get("readout")  # absent where not scored, and from scores written before it
+            ahead = f"{ro['prompt']:.3f} / {ro['copy_last']:.3f} ({ro['seconds']:g} s)" if ro else "-"
             lines.append(
                 f"| {split} | " + (f"{name} | " if others or label else "")
                 + f"{d['scale_shift']['abs_rel']:.3f} | {d['scale_shift']['delta1']:.3f} | "
                 f"{d['median']['abs_rel']:.3f} | {d['median']['delta1']:.3f} | {d['none']['abs_rel']:.3f} | "
                 f"{d['none']['delta1']:.3f} | {r['pose']['ate']:.3f} | {r['pose']['rpe_t']:.3f} | "
-                f"{r['pose']['rpe_r']:.2f} | {ratio} | {corr} | {r['frames']} |"
+                f"{r['pose']['rpe_r']:.2f} | {ratio} | {corr} | {ahead} | {r['frames']} |"
             )
     return "\n".join(lines)

@@ -331,25 +331,31 @@ def _head_warmup(cfg: TeacherTrainConfig, model, trained: list) -> Callable[[int
 
 
 VAL_FIELDS = ("step", "abs_rel_ss", "delta1_ss", "step_corr", "ratio_early", "ratio_late", "ate")
+# runs that train the ray-map path also score what it is for: CUT3R-Prompt's readout READOUT_S ahead beside Copy Last
+READOUT_FIELDS, READOUT_S = ("prompt_abs_rel", "copy_last_abs_rel"), 1.0
 
 
 def _val_scorer(cfg: TeacherTrainConfig, run: Path, model: Teacher, device: torch.device, start: int, log):
     """``score(step)``: ``cfg.val`` scored as ``fr3d eval-teacher`` scores it, a row of ``val.csv``, and the
     picture of the loss beside it; the start is scored now unless val.csv has it (a resumed run)."""
     dataset, split = cfg.val.split("/", 1)
-    val_log = MetricsLog(run / "val.csv", VAL_FIELDS, start)
+    fields = VAL_FIELDS + (READOUT_FIELDS if cfg.prompt_views else ())
+    val_log = MetricsLog(run / "val.csv", fields, start)
 
     def score(step: int) -> None:
-        r, _ = score_split(model, dataset, split, device)
+        r, _ = score_split(model, dataset, split, device, readout_s=READOUT_S if cfg.prompt_views else None)
         ratio = r["motion_ratio"]
         row = {"step": step, "abs_rel_ss": r["depth"]["scale_shift"]["abs_rel"],
                "delta1_ss": r["depth"]["scale_shift"]["delta1"], "step_corr": r["motion_corr"],
                "ratio_early": ratio["early"], "ratio_late": ratio["late"], "ate": r["pose"]["ate"]}
+        if cfg.prompt_views:
+            ro = r.get("readout", {})
+            row |= {"prompt_abs_rel": ro.get("prompt"), "copy_last_abs_rel": ro.get("copy_last")}
         val_log.append({k: (f"{v:.4f}" if isinstance(v, float) else "" if v is None else v) for k, v in row.items()})
         log(f"val at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()
                                                 if k != "step" and v is not None))
         plot_loss(run / "loss.csv", run / "progress.png", METRICS.plot, METRICS.title, val_csv=run / "val.csv",
-                  val_keys=VAL_FIELDS[1:-1])
+                  val_keys=[k for k in fields[1:] if k != "ate"])  # metres, not on the others' scale
 
     if not any(int(r["step"]) == start for r in MetricsLog.read(run / "val.csv")):
         score(start)

@@ -1,8 +1,8 @@
 """The motion curriculum's teacher becomes the default: ``fr3d ship-teacher``.
 
-1. It finds the curriculum's three run folders as ``fr3d train-teacher-curriculum`` keyed them (its settings
+1. It finds the curriculum's four run folders as ``fr3d train-teacher-curriculum`` keyed them (its settings
    are this command's: :class:`ShipTeacherConfig` extends :class:`pipeline.teacher_curriculum.CurriculumConfig`)
-   and refuses unless each stage is finished; or, with ``joint_run``, from the joint stage's folder back along
+   and refuses unless each stage is finished; or, with ``final_run``, from the last stage's folder back along
    each stage's ``init`` (a curriculum that finished under code or data whose keys have changed since).
 2. It scores the previous default teacher and the new one alike: ``fr3d eval-teacher`` on ``splits`` and on
    ``val`` rendered with world seed ``other_seed`` (towns nobody tuned on, rendered and ingested into a folder of
@@ -11,7 +11,7 @@
 3. It writes each stage's curves (``loss.csv``, ``val.csv``, ``progress.png`` / ``loss.png``) to
    ``weights/<name>-curves/`` (removing the previous teacher's loose ``<name>-*loss.*`` files), the card
    ``weights/<name>.md`` (commands, stages, steps, data, training time, and the old and new scores side by side),
-   and last the joint stage's weights as ``weights/<name>.safetensors``.
+   and last the final stage's weights as ``weights/<name>.safetensors``.
 
 Stores and students keyed by the old teacher's hash are stale from then on and rebuild on their next run (the
 teacher's hash is in their keys); ``make reproduce`` re-ships the students on the new teacher's tokens.
@@ -32,6 +32,7 @@ from pipeline.infra.atomic import atomic_path, read_json, write_json
 from pipeline.teacher_curriculum import CurriculumConfig
 
 CURVE_FILES = ("loss.csv", "val.csv", "progress.png", "loss.png")
+STAGES = ("pairs", "recurrent", "joint", "readout")  # the curriculum's, in order
 
 
 @dataclass
@@ -46,34 +47,41 @@ class ShipTeacherConfig(CurriculumConfig):
     name: str = "cut3r-tiny-synthetic"  # file stem in the weights folder
     weights_dir: str | None = None  # where the weights, curves and card go (None: the checkout's weights/)
     work: str | None = None  # previous weights and scores (None: $FR3D_CACHE/ship-teacher/<new sha256[:12]>)
-    joint_run: str | None = None  # the joint stage's run folder (None: found by the curriculum's keys)
+    # the last stage's run folder (readout; or joint, for a curriculum run before stage 4 existed), the others found
+    # back along each one's init (None: every stage found by the curriculum's keys)
+    final_run: str | None = None
 
 
 def stage_runs(cfg: CurriculumConfig) -> dict[str, Path]:
     """Each finished stage's run folder, in order; a stage not yet finished is a :class:`ValidationError`."""
     runs: dict[str, Path] = {}
     weights = None
-    for stage in ("pairs", "recurrent", "joint"):
-        scfg = cfg.pair() if stage == "pairs" else cfg.recurrent(weights) if stage == "recurrent" else cfg.joint(weights)
-        run = scfg.run_dir()
+    configs = {"pairs": lambda _: cfg.pair(), "recurrent": cfg.recurrent, "joint": cfg.joint, "readout": cfg.readout}
+    for stage in STAGES:
+        run = configs[stage](weights).run_dir()
         _require_finished(stage, run, "; run `make teacher-curriculum` until it is (same FR3D_CACHE and flags), or, "
                                       "for a curriculum that finished under code or data keyed otherwise, name its "
-                                      "joint run folder with --joint-run")
+                                      "last stage's run folder with --final-run")
         runs[stage], weights = run, str(run / "teacher.safetensors")
     return runs
 
 
-def runs_from_joint(joint: Path) -> dict[str, Path]:
-    """The stage runs that led to the joint run folder ``joint``, each found from the next one's ``init``."""
-    runs = {"joint": joint}
-    for stage, after in (("recurrent", "joint"), ("pairs", "recurrent")):
+def runs_from_final(final: Path) -> dict[str, Path]:
+    """The stage runs that led to the run folder ``final``, each found from the next one's ``init``: ``final`` is
+    the readout stage's (it trains the ray-map path alone), or the joint stage's where a curriculum ended there."""
+    config = final / "config.json"
+    if not config.is_file():
+        raise ValidationError(str(config), "no stage config here; name a run folder of the curriculum")
+    stages = STAGES if read_json(config).get("ray_path_only") else STAGES[:-1]
+    runs = {stages[-1]: final}
+    for stage, after in zip(stages[-2::-1], stages[:0:-1]):
         config = runs[after] / "config.json"
         if not config.is_file():
             raise ValidationError(str(config), "no stage config here; name a run folder of the curriculum")
         runs[stage] = Path(read_json(config)["init"]).parent
     for stage, run in runs.items():
         _require_finished(stage, run)
-    return {k: runs[k] for k in ("pairs", "recurrent", "joint")}
+    return {k: runs[k] for k in stages}
 
 
 def _require_finished(stage: str, run: Path, hint: str = "") -> None:
@@ -91,10 +99,10 @@ def _find_runs(cfg: ShipTeacherConfig, target: Path) -> tuple[dict[str, Path], S
     if target.is_file():
         work = Path(cfg.work) if cfg.work else paths.artefact("teacher-ship") / teacher_identity(target).sha256[:12]
         previous = work / "previous.safetensors" if (work / "previous.safetensors").is_file() else None
-    if cfg.joint_run:
-        runs = runs_from_joint(Path(cfg.joint_run))
+    if cfg.final_run:
+        runs = runs_from_final(Path(cfg.final_run))
         init = Path(read_json(runs["pairs"] / "config.json")["init"])
-        final = teacher_identity(runs["joint"] / "teacher.safetensors").sha256
+        final = teacher_identity(final_weights(runs)).sha256
         if previous and init.is_file() and teacher_identity(init).sha256 == final:
             init = previous  # the init was the default file, which now holds the new teacher
         return runs, dataclasses.replace(cfg, init=str(init))
@@ -176,6 +184,8 @@ class TeacherTargets:
     ratio: tuple[float, float] = (0.8, 1.25)  # motion ratio (decoded / true path) before and from frame 16
     val_ate: float = 2.0  # val whole-sequence ATE (m)
     val_abs_rel: float = 0.16  # val depth AbsRel under scale and shift
+    # val: CUT3R-Prompt's readout a second ahead below Copy Last's (eval-teacher's ``readout``; the demo report scores
+    # it on the rollout windows)
 
 
 def teacher_checks(old: dict, new: dict, targets: TeacherTargets = TeacherTargets()) -> list[dict]:
@@ -201,6 +211,10 @@ def teacher_checks(old: dict, new: dict, targets: TeacherTargets = TeacherTarget
         if split == "val":
             check("val: ATE (m)", r["pose"]["ate"], hi=targets.val_ate)
             check("val: AbsRel s+s", abs_rel, hi=targets.val_abs_rel)
+            ro = r.get("readout")
+            if ro:
+                check(f"val: CUT3R-Prompt AbsRel s+s {ro['seconds']:g} s ahead", ro["prompt"], hi=ro["copy_last"],
+                      note=" (Copy Last)")
         elif split in old["splits"]:
             check(f"{split}: AbsRel s+s", abs_rel, hi=old["splits"][split]["depth"]["scale_shift"]["abs_rel"],
                   note=" (previous)")
@@ -209,6 +223,11 @@ def teacher_checks(old: dict, new: dict, targets: TeacherTargets = TeacherTarget
 
 def _value_text(v: float | None) -> str:
     return "-" if v is None else f"{v:.3f}"
+
+
+def final_weights(runs: dict[str, Path]) -> Path:
+    """The weights the curriculum ends with: its last stage's."""
+    return runs[list(runs)[-1]] / "teacher.safetensors"
 
 
 def _stage_rows(runs: dict[str, Path]) -> list[dict]:
@@ -296,7 +315,7 @@ def card_text(cfg: ShipTeacherConfig, weights: Path, runs: dict[str, Path], old:
         f"`{shipped}` holds a `{mc.name}` teacher (the official CUT3R structure at small widths: encoder "
         f"{mc.enc_dim} x {mc.enc_depth} blocks, decoders {mc.dec_dim} x {mc.dec_depth}, {mc.state_size} state tokens; "
         f"{n_params:,} parameters; sha256 `{teacher_identity(weights).sha256[:12]}`), trained by the project's motion curriculum "
-        "(CroCo -> DUSt3R -> CUT3R's lineage: a pair stage, a recurrent stage, a joint stage; docs/teacher-curriculum.md). "
+        f"(CroCo -> DUSt3R -> CUT3R's lineage: {', '.join(f'a {k} stage' for k in runs)}; docs/teacher-curriculum.md). "
         "The model config is in the file's safetensors metadata (`fr3d teacher inspect`).", "",
         "## How it was made", "", "```bash",
         f"FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache make teacher-curriculum{flags}   # resumable: rerun after a stop",
@@ -346,7 +365,7 @@ def ship_teacher(cfg: ShipTeacherConfig, log=print) -> dict:
     target = out_dir / f"{cfg.name}.safetensors"
     flags = curriculum_flags(cfg)  # as asked: after the swap _find_runs points init at the kept previous teacher
     runs, cfg = _find_runs(cfg, target)
-    final = runs["joint"] / "teacher.safetensors"
+    final = final_weights(runs)
     sha = teacher_identity(final).sha256
     work = Path(cfg.work) if cfg.work else paths.artefact("teacher-ship") / sha[:12]
     work.mkdir(parents=True, exist_ok=True)

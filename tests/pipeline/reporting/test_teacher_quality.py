@@ -41,3 +41,34 @@ def test_sequences_shorter_than_late_from_have_no_late_correlation():
     steps = np.array([0.5, 1.0, 1.5])
     scores.add(np.ones((4, 4, 4)), {"depth": np.ones((4, 4, 4)), "c2w": _path(steps)}, _path(steps), 80.0, 16)
     assert scores.means()["motion_corr_parts"] == {"early": pytest.approx(1.0), "late": None}
+
+
+def test_the_readout_is_cut3r_prompt_as_the_rollout_evaluation_scores_it():
+    """readout_errors' CUT3R-Prompt at frame e + gap is CutPrompt's forecast from the window ending at e, and its
+    Copy Last is frame e's own depth, both against frame e + gap's GT depth, at every gap-th frame from the 4th."""
+    import torch
+
+    from fr3d_core.metrics import depth_errors
+    from fr3d_core.rollout.methods import CutPrompt, Windows
+    from fr3d_core.teacher.model import Teacher
+    from pipeline.reporting.teacher_quality import readout_errors
+    from tests.factories import micro_config
+
+    torch.manual_seed(0)
+    model = Teacher(micro_config()).eval()
+    T, H, W, gap = 11, 32, 48, 3
+    rng = np.random.default_rng(0)
+    x = torch.from_numpy(rng.uniform(-1, 1, (1, T, 3, H, W))).float()
+    K = np.array([[40.0, 0, W / 2], [0, 40.0, H / 2], [0, 0, 1]])
+    s = {"c2w": _path(rng.uniform(0.2, 1.0, T - 1)), "K": np.repeat(K[None], T, 0),
+         "depth": rng.uniform(2.0, 30.0, (T, H, W)).astype(np.float32)}
+    depth = rng.uniform(1.0, 20.0, (T, H, W)).astype(np.float32)  # stands for the decoded depth Copy Last keeps
+    with torch.no_grad():
+        got = readout_errors(model, x, s, depth, gap, max_depth=80.0)
+        assert len(got) == 2  # ends 3 and 6 (frames 6 and 9); 9 would read frame 12, past the sequence
+        for (prompt, copy_last), e in zip(got, (3, 6)):
+            w = Windows("s", [e - 3], [e], [gap], 1, *[torch.zeros(1)] * 4, np.eye(4)[None], np.eye(4)[None],
+                        s["K"], s["c2w"], images=lambda n: x[0, :n])
+            want = CutPrompt().forecast(model, w)[0].depth[gap]
+            assert prompt == pytest.approx(depth_errors(want, s["depth"][e + gap])["abs_rel"], rel=1e-5)
+            assert copy_last == pytest.approx(depth_errors(depth[e], s["depth"][e + gap])["abs_rel"])

@@ -35,3 +35,7 @@ def test_scores_table_and_figures(tiny_world_copy, roots, tmp_path):
     ratio = split["motion_ratio"]
     assert ratio["early"] >= 0 and ratio["late"] >= 0 and split["late_from"] == 3
     assert split["motion_corr"] is None or -1 <= split["motion_corr"] <= 1
+    assert "readout" not in res["val"]  # 6-frame sequences at 10 Hz: no frame a second after the 4th
+    near = evaluate_teacher(weights, splits=("val",), out=out, readout_s=0.2, log=lambda *_: None)["val"]["readout"]
+    assert near["seconds"] == 0.2 and 0 <= near["prompt"] < 1.0 and 0 <= near["copy_last"] < 1.0
+    assert " s) |" in results_markdown({"val": {**res["val"], "readout": near}})

@@ -12,6 +12,7 @@ import torch
 
 from fr3d_core import rigid
 from fr3d_core.teacher.checkpoint import load_teacher
+from fr3d_core.teacher.model import RAY_PATH
 from fr3d_core.teacher.pair import PAIR_PATH, pair_path_parameters, pair_pose_token
 from pipeline.stages import teacher_motion as tm
 from pipeline.data.frames import load_sequences, prepare_for_teacher
@@ -255,20 +256,23 @@ def test_the_curriculum_runs_its_stages_in_order_and_a_rerun_resumes_nothing(ing
     from pipeline.teacher_curriculum import CurriculumConfig, run_curriculum
 
     cfg = CurriculumConfig(init=str(ingested), data=("synthetic/train",), pair_steps=2, recurrent_steps=2,
-                           joint_steps=2, joint_data=("synthetic/train",), out=str(tmp_path / "runs"))
+                           joint_steps=2, readout_steps=2, joint_data=("synthetic/train",), out=str(tmp_path / "runs"))
     lines = []
     r = run_curriculum(cfg, progress=False, log=lines.append)
     assert [line.split(" done")[0] for line in lines if " done: " in line] == [
-        "stage 1 (pairs)", "stage 2 (recurrent)", "stage 3 (joint)"]
+        "stage 1 (pairs)", "stage 2 (recurrent)", "stage 3 (joint)", "stage 4 (readout)"]
     assert r["recurrent"]["run"].startswith(str(tmp_path / "runs" / "recurrent-"))
     init, final = load_teacher(ingested).state_dict(), load_teacher(r["weights"]).state_dict()
     assert final["register_tokens.weight"].shape[0] == 196  # the recurrent stage's state
     assert all(torch.equal(init[k], final[k]) for k in init if k.startswith(("patch_embed.", "enc_blocks.", "enc_norm.")))
+    joint = load_teacher(r["joint"]["weights"]).state_dict()  # stage 4 trained the ray-map path alone
+    changed = {k for k in joint if not torch.equal(joint[k], final[k])}
+    assert changed and all(k.startswith(RAY_PATH) for k in changed)
     lines.clear()
-    stages = [p for p in (tmp_path / "runs").rglob("*.safetensors") if "joint" not in p.parts]
+    stages = [p for p in (tmp_path / "runs").rglob("*.safetensors") if not {"joint", "readout"} & set(p.parts)]
     stamps = [p.stat().st_mtime_ns for p in stages]
     again = run_curriculum(cfg, progress=False, log=lines.append)
-    assert again["weights"] == r["weights"] and sum(line.startswith("already trained") for line in lines) == 3
+    assert again["weights"] == r["weights"] and sum(line.startswith("already trained") for line in lines) == 4
     assert [p.stat().st_mtime_ns for p in stages] == stamps  # stages 1 and 2 wrote nothing
     assert _same_weights(again["weights"], r["weights"])
 
