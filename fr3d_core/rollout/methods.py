@@ -205,15 +205,22 @@ class CutPrompt(Baseline):
 
     @staticmethod
     def _query(teacher, state, memory, w: Windows, t: int, H: int, W: int) -> Forecast:
-        frames = [t + k * w.stride for k in w.steps]
-        rel = np.stack([rigid.invert(w.c2w_gt[0]) @ w.c2w_gt[i] for i in frames])
-        ray = build_raymap(torch.from_numpy(rel).float(), torch.from_numpy(w.K[frames]).float(), H, W)
         f = Forecast()
-        for i, k in enumerate(w.steps):
-            q = teacher.query(state, memory, ray[i : i + 1])
-            f.depth[k] = q["pts3d_self"][0, ..., 2].cpu().numpy()
-            f.points[k] = q["pts3d_self"][0].cpu().numpy()
+        points = prompt_readout(teacher, state, memory, w.c2w_gt, w.K, [t + k * w.stride for k in w.steps], H, W)
+        for k, pts in zip(w.steps, points):
+            f.depth[k], f.points[k] = pts[..., 2], pts
         return f
+
+
+def prompt_readout(teacher, state, memory, c2w_gt: np.ndarray, K: np.ndarray, frames: list[int], H: int,
+                   W: int) -> list[np.ndarray]:
+    """CUT3R-Prompt's readout: ``state`` and ``memory`` queried with the GT camera of each of ``frames`` (pose
+    relative to the sequence's first frame, as the state's world is; ``c2w_gt`` (T, 4, 4), ``K`` (T, 3, 3) at the
+    teacher's input size), nothing written back; each frame's (H, W, 3) self-view pointmap."""
+    rel = np.stack([rigid.invert(c2w_gt[0]) @ c2w_gt[i] for i in frames])
+    ray = build_raymap(torch.from_numpy(rel).float(), torch.from_numpy(K[frames]).float(), H, W).to(state.device)
+    return [teacher.query(state, memory, ray[i : i + 1], with_intrinsics=False)["pts3d_self"][0].cpu().numpy()
+            for i in range(len(frames))]
 
 
 @dataclass

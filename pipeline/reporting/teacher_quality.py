@@ -11,10 +11,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fr3d_core import rigid
 from fr3d_core.geometry import relative_to_first
 from fr3d_core.metrics import depth_errors, length_ratio, pose_errors, step_correlation, step_lengths
-from fr3d_core.teacher.raymap import build_raymap
+from fr3d_core.rollout.methods import prompt_readout
 from fr3d_core.teacher.stream import stream
 from pipeline.data import images
 from pipeline.data.frames import load_sequences, prepare_for_teacher, sequence_ids
@@ -103,9 +102,7 @@ def readout_errors(model, x: torch.Tensor, s: dict, depth: np.ndarray, gap: int,
         if st.t not in ends:
             continue
         t = st.t + gap
-        rel = torch.from_numpy(rigid.invert(s["c2w"][0]) @ s["c2w"][t]).float()[None]
-        ray = build_raymap(rel, torch.from_numpy(s["K"][t]).float()[None], H, W).to(x.device)
-        prompt = model.query(st.state, st.memory, ray, with_intrinsics=False)["pts3d_self"][0, ..., 2].cpu().numpy()
+        prompt = prompt_readout(model, st.state, st.memory, s["c2w"], s["K"], [t], H, W)[0][..., 2]
         p, c = (depth_errors(d, s["depth"][t], align="scale_shift", max_depth=max_depth) for d in (prompt, depth[st.t]))
         if p["n"] and c["n"]:
             out.append((p["abs_rel"], c["abs_rel"]))
