@@ -61,7 +61,7 @@ reproduce: $(STAMP)
 	$(FR3D) extract --splits train extra-train val zs-wide zs-12hz
 	$(FR3D) ship-students --seed 0
 
-# The teacher's motion curriculum (pipeline/teacher_curriculum.py: pairs, recurrent, joint; many hours on 2 cores;
+# The teacher's motion curriculum (pipeline/teacher_curriculum.py: pairs, recurrent, joint, readout; hours on 2 cores;
 # resumable: rerun the same command). Keep its data and runs outside the work tree, e.g.
 #   FR3D_DATA=$$HOME/fr3d-data FR3D_CACHE=$$HOME/fr3d-cache nohup make teacher-curriculum > curriculum.log 2>&1 &
 # Flags of a curriculum other than the default (e.g. CURRICULUM_FLAGS='--recurrent-steps 4000'): give ship-teacher

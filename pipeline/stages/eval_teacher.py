@@ -31,8 +31,8 @@ class EvalTeacherConfig:
     # steps into frames 1..late_from-1 and late_from..; 16: the longest window the shipped teacher's first
     # 1,700 steps trained on, past which its poses stalled (weights/cut3r-tiny-synthetic.md)
     late_from: int = 16
-    # CUT3R-Prompt's readout this many seconds ahead against Copy Last, both AbsRel s+s at every readout_s-th frame
-    # from the 4th on (pipeline.reporting.teacher_quality.readout_errors); None: not scored
+    # CUT3R-Prompt's readout this many seconds ahead against Copy Last, both AbsRel s+s, from the 4th frame on at
+    # frames this far apart (pipeline.reporting.teacher_quality.readout_errors); None: not scored
     readout_s: float | None = 1.0
     # results JSON, with a PNG per split beside it (None: $FR3D_CACHE/results/teacher/<weights stem>.json)
     out: str | None = None
@@ -54,8 +54,9 @@ def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, *, cache: P
     {early, late}, "motion_corr", "motion_corr_parts": {early, late}, "frames", ...}}`` (means over frames for
     depth, over sequences for pose; the motion ratio's medians over the steps before and from frame ``late_from``;
     the correlation of predicted and true step lengths over the split, and over its steps before and from
-    ``late_from``; with ``readout_s``, ``"readout": {prompt, copy_last, seconds}``), also written as JSON to ``cfg.out_path()``, with a
-    PNG per split beside it (rows: RGB, GT depth, predicted depth for four frames of the first sequence).
+    ``late_from``; with ``readout_s``, ``"readout": {prompt, copy_last, seconds}``), also written as JSON to
+    ``cfg.out_path()``, with a PNG per split beside it (rows: RGB, GT depth, predicted depth for four frames of the
+    first sequence).
     """
     if not isinstance(cfg, EvalTeacherConfig):
         cfg = EvalTeacherConfig(weights=cfg, **settings)
@@ -75,7 +76,7 @@ def evaluate_teacher(cfg: EvalTeacherConfig | str | Path, log=print, *, cache: P
         log(f"teacher on {cfg.dataset}/{split}: AbsRel {r['depth']['scale_shift']['abs_rel']:.3f} / "
             f"d1 {r['depth']['scale_shift']['delta1']:.3f} (scale+shift), metric AbsRel "
             f"{r['depth']['none']['abs_rel']:.3f}, ATE {r['pose']['ate']:.3f} m, motion ratio "
-            f"{_fmt(r['motion_ratio']['early'])} before / {_fmt(r['motion_ratio']['late'])} from frame {cfg.late_from} "
+            f"{_fmt(r['motion_ratio']['early'])} before / {_fmt(r['motion_ratio']['late'])} from frame {cfg.late_from}"
             + (f", CUT3R-Prompt {r['readout']['prompt']:.3f} / Copy Last {r['readout']['copy_last']:.3f} AbsRel "
                f"{r['readout']['seconds']:g} s ahead" if "readout" in r else "")
             + f" ({r['frames']} frames, {time.perf_counter() - t0:.1f} s)")
