@@ -20,6 +20,7 @@ from pipeline.data.frames import load_sequences, prepare_for_teacher, sequence_i
 from pipeline.data.manifests import dataset_root_of, load_manifest
 
 DEPTH_ALIGNMENTS = ("scale_shift", "median", "none")
+READOUT_S = 1.0  # CUT3R-Prompt's readout is scored this far ahead (the check: below Copy Last at 1 s)
 
 
 @dataclass

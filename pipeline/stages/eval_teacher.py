@@ -13,7 +13,7 @@ from pipeline.data import images
 from pipeline.infra import paths
 from pipeline.infra.atomic import write_json
 from pipeline.infra.devices import resolve_device
-from pipeline.reporting.teacher_quality import score_split
+from pipeline.reporting.teacher_quality import READOUT_S, score_split
 
 
 @dataclass
@@ -33,7 +33,7 @@ class EvalTeacherConfig:
     late_from: int = 16
     # CUT3R-Prompt's readout this many seconds ahead against Copy Last, both AbsRel s+s, from the 4th frame on at
     # frames this far apart (pipeline.reporting.teacher_quality.readout_errors); None: not scored
-    readout_s: float | None = 1.0
+    readout_s: float | None = READOUT_S
     # results JSON, with a PNG per split beside it (None: $FR3D_CACHE/results/teacher/<weights stem>.json)
     out: str | None = None
 

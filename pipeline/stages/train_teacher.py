@@ -49,7 +49,7 @@ from pipeline.infra.devices import autocast, resolve_device
 from pipeline.data.frames import load_sequences, prepare_for_teacher
 from pipeline.data.manifests import dataset_root_of, load_manifest, manifest_fingerprint
 from pipeline.infra.locks import hold_lock
-from pipeline.reporting.teacher_quality import score_split
+from pipeline.reporting.teacher_quality import READOUT_S, score_split
 from pipeline.training.training_run import MetricsLog, MetricsSpec, TrainingLoop, configure_torch, plot_loss, \
     resume_checkpoint, seed_rngs
 
@@ -332,7 +332,7 @@ def _head_warmup(cfg: TeacherTrainConfig, model, trained: list) -> Callable[[int
 
 VAL_FIELDS = ("step", "abs_rel_ss", "delta1_ss", "step_corr", "ratio_early", "ratio_late", "ate")
 # runs that train the ray-map path also score what it is for: CUT3R-Prompt's readout READOUT_S ahead beside Copy Last
-READOUT_FIELDS, READOUT_S = ("prompt_abs_rel", "copy_last_abs_rel"), 1.0
+READOUT_FIELDS = ("prompt_abs_rel", "copy_last_abs_rel")
 
 
 def _val_scorer(cfg: TeacherTrainConfig, run: Path, model: Teacher, device: torch.device, start: int, log):

@@ -268,6 +268,8 @@ def test_the_curriculum_runs_its_stages_in_order_and_a_rerun_resumes_nothing(ing
     joint = load_teacher(r["joint"]["weights"]).state_dict()  # stage 4 trained the ray-map path alone
     changed = {k for k in joint if not torch.equal(joint[k], final[k])}
     assert changed and all(k.startswith(RAY_PATH) for k in changed)
+    val = MetricsLog.read(Path(r["readout"]["run"]) / "val.csv")  # it scores what it trains: the readout
+    assert {"prompt_abs_rel", "copy_last_abs_rel"} <= set(val[0]) and [int(v["step"]) for v in val] == [0, 2]
     lines.clear()
     stages = [p for p in (tmp_path / "runs").rglob("*.safetensors") if not {"joint", "readout"} & set(p.parts)]
     stamps = [p.stat().st_mtime_ns for p in stages]
