@@ -32,7 +32,7 @@ class EvalTeacherConfig:
     # 1,700 steps trained on, past which its poses stalled (weights/cut3r-tiny-synthetic.md)
     late_from: int = 16
     # CUT3R-Prompt's readout this many seconds ahead against Copy Last, both AbsRel s+s, from the 4th frame on at
-    # frames this far apart (pipeline.reporting.teacher_quality.readout_errors); None: not scored
+    # frames this far apart (pipeline.reporting.teacher_quality.readout_errors); 0 or None: not scored
     readout_s: float | None = READOUT_S
     # results JSON, with a PNG per split beside it (None: $FR3D_CACHE/results/teacher/<weights stem>.json)
     out: str | None = None

@@ -33,6 +33,7 @@ from pipeline.teacher_curriculum import CurriculumConfig
 
 CURVE_FILES = ("loss.csv", "val.csv", "progress.png", "loss.png")
 STAGES = ("pairs", "recurrent", "joint", "readout")  # the curriculum's, in order
+STAGE_NAMES = {"pairs": "pair", "recurrent": "recurrent", "joint": "joint", "readout": "readout"}  # as prose says them
 
 
 @dataclass
@@ -72,7 +73,11 @@ def runs_from_final(final: Path) -> dict[str, Path]:
     config = final / "config.json"
     if not config.is_file():
         raise ValidationError(str(config), "no stage config here; name a run folder of the curriculum")
-    stages = STAGES if read_json(config).get("ray_path_only") else STAGES[:-1]
+    last = read_json(config)
+    if "window_lengths" not in last or "pairs_per_step" in last or "window_steps" in last:
+        raise ValidationError(str(config), "not a joint or readout run folder; name the curriculum's last run "
+                                           "(readout, or joint where it ended there)")
+    stages = STAGES if last.get("ray_path_only") else STAGES[:-1]
     runs = {stages[-1]: final}
     for stage, after in zip(stages[-2::-1], stages[:0:-1]):
         config = runs[after] / "config.json"
@@ -121,7 +126,10 @@ def _find_runs(cfg: ShipTeacherConfig, target: Path) -> tuple[dict[str, Path], S
 def _scores_key(cfg: ShipTeacherConfig, weights: Path) -> str:
     from pipeline.data.stores import teacher_identity
 
+    from pipeline.reporting.teacher_quality import READOUT_S
+
     d = {k: getattr(cfg, k) for k in ("splits", "other_world", "other_seed", "probe_pairs", "seed")}
+    d["readout_s"] = READOUT_S  # scores kept from before the readout was scored lack it: scored again
     d["weights"] = teacher_identity(weights).sha256  # a work folder reused across curricula scores each teacher
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:8]
 
@@ -305,6 +313,10 @@ def card_text(cfg: ShipTeacherConfig, weights: Path, runs: dict[str, Path], old:
     mc = model.config
     n_params = sum(t.numel() for t in model.state_dict().values())
     stages = _stage_rows(runs)
+    joint = read_json(runs["joint"] / "config.json")
+    encoder = ("kept throughout" if joint.get("freeze_encoder") else
+               f"kept through stages 1 and 2, trained in stage 3 after its {joint.get('head_warmup_steps', 0)} "
+               "heads-only steps" if joint.get("head_warmup_steps") else "kept through stages 1 and 2, trained in stage 3")
     total = sum(r["seconds"] for r in stages)
     other = f"val of the `{cfg.other_world}` world rendered with world seed {cfg.other_seed}"
     flags = f" CURRICULUM_FLAGS='{flags}'" if flags else ""
@@ -315,7 +327,8 @@ def card_text(cfg: ShipTeacherConfig, weights: Path, runs: dict[str, Path], old:
         f"`{shipped}` holds a `{mc.name}` teacher (the official CUT3R structure at small widths: encoder "
         f"{mc.enc_dim} x {mc.enc_depth} blocks, decoders {mc.dec_dim} x {mc.dec_depth}, {mc.state_size} state tokens; "
         f"{n_params:,} parameters; sha256 `{teacher_identity(weights).sha256[:12]}`), trained by the project's motion curriculum "
-        f"(CroCo -> DUSt3R -> CUT3R's lineage: {', '.join(f'a {k} stage' for k in runs)}; docs/teacher-curriculum.md). "
+        f"(CroCo -> DUSt3R -> CUT3R's lineage: {', '.join(f'a {STAGE_NAMES[k]} stage' for k in runs)}; "
+        "docs/teacher-curriculum.md). "
         "The model config is in the file's safetensors metadata (`fr3d teacher inspect`).", "",
         "## How it was made", "", "```bash",
         f"FR3D_DATA=$HOME/fr3d-data FR3D_CACHE=$HOME/fr3d-cache make teacher-curriculum{flags}   # resumable: rerun after a stop",
@@ -326,14 +339,14 @@ def card_text(cfg: ShipTeacherConfig, weights: Path, runs: dict[str, Path], old:
         "`fr3d train-teacher-curriculum --init previous.safetensors`; to make this card again in a cache that lacks "
         "the previous teacher, `make ship-teacher CURRICULUM_FLAGS='--init previous.safetensors --previous "
         "previous.safetensors'`.", "",
-        f"From {start} (its encoder, frozen throughout), seed {cfg.seed}. Training time is the stages' `loss.csv` "
+        f"From {start} (its encoder {encoder}), seed {cfg.seed}. Training time is the stages' `loss.csv` "
         "clock summed over sessions (building the encoder-token bank and loading the frames not counted); the "
         f"scores below were computed on {machine_description()['summary']}:", "",
         "| stage | run folder | steps x batch | windows | lr | data | training time | last val scores |",
         "|---|---|---|---|---|---|---|---|"]
     for r in stages:
         val = ", ".join(f"{k} {float(v):.3g}" for k, v in r["val"].items() if v not in ("", None)) or "-"
-        # the recurrent stage's windows grow in turn; the joint stage draws one of its lengths per window
+        # the recurrent stage's windows grow in turn; the joint and readout stages draw one of their lengths per window
         windows = (" -> " if r["stage"] == "recurrent" else ", ").join(map(str, r["windows"])) if r["windows"] else "pairs"
         lines.append(f"| {r['stage']} | `{r['run']}` | {r['steps']:,} x {r['batch']} | {windows} | {r['lr']:g} | "
                      f"{r['data']} | {r['seconds']:,.0f} s ({r['seconds'] / 3600:.1f} h) | {val} |")

@@ -54,6 +54,8 @@ def test_ship_teacher_puts_the_curriculums_teacher_in_place_scored_beside_the_pr
     assert runs_from_final(runs["readout"]) == runs
     # a curriculum that ended at the joint stage (before the readout stage existed) ships from it
     assert runs_from_final(runs["joint"]) == {k: runs[k] for k in ("pairs", "recurrent", "joint")}
+    with pytest.raises(ValidationError, match="not a joint or readout run"):
+        runs_from_final(runs["recurrent"])
 
     stale = tmp_path / "weights" / "teacher-loss.csv"  # the previous teacher's loose curve file
     stale.write_text("step,loss\n")
@@ -87,6 +89,8 @@ def test_ship_teacher_puts_the_curriculums_teacher_in_place_scored_beside_the_pr
     assert new_scores["splits"]["val"]["frames"] > 0
 
     assert "From the previous default teacher" in card
+    assert "(its encoder kept through stages 1 and 2, trained in stage 3 after its 200 heads-only steps)" in card
+    assert "a pair stage, a recurrent stage, a joint stage, a readout stage" in card
     # after the swap the target (and the curriculum's init) is the new teacher; a rerun still finds the runs and
     # scores the previous one, from its files
     score_files = sorted((tmp_path / "work").glob("*-*/*.json"))
