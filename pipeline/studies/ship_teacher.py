@@ -33,7 +33,6 @@ from pipeline.teacher_curriculum import CurriculumConfig
 
 CURVE_FILES = ("loss.csv", "val.csv", "progress.png", "loss.png")
 STAGES = ("pairs", "recurrent", "joint", "readout")  # the curriculum's, in order
-STAGE_NAMES = {"pairs": "pair", "recurrent": "recurrent", "joint": "joint", "readout": "readout"}  # as prose says them
 
 
 @dataclass
@@ -313,6 +312,7 @@ def card_text(cfg: ShipTeacherConfig, weights: Path, runs: dict[str, Path], old:
     mc = model.config
     n_params = sum(t.numel() for t in model.state_dict().values())
     stages = _stage_rows(runs)
+    lineage = ", ".join(f"a {k.removesuffix('s')} stage" for k in runs)  # pairs -> "a pair stage"
     joint = read_json(runs["joint"] / "config.json")
     encoder = ("kept throughout" if joint.get("freeze_encoder") else
                f"kept through stages 1 and 2, trained in stage 3 after its {joint.get('head_warmup_steps', 0)} "
@@ -327,7 +327,7 @@ def card_text(cfg: ShipTeacherConfig, weights: Path, runs: dict[str, Path], old:
         f"`{shipped}` holds a `{mc.name}` teacher (the official CUT3R structure at small widths: encoder "
         f"{mc.enc_dim} x {mc.enc_depth} blocks, decoders {mc.dec_dim} x {mc.dec_depth}, {mc.state_size} state tokens; "
         f"{n_params:,} parameters; sha256 `{teacher_identity(weights).sha256[:12]}`), trained by the project's motion curriculum "
-        f"(CroCo -> DUSt3R -> CUT3R's lineage: {', '.join(f'a {STAGE_NAMES[k]} stage' for k in runs)}; "
+        f"(CroCo -> DUSt3R -> CUT3R's lineage: {lineage}; "
         "docs/teacher-curriculum.md). "
         "The model config is in the file's safetensors metadata (`fr3d teacher inspect`).", "",
         "## How it was made", "", "```bash",
