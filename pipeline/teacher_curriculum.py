@@ -64,10 +64,14 @@ class CurriculumConfig:
             # too (the stage 3 pilots in docs/teacher-curriculum.md: depth learnt faster with it, at the same cost)
             head_warmup_steps=self.joint_head_warmup,
             threads=self.threads, device=self.device,
-            out=str((Path(self.out) if self.out else paths.artefact("teacher-motion-runs")) / "joint"),
+            out=self._runs("joint"),
             # the frame-to-frame terms keep what stages 1-2 taught while the pointmap heads adapt to the decoders
             loss=TeacherLossWeights(pose_rel_t=2.0, pose_rel_r=1.0),
         )
+
+    def _runs(self, stage: str) -> str:
+        """Where a train-teacher stage's run folders go: ``<out>/<stage>``."""
+        return str((Path(self.out) if self.out else paths.artefact("teacher-motion-runs")) / stage)
 
     def readout(self, init: str) -> TeacherTrainConfig:
         # a readout is scored as the evaluation reads one: from a state stepped up to 40 frames (the sequence's
@@ -76,7 +80,7 @@ class CurriculumConfig:
             init=init, data=self.joint_data, steps=self.readout_steps, frames_per_step=40, window_lengths=(16, 40),
             lr=1e-3, warmup_steps=20, seed=self.seed, checkpoint_every=50, val=self.val, prompt_views=4,
             ray_path_only=True, threads=self.threads, device=self.device,
-            out=str((Path(self.out) if self.out else paths.artefact("teacher-motion-runs")) / "readout"),
+            out=self._runs("readout"),
         )
 
 

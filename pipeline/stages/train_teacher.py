@@ -339,16 +339,17 @@ def _val_scorer(cfg: TeacherTrainConfig, run: Path, model: Teacher, device: torc
     """``score(step)``: ``cfg.val`` scored as ``fr3d eval-teacher`` scores it, a row of ``val.csv``, and the
     picture of the loss beside it; the start is scored now unless val.csv has it (a resumed run)."""
     dataset, split = cfg.val.split("/", 1)
-    fields = VAL_FIELDS + (READOUT_FIELDS if cfg.prompt_views else ())
+    readout_s = READOUT_S if cfg.prompt_views else None
+    fields = VAL_FIELDS + (READOUT_FIELDS if readout_s else ())
     val_log = MetricsLog(run / "val.csv", fields, start)
 
     def score(step: int) -> None:
-        r, _ = score_split(model, dataset, split, device, readout_s=READOUT_S if cfg.prompt_views else None)
+        r, _ = score_split(model, dataset, split, device, readout_s=readout_s)
         ratio = r["motion_ratio"]
         row = {"step": step, "abs_rel_ss": r["depth"]["scale_shift"]["abs_rel"],
                "delta1_ss": r["depth"]["scale_shift"]["delta1"], "step_corr": r["motion_corr"],
                "ratio_early": ratio["early"], "ratio_late": ratio["late"], "ate": r["pose"]["ate"]}
-        if cfg.prompt_views:
+        if readout_s:
             ro = r.get("readout", {})
             row |= {"prompt_abs_rel": ro.get("prompt"), "copy_last_abs_rel": ro.get("copy_last")}
         val_log.append({k: (f"{v:.4f}" if isinstance(v, float) else "" if v is None else v) for k, v in row.items()})

@@ -314,9 +314,9 @@ def card_text(cfg: ShipTeacherConfig, weights: Path, runs: dict[str, Path], old:
     stages = _stage_rows(runs)
     lineage = ", ".join(f"a {k.removesuffix('s')} stage" for k in runs)  # pairs -> "a pair stage"
     joint = read_json(runs["joint"] / "config.json")
-    encoder = ("kept throughout" if joint.get("freeze_encoder") else
-               f"kept through stages 1 and 2, trained in stage 3 after its {joint.get('head_warmup_steps', 0)} "
-               "heads-only steps" if joint.get("head_warmup_steps") else "kept through stages 1 and 2, trained in stage 3")
+    warmup = joint.get("head_warmup_steps")
+    encoder = ("kept throughout" if joint.get("freeze_encoder") else "kept through stages 1 and 2, trained in stage 3"
+               + (f" after its {warmup} heads-only steps" if warmup else ""))
     total = sum(r["seconds"] for r in stages)
     other = f"val of the `{cfg.other_world}` world rendered with world seed {cfg.other_seed}"
     flags = f" CURRICULUM_FLAGS='{flags}'" if flags else ""
