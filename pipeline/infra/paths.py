@@ -69,7 +69,7 @@ CATALOGUE = MappingProxyType({a.name: a for a in (
     Artefact("teacher-runs", "cache", "teacher", "<preset>-<hash>/ (checkpoints, loss.csv, teacher.safetensors)",
              "pipeline.stages.train_teacher"),
     Artefact("teacher-motion-runs", "cache", "teacher-motion", "pair-<key>/, recurrent-<key>/, joint/, "
-             "encoder-tokens/<key>/", "pipeline.stages.teacher_motion"),
+             "readout/, encoder-tokens/<key>/", "pipeline.stages.teacher_motion"),
     Artefact("teacher-ship", "cache", "ship-teacher", "<new sha[:12]>/ (previous.safetensors, <role>-<key>/ scores, "
              "<world>-seed<S>/ val world and manifest)", "pipeline.studies.ship_teacher"),
     Artefact("student-runs", "cache", "students", "<variant>/<preset>-<key>/ (config.json, checkpoints, loss.csv, "
