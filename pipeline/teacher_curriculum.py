@@ -18,11 +18,9 @@ kill skips the finished stages and resumes the running one. ``fr3d train-teacher
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 from fr3d_core.losses.teacher import TeacherLossWeights
-from pipeline.infra import paths
-from pipeline.stages.teacher_motion import MOTION_DATA, PairStageConfig, RecurrentStageConfig, train_pair_stage, train_recurrent_stage
+from pipeline.stages.teacher_motion import MOTION_DATA, PairStageConfig, RecurrentStageConfig, motion_runs, train_pair_stage, train_recurrent_stage
 from pipeline.stages.train_teacher import TeacherTrainConfig, train_teacher
 
 
@@ -71,7 +69,7 @@ class CurriculumConfig:
 
     def _runs(self, stage: str) -> str:
         """Where a train-teacher stage's run folders go: ``<out>/<stage>``."""
-        return str((Path(self.out) if self.out else paths.artefact("teacher-motion-runs")) / stage)
+        return str(motion_runs(self.out) / stage)
 
     def readout(self, init: str) -> TeacherTrainConfig:
         # a readout is scored as the evaluation reads one: from a state stepped up to 40 frames (the sequence's

@@ -100,8 +100,12 @@ class PairStageConfig:
                 raise ValidationError(f"pair stage --{name.replace('_', '-')}", "must be in [0, 1]")
 
     def run_dir(self) -> Path:
-        root = Path(self.out) if self.out else paths.artefact("teacher-motion-runs")
-        return root / f"pair-{run_key(self)}"
+        return motion_runs(self.out) / f"pair-{run_key(self)}"
+
+
+def motion_runs(out: str | None) -> Path:
+    """The folder the curriculum's run folders go in: ``out``, or ``$FR3D_CACHE/teacher-motion``."""
+    return Path(out) if out else paths.artefact("teacher-motion-runs")
 
 
 UNKEYED = ("out", "log_every", "checkpoint_every", "keep_checkpoints", "threads", "device", "val")
@@ -418,8 +422,7 @@ class RecurrentStageConfig:
             raise ValidationError("recurrent stage --window-lengths", "windows need at least 2 frames")
 
     def run_dir(self) -> Path:
-        root = Path(self.out) if self.out else paths.artefact("teacher-motion-runs")
-        return root / f"recurrent-{run_key(self)}"
+        return motion_runs(self.out) / f"recurrent-{run_key(self)}"
 
     def window_length(self, step: int) -> int:
         return [n for first, n in zip(self.window_steps, self.window_lengths) if first <= step][-1]
